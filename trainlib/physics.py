@@ -1,0 +1,493 @@
+"""Point-mass energy-balance train physics (thesis 2.2, Eqs. 10-17).
+
+One step of horizontal length ``ds_m`` and height change ``dh_m`` balances
+
+    W_eng = dE_pot + dE_kin + W_fric + W_air                       (Eq. 10)
+    P * 2 dS_diag / (v0 + v1) = m g dh + m (v1^2 - v0^2) / 2
+                               + mu m g dS_diag
+                               + rho C_d A ((v0 + v1) / 2)^2 dS_diag / 2
+
+with ``dS_diag = sqrt(ds^2 + dh^2)`` (Eq. 16) and the average speed
+``(v0 + v1) / 2`` (Eqs. 11, 17).  We use the travelled (diagonal) distance
+for the engine time, friction and air terms alike.  Multiplied by
+``u = v0 + v1`` it is a cubic in ``u``; as a function of ``v1 > 0`` the
+residual
+
+    phi(v1) = m g (dh + mu dS_diag) + m (v1^2 - v0^2) / 2
+              + k (v0 + v1)^2 - 2 P dS_diag / (v0 + v1),   k = rho C_d A dS_diag / 8
+
+is strictly increasing, so the physical root is unique.  If ``phi(v_floor) >= 0``
+the train cannot keep the floor speed and stalls at the floor (0.1 m/s, thesis
+2.4).  A root above the step's speed limit is truncated to the limit; the
+engine energy still counts as ``P * dt`` with the truncated exit speed (thesis
+2.4, "excess power becomes effectively wasted").
+
+Three implementations share this definition:
+
+* :func:`exit_speed` - plain vectorised numpy (bracketed Newton over arrays);
+* the compiled batch kernel behind :func:`simulate_steps` (numba, the fast path);
+* :mod:`trainlib.reference` - a scipy root solve per step, the thesis's way.
+
+Tests check that all three agree to 1e-6 m/s.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from dataclasses import dataclass, field
+
+import numba
+import numpy as np
+
+G_MPS2 = 9.81
+"""Gravitational acceleration g, thesis Eqs. (12), (14)."""
+RHO_AIR_KGM3 = 1.225
+"""Air density rho at standard conditions, thesis Eq. (15)."""
+KMH = 1.0 / 3.6
+"""Multiply km/h by this to get m/s."""
+
+_NEWTON_TOL_MPS = 1e-11
+_NEWTON_MAX_ITER = 60
+
+
+@dataclass(frozen=True)
+class TrainParams:
+    """Train and simulation parameters (thesis 2.2, 2.4, 3.2, 3.3)."""
+
+    mass_kg: float = 1_750_000.0
+    """Train mass m in kg (thesis 3.3)."""
+    mu: float = 0.0032
+    """Rolling friction coefficient mu (thesis 3.3)."""
+    cd: float = 0.8
+    """Air drag coefficient C_d (thesis 3.3)."""
+    area_m2: float = 12.5
+    """Frontal cross-section A in m^2 (thesis 3.3)."""
+    power_levels_kw: tuple[float, ...] = tuple(200.0 * i for i in range(9))
+    """Engine power levels in kW: 9 equally spaced from 0 to 1600 (thesis 2.4)."""
+    v_floor_mps: float = 0.1
+    """Speed floor in m/s that keeps Eq. (17) finite (thesis 2.4)."""
+    max_speed_kmh: float = 100.0
+    """The train's own maximum speed in km/h; caps every route limit (our choice, not in the thesis)."""
+    step_m: float = 50.0
+    """Simulation step dS in metres (thesis 3.2)."""
+    g_mps2: float = G_MPS2
+    """Gravitational acceleration in m/s^2."""
+    rho_kgm3: float = RHO_AIR_KGM3
+    """Air density in kg/m^3."""
+
+    def __post_init__(self) -> None:
+        for name in ("mass_kg", "mu", "cd", "area_m2", "v_floor_mps", "max_speed_kmh", "step_m",
+                     "g_mps2", "rho_kgm3"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ValueError(f"TrainParams.{name} must be a positive finite number, got {value!r}")
+        levels = tuple(float(p) for p in self.power_levels_kw)
+        if len(levels) < 2:
+            raise ValueError("TrainParams.power_levels_kw needs at least two levels")
+        if any(not math.isfinite(p) or p < 0 for p in levels):
+            raise ValueError(f"TrainParams.power_levels_kw must be finite and >= 0, got {levels}")
+        if any(b <= a for a, b in zip(levels, levels[1:])):
+            raise ValueError(f"TrainParams.power_levels_kw must be strictly increasing, got {levels}")
+        object.__setattr__(self, "power_levels_kw", levels)
+
+    @property
+    def power_levels_w(self) -> np.ndarray:
+        """Power levels in W as a float array."""
+        return np.asarray(self.power_levels_kw, dtype=float) * 1000.0
+
+    @property
+    def n_levels(self) -> int:
+        return len(self.power_levels_kw)
+
+    @property
+    def max_speed_mps(self) -> float:
+        return self.max_speed_kmh * KMH
+
+    def replace(self, **changes) -> "TrainParams":
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["power_levels_kw"] = list(self.power_levels_kw)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "TrainParams":
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"TrainParams: unknown field(s) {sorted(unknown)}")
+        d = dict(d)
+        if "power_levels_kw" in d:
+            d["power_levels_kw"] = tuple(d["power_levels_kw"])
+        return cls(**d)
+
+
+# ---------------------------------------------------------------------------
+# Energy-balance residual and the plain numpy solver
+# ---------------------------------------------------------------------------
+
+def energy_residual_j(v0_mps, v1_mps, power_w, ds_m, dh_m, mass_kg, mu, cd, area_m2,
+                      g=G_MPS2, rho=RHO_AIR_KGM3):
+    """Residual of Eq. (10) in joules: ``dE_pot + dE_kin + W_fric + W_air - W_eng``.
+
+    Zero at the exact exit speed of an untruncated, unstalled step.
+    """
+    v0, v1 = np.asarray(v0_mps, float), np.asarray(v1_mps, float)
+    ds_diag = np.sqrt(np.square(ds_m) + np.square(dh_m))                 # Eq. (16)
+    v_bar = 0.5 * (v0 + v1)
+    w_eng = power_w * ds_diag / v_bar                                     # Eqs. (11), (17)
+    e_pot = mass_kg * g * dh_m                                            # Eq. (12)
+    e_kin = 0.5 * mass_kg * (v1 * v1 - v0 * v0)                           # Eq. (13)
+    w_fric = mu * mass_kg * g * ds_diag                                   # Eq. (14)
+    w_air = 0.5 * rho * cd * area_m2 * v_bar * v_bar * ds_diag            # Eq. (15)
+    return e_pot + e_kin + w_fric + w_air - w_eng
+
+
+def exit_speed_bracket(v0_mps, power_w, ds_m, dh_m, mass_kg, mu, g=G_MPS2):
+    """An upper bound on the exit speed, from dropping the air term and using v0 + v1 >= v0.
+
+    ``m v1^2 / 2 <= m v0^2 / 2 + 2 P dS_diag / v0 - m g (dh + mu dS_diag)``.
+    """
+    v0 = np.asarray(v0_mps, float)
+    ds_diag = np.sqrt(np.square(ds_m) + np.square(dh_m))
+    arg = v0 * v0 + 4.0 * power_w * ds_diag / (mass_kg * v0) - 2.0 * g * (dh_m + mu * ds_diag)
+    return np.sqrt(np.maximum(arg, 0.0)) + 1.0
+
+
+def exit_speed(v0_mps, power_w, ds_m, dh_m, vmax_mps, mass_kg, mu, cd, area_m2,
+               v_floor_mps=0.1, g=G_MPS2, rho=RHO_AIR_KGM3):
+    """Exit speed of one step by Eq. (10), vectorised over numpy arrays (plain reference path).
+
+    All arguments broadcast.  Returns the exit speed in m/s after the floor and the
+    speed-limit truncation.  A zero-length step returns ``v0`` unchanged.
+    """
+    v0, p, ds, dh, vmax, m, mu_, cd_, a_ = np.broadcast_arrays(
+        *(np.asarray(x, float) for x in (v0_mps, power_w, ds_m, dh_m, vmax_mps, mass_kg, mu, cd, area_m2)))
+    ds_diag = np.sqrt(ds * ds + dh * dh)
+    k = rho * cd_ * a_ * ds_diag / 8.0
+    c0 = m * g * (dh + mu_ * ds_diag) - 0.5 * m * v0 * v0
+    two_p_ds = 2.0 * p * ds_diag
+
+    def phi(v1):
+        u = v0 + v1
+        return c0 + 0.5 * m * v1 * v1 + k * u * u - two_p_ds / u
+
+    def dphi(v1):
+        u = v0 + v1
+        return m * v1 + 2.0 * k * u + two_p_ds / (u * u)
+
+    lo = np.full(v0.shape, float(v_floor_mps))
+    stalled = phi(lo) >= 0.0
+    hi = np.maximum(exit_speed_bracket(v0, p, ds, dh, m, mu_, g), lo + 1.0)
+    v = np.clip(v0, lo, hi)
+    for _ in range(_NEWTON_MAX_ITER):
+        f = phi(v)
+        neg = f < 0.0
+        lo = np.where(neg, v, lo)
+        hi = np.where(neg, hi, v)
+        step = f / dphi(v)
+        v_new = v - step
+        outside = (v_new <= lo) | (v_new >= hi)
+        v_new = np.where(outside, 0.5 * (lo + hi), v_new)
+        done = np.abs(v_new - v) < _NEWTON_TOL_MPS
+        v = v_new
+        if np.all(done | stalled):
+            break
+    v = np.where(stalled, v_floor_mps, v)
+    v = np.minimum(v, vmax)
+    return np.where(ds_diag > 0.0, v, v0)
+
+
+# ---------------------------------------------------------------------------
+# Compiled batch kernel (the fast path)
+# ---------------------------------------------------------------------------
+
+@numba.njit(cache=True, fastmath=False, inline="always")
+def _exit_speed_scalar(v0, p, ds, dh, vmax, m, mu, cd, area, v_floor, g, rho):
+    ds_diag = math.sqrt(ds * ds + dh * dh)
+    if ds_diag <= 0.0:
+        return v0, 0.0
+    k = rho * cd * area * ds_diag / 8.0
+    c0 = m * g * (dh + mu * ds_diag) - 0.5 * m * v0 * v0
+    two_p_ds = 2.0 * p * ds_diag
+    lo = v_floor
+    u = v0 + lo
+    if c0 + 0.5 * m * lo * lo + k * u * u - two_p_ds / u >= 0.0:
+        v = v_floor  # stall: the floor speed (thesis 2.4)
+    else:
+        arg = v0 * v0 + 4.0 * p * ds_diag / (m * v0) - 2.0 * g * (dh + mu * ds_diag)
+        hi = math.sqrt(arg if arg > 0.0 else 0.0) + 1.0
+        if hi < lo + 1.0:
+            hi = lo + 1.0
+        v = v0
+        if v <= lo or v >= hi:
+            v = 0.5 * (lo + hi)
+        for _ in range(_NEWTON_MAX_ITER):
+            u = v0 + v
+            f = c0 + 0.5 * m * v * v + k * u * u - two_p_ds / u
+            if f < 0.0:
+                lo = v
+            else:
+                hi = v
+            v_new = v - f / (m * v + 2.0 * k * u + two_p_ds / (u * u))
+            if v_new <= lo or v_new >= hi:
+                v_new = 0.5 * (lo + hi)
+            if abs(v_new - v) < _NEWTON_TOL_MPS:
+                v = v_new
+                break
+            v = v_new
+    if v > vmax:
+        v = vmax
+    return v, 2.0 * ds_diag / (v0 + v)
+
+
+@numba.njit(cache=True, parallel=True)
+def _simulate_kernel(v0, power, ds, dh, vmax, mass, mu, cd, area, v_floor, g, rho,
+                     out_v, out_t, out_e):
+    n_batch, n_steps = power.shape
+    for b in numba.prange(n_batch):
+        v = v0[b]
+        t = 0.0
+        e = 0.0
+        out_v[b, 0] = v
+        out_t[b, 0] = 0.0
+        out_e[b, 0] = 0.0
+        for j in range(n_steps):
+            p = power[b, j]
+            v, dt = _exit_speed_scalar(v, p, ds[b, j], dh[b, j], vmax[b, j], mass[b], mu[b], cd[b],
+                                       area[b], v_floor, g, rho)
+            t += dt
+            e += p * dt                                                   # Eq. (17)
+            out_v[b, j + 1] = v
+            out_t[b, j + 1] = t
+            out_e[b, j + 1] = e
+
+
+@numba.njit(cache=True, parallel=True)
+def _simulate_final_kernel(v0, power, ds, dh, vmax, mass, mu, cd, area, v_floor, g, rho,
+                           out_v, out_t, out_e, out_vmin):
+    n_batch, n_steps = power.shape
+    for b in numba.prange(n_batch):
+        v = v0[b]
+        t = 0.0
+        e = 0.0
+        vmin = v
+        for j in range(n_steps):
+            p = power[b, j]
+            v, dt = _exit_speed_scalar(v, p, ds[b, j], dh[b, j], vmax[b, j], mass[b], mu[b], cd[b],
+                                       area[b], v_floor, g, rho)
+            t += dt
+            e += p * dt
+            if v < vmin:
+                vmin = v
+        out_v[b] = v
+        out_t[b] = t
+        out_e[b] = e
+        out_vmin[b] = vmin
+
+
+@dataclass(frozen=True, eq=False)
+class StepResult:
+    """Trajectories of a batch over K steps: arrays of shape (B, K+1), cumulative from 0."""
+
+    v_mps: np.ndarray
+    t_s: np.ndarray
+    energy_j: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class FinalState:
+    """End state of a batch after K steps: arrays of shape (B,)."""
+
+    v_mps: np.ndarray
+    t_s: np.ndarray
+    energy_j: np.ndarray
+    v_min_mps: np.ndarray
+    """Lowest speed reached over the steps (exit speeds and the start speed)."""
+
+
+def _prepare(v0_mps, power_w, ds_m, dh_m, vmax_mps, mass_kg, mu, cd, area_m2):
+    power = np.asarray(power_w, float)
+    ds = np.asarray(ds_m, float)
+    dh = np.asarray(dh_m, float)
+    vmax = np.asarray(vmax_mps, float)
+    v0 = np.atleast_1d(np.asarray(v0_mps, float))
+    n_steps = max(a.shape[-1] if a.ndim else 1 for a in (power, ds, dh, vmax))
+    shapes = [a.shape[:-1] for a in (power, ds, dh, vmax) if a.ndim >= 1]
+    per = [np.atleast_1d(np.asarray(x, float)) for x in (mass_kg, mu, cd, area_m2)]
+    batch_shape = np.broadcast_shapes(v0.shape, *shapes, *(p.shape for p in per))
+    if len(batch_shape) != 1:
+        raise ValueError(f"batch arrays must be 1-D (B,), got shape {batch_shape}")
+    (n_batch,) = batch_shape
+    full = (n_batch, n_steps)
+
+    def mat(a, name):
+        a = np.atleast_1d(a)
+        try:
+            return np.ascontiguousarray(np.broadcast_to(a if a.ndim == 2 else a[None, :], full))
+        except ValueError as exc:
+            raise ValueError(f"{name} of shape {a.shape} does not broadcast to (B, K) = {full}") from exc
+
+    out = (
+        np.ascontiguousarray(np.broadcast_to(v0, (n_batch,))),
+        mat(power, "power_w"), mat(ds, "ds_m"), mat(dh, "dh_m"), mat(vmax, "vmax_mps"),
+        *(np.ascontiguousarray(np.broadcast_to(p, (n_batch,))) for p in per),
+    )
+    if np.any(out[0] <= 0) or not np.all(np.isfinite(out[0])):
+        raise ValueError("start speed v0_mps must be positive and finite")
+    if np.any(out[1] < 0) or np.any(out[2] < 0) or np.any(out[4] <= 0):
+        raise ValueError("power_w and ds_m must be >= 0 and vmax_mps > 0")
+    return out
+
+
+def simulate_steps(v0_mps, power_w, ds_m, dh_m, vmax_mps, mass_kg, mu, cd, area_m2,
+                   v_floor_mps=0.1, g=G_MPS2, rho=RHO_AIR_KGM3) -> StepResult:
+    """Advance a batch of B trips through K steps in lock-step (compiled fast path).
+
+    ``v0_mps`` and the train parameters are scalars or (B,); ``power_w``, ``ds_m``,
+    ``dh_m`` and ``vmax_mps`` are (K,) shared by all trips or (B, K).  Zero-length
+    steps are no-ops, so ragged batches can be padded with ``ds_m = 0``.
+    Returns cumulative time (s) and engine energy (J, Eq. 17) along every trip.
+    """
+    args = _prepare(v0_mps, power_w, ds_m, dh_m, vmax_mps, mass_kg, mu, cd, area_m2)
+    n_batch, n_steps = args[1].shape
+    out_v = np.empty((n_batch, n_steps + 1))
+    out_t = np.empty_like(out_v)
+    out_e = np.empty_like(out_v)
+    _simulate_kernel(*args, float(v_floor_mps), float(g), float(rho), out_v, out_t, out_e)
+    return StepResult(out_v, out_t, out_e)
+
+
+def simulate_steps_final(v0_mps, power_w, ds_m, dh_m, vmax_mps, mass_kg, mu, cd, area_m2,
+                         v_floor_mps=0.1, g=G_MPS2, rho=RHO_AIR_KGM3) -> FinalState:
+    """Like :func:`simulate_steps` but keeps only the end state (less memory for big batches)."""
+    args = _prepare(v0_mps, power_w, ds_m, dh_m, vmax_mps, mass_kg, mu, cd, area_m2)
+    n_batch = args[1].shape[0]
+    out = [np.empty(n_batch) for _ in range(4)]
+    _simulate_final_kernel(*args, float(v_floor_mps), float(g), float(rho), *out)
+    return FinalState(*out)
+
+
+def balancing_speed_flat_mps(power_w, mass_kg, mu, cd, area_m2, g=G_MPS2, rho=RHO_AIR_KGM3):
+    """Steady speed on level track: ``P = (mu m g + rho C_d A v^2 / 2) v`` (analytic, Cardano).
+
+    The depressed cubic ``v^3 + p v - q = 0`` with p, q > 0 has one real root.
+    """
+    a = 0.5 * rho * cd * area_m2
+    p = mu * mass_kg * g / a
+    q = np.asarray(power_w, float) / a
+    disc = np.sqrt(q * q / 4.0 + p ** 3 / 27.0)
+    return np.cbrt(q / 2.0 + disc) + np.cbrt(q / 2.0 - disc)
+
+
+# ---------------------------------------------------------------------------
+# Trips on a route
+# ---------------------------------------------------------------------------
+
+@dataclass(frozen=True, eq=False)
+class Trip:
+    """One simulated trip: per point (K+1,) and per step (K,) arrays."""
+
+    x_m: np.ndarray
+    v_mps: np.ndarray
+    t_s: np.ndarray
+    energy_j: np.ndarray
+    power_w: np.ndarray
+    """Engine power on each step (K,)."""
+    speed_limit_mps: np.ndarray
+    """Speed limit applied on each step (K,), the train's maximum included."""
+    elevation_m: np.ndarray
+    t_max_s: float | None = None
+    start_speed_mps: float = 0.1
+    meta: dict = field(default_factory=dict)
+
+    @property
+    def arrival_s(self) -> float:
+        return float(self.t_s[-1])
+
+    @property
+    def energy_kwh(self) -> float:
+        return float(self.energy_j[-1]) / 3.6e6
+
+    @property
+    def late_s(self) -> float | None:
+        return None if self.t_max_s is None else self.arrival_s - self.t_max_s
+
+    @property
+    def v_min_mps(self) -> float:
+        return float(self.v_mps.min())
+
+    def summary(self) -> dict:
+        """JSON-able summary: arrival s, lateness s, energy kWh, start speed."""
+        out = {
+            "arrival_s": round(self.arrival_s, 3),
+            "late_s": None if self.t_max_s is None else round(self.late_s, 3),
+            "energy_kwh": round(self.energy_kwh, 4),
+            "start_speed_mps": self.start_speed_mps,
+            "end_speed_mps": round(float(self.v_mps[-1]), 4),
+            "min_speed_mps": round(self.v_min_mps, 4),
+            "length_m": float(self.x_m[-1] - self.x_m[0]),
+        }
+        out.update(self.meta)
+        return out
+
+    def to_json(self) -> str:
+        return json.dumps(self.summary())
+
+
+def step_power_w(steps, schedule_w) -> np.ndarray:
+    """Per-step power from a scalar, a per-step array (K,), or per-segment levels.
+
+    ``steps`` is a :class:`trainlib.route.Steps`; per-segment levels need as many
+    entries as ``steps`` has segments.
+    """
+    sched = np.asarray(schedule_w, float)
+    if sched.ndim == 0:
+        return np.full(steps.n_steps, float(sched))
+    if sched.shape[-1] == steps.n_steps:
+        return sched
+    if sched.shape[-1] == steps.n_segments:
+        return sched[..., steps.segment_index]
+    raise ValueError(f"power schedule has {sched.shape[-1]} entries; expected 1, {steps.n_steps} "
+                     f"(steps) or {steps.n_segments} (segments)")
+
+
+def simulate_trip(route, schedule_w, params: TrainParams | None = None, v0_mps: float | None = None,
+                  t_max_s: float | None = None, boundaries_m=None, mass_kg: float | None = None) -> Trip:
+    """Simulate one trip over ``route`` at a power schedule in W.
+
+    ``schedule_w``: a constant, one value per route step, or one per segment of
+    ``boundaries_m`` (segment edges including 0 and the route length).
+    ``v0_mps`` defaults to the floor speed (a standing start).
+    """
+    params = params or TrainParams()
+    steps = route.steps(boundaries_m)
+    power = step_power_w(steps, schedule_w)
+    if power.ndim != 1:
+        raise ValueError("simulate_trip takes one schedule; use simulate_batch for many")
+    v0 = params.v_floor_mps if v0_mps is None else float(v0_mps)
+    vmax = np.minimum(steps.vmax_mps, params.max_speed_mps)
+    res = simulate_steps(v0, power, steps.ds_m, steps.dh_m, vmax,
+                         params.mass_kg if mass_kg is None else mass_kg, params.mu, params.cd,
+                         params.area_m2, params.v_floor_mps, params.g_mps2, params.rho_kgm3)
+    return Trip(x_m=steps.x_m, v_mps=res.v_mps[0], t_s=res.t_s[0], energy_j=res.energy_j[0],
+                power_w=power, speed_limit_mps=vmax, elevation_m=steps.elevation_m,
+                t_max_s=t_max_s, start_speed_mps=v0)
+
+
+def simulate_batch(route, schedules_w, params: TrainParams | None = None, v0_mps=None,
+                   boundaries_m=None, mass_kg=None) -> StepResult:
+    """Simulate B trips in lock-step: ``schedules_w`` is (B, K) per step or (B, n) per segment.
+
+    ``mass_kg`` may be (B,) for trips of different masses.  Returns a :class:`StepResult`.
+    """
+    params = params or TrainParams()
+    steps = route.steps(boundaries_m)
+    power = np.atleast_2d(step_power_w(steps, schedules_w))
+    v0 = params.v_floor_mps if v0_mps is None else v0_mps
+    vmax = np.minimum(steps.vmax_mps, params.max_speed_mps)
+    return simulate_steps(v0, power, steps.ds_m, steps.dh_m, vmax,
+                          params.mass_kg if mass_kg is None else mass_kg, params.mu, params.cd,
+                          params.area_m2, params.v_floor_mps, params.g_mps2, params.rho_kgm3)
