@@ -132,13 +132,13 @@ def validate_raw(raw: RawRoute) -> None:
     for name, arr in (("distance_m", x), ("elevation_m", h)):
         bad = np.flatnonzero(~np.isfinite(arr))
         if bad.size:
-            raise ValueError(f"{src}: row {bad[0]}: {name} is not a finite number")
+            raise ValueError(f"{src}: point {bad[0]} (0-based): {name} is not a finite number")
     if abs(x[0]) > _EDGE_TOL_M:
-        raise ValueError(f"{src}: row 0: the first position must be 0 m, got {x[0]}")
+        raise ValueError(f"{src}: point 0: the first position must be 0 m, got {x[0]}")
     steps = np.diff(x)
     bad = np.flatnonzero(steps <= 0)
     if bad.size:
-        raise ValueError(f"{src}: row {bad[0] + 1}: positions must increase strictly "
+        raise ValueError(f"{src}: point {bad[0] + 1} (0-based): positions must increase strictly "
                          f"({x[bad[0]]} m then {x[bad[0] + 1]} m; repeated or backward point)")
     if not (np.isfinite(raw.default_limit_kmh) and raw.default_limit_kmh > 0):
         raise ValueError(f"{src}: default_limit_kmh must be positive, got {raw.default_limit_kmh}")
@@ -149,6 +149,9 @@ def validate_raw(raw: RawRoute) -> None:
             raise ValueError(f"{where}: start_m, end_m and limit_kmh must be finite")
         if z.limit_kmh <= 0:
             raise ValueError(f"{where}: limit_kmh must be positive, got {z.limit_kmh}")
+        if z.limit_kmh > raw.default_limit_kmh:
+            raise ValueError(f"{where}: limit_kmh {z.limit_kmh} exceeds default_limit_kmh "
+                             f"{raw.default_limit_kmh}; zones may only lower the limit")
         if z.end_m <= z.start_m:
             raise ValueError(f"{where}: end_m ({z.end_m}) must exceed start_m ({z.start_m})")
         if z.start_m < -_EDGE_TOL_M or z.end_m > length + 1e-3:
@@ -329,7 +332,7 @@ def build_route(raw: RawRoute, sigma_m: float | None = DEFAULT_SIGMA_M, ds_m: fl
     """
     x = uniform_grid(raw.length_m, ds_m)
     if sigma_m == "auto":
-        sigma_m = DEFAULT_SIGMA_M if raw.needs_smoothing else None
+        sigma_m = raw.meta.get("sigma_m", DEFAULT_SIGMA_M) if raw.needs_smoothing else None
     if sigma_m is None or sigma_m == 0:
         h = np.interp(x, raw.distance_m, raw.elevation_m)
         sigma = None

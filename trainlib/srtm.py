@@ -26,6 +26,8 @@ VOID = -32768
 """SRTM void (no data) value."""
 TILE_SIZES = {1201: 3.0, 3601: 1.0}
 """Allowed tile sizes (samples per side) and their resolution in arc seconds."""
+_SNAP = 1e-6
+"""Fractional grid positions this close to a node (in cells, ~0.1 mm) are taken as the node."""
 
 
 def tile_name(lat_floor: int, lon_floor: int) -> str:
@@ -88,6 +90,27 @@ def elevation_at(lat_deg, lon_deg, tile_dir) -> np.ndarray:
     # a point on the northern/eastern edge of the data (lat 90, lon 180) belongs to the tile below/left
     lat_f = np.minimum(np.floor(lat), 89.0).astype(np.int64)
     lon_f = np.minimum(np.floor(lon), 179.0).astype(np.int64)
+    # a point on a tile edge (integer lat or lon) is also the north/east edge of the tile to the
+    # south/west: use that one when the first choice is not on disk
+    exists: dict[tuple[int, int], bool] = {}
+
+    def have(la: int, lo: int) -> bool:
+        if (la, lo) not in exists:
+            exists[(la, lo)] = tile_path(la, lo, tile_dir).is_file()
+        return exists[(la, lo)]
+
+    on_s = (lat == lat_f) & (lat_f > -90)
+    on_w = (lon == lon_f) & (lon_f > -180)
+    for i in np.flatnonzero(on_s | on_w):
+        la, lo = int(lat_f[i]), int(lon_f[i])
+        if have(la, lo):
+            continue
+        for dla, dlo in ((1, 0), (0, 1), (1, 1)):
+            if (dla and not on_s[i]) or (dlo and not on_w[i]):
+                continue
+            if have(la - dla, lo - dlo):
+                lat_f[i], lon_f[i] = la - dla, lo - dlo
+                break
     out = np.empty(lat.size)
     keys = lat_f * 1000 + lon_f
     for key in np.unique(keys):
@@ -103,6 +126,10 @@ def elevation_at(lat_deg, lon_deg, tile_dir) -> np.ndarray:
         # fractional row (from the north edge) and column (from the west edge)
         r = (la0 + 1.0 - lat[sel]) * (n - 1)
         c = (lon[sel] - lo0) * (n - 1)
+        # snap round-off (a node given as lat/lon comes back as 600.9999999997) onto the node,
+        # so a neighbouring void does not get a ~1e-13 weight
+        r = np.where(np.abs(r - np.round(r)) < _SNAP, np.round(r), r)
+        c = np.where(np.abs(c - np.round(c)) < _SNAP, np.round(c), c)
         r0 = np.clip(np.floor(r).astype(np.int64), 0, n - 2)
         c0 = np.clip(np.floor(c).astype(np.int64), 0, n - 2)
         fr, fc = r - r0, c - c0

@@ -1,0 +1,98 @@
+# ---
+# jupyter:
+#   jupytext:
+#     formats: ipynb,py:percent
+#   kernelspec:
+#     display_name: Python 3 (ipykernel)
+#     language: python
+#     name: python3
+# ---
+
+# %% [markdown]
+# # 02 Height smoothing (thesis 3.1, Fig. 12)
+#
+# The raw elevations are noisy, so the height profile is the Nadaraya-Watson Gaussian-kernel
+# regression of the points (thesis Eqs. 8-9) on the 50 m simulation grid.  The kernel width
+# sigma trades noise for fidelity: small sigma follows every bump of the data, large sigma
+# flattens real hills.  The thesis settles on **sigma = 1000 m**.
+#
+# Two numbers per sigma make the compromise visible:
+# * **roughness**: RMS of the profile's second difference on the grid (m), falls as sigma grows;
+# * **deviation**: RMS distance between the raw points and the smoothed curve (m), rises as sigma grows.
+
+# %% tags=["parameters"]
+fast = True          # True: fewer sigmas; False: 200..1500 m in 100 m steps
+figures_dir = None   # None: the repository's figures/
+route_path = None    # None: the default route
+sigmas_m = None      # None: the thesis's range 200..1500 m
+
+# %%
+import matplotlib.pyplot as plt
+import numpy as np
+
+import trainlib
+from trainlib import notebooks as nb
+
+if sigmas_m is None:
+    sigmas_m = [200, 500, 1000, 1500] if fast else list(range(200, 1501, 100))
+raw = trainlib.load_route(route_path).raw
+study = nb.smoothing_study(raw, sigmas_m)
+for s, r, d in zip(study["sigma_m"], study["roughness_m"], study["deviation_m"]):
+    print(f"sigma {s:6.0f} m: roughness {r:.4f} m, deviation from the points {d:.2f} m")
+
+# %% [markdown]
+# ## Fig. 12: the profile for several sigmas
+
+# %%
+shown = [r for r in study["routes"] if r.sigma_m in (200, 500, 1000, 1500)] or study["routes"]
+fig = nb.plot_smoothing(raw, shown)
+nb.save_figure(fig, "02_height_smoothing.png", figures_dir)
+
+# %% [markdown]
+# ## Roughness against fidelity
+
+# %%
+fig2, ax = plt.subplots(figsize=(7, 3.5))
+ax.plot(study["sigma_m"], study["roughness_m"], "o-", color="tab:blue", label="roughness")
+ax.set_xlabel("sigma, m")
+ax.set_ylabel("roughness (RMS 2nd difference), m", color="tab:blue")
+ax2 = ax.twinx()
+ax2.plot(study["sigma_m"], study["deviation_m"], "s--", color="tab:red", label="deviation")
+ax2.set_ylabel("RMS deviation from the points, m", color="tab:red")
+ax.axvline(1000, color="0.5", lw=0.8)
+ax.set_title("Smoothing trade-off")
+nb.save_figure(fig2, "02_smoothing_tradeoff.png", figures_dir)
+
+# %% [markdown]
+# ## Try it: a slider for sigma
+# In JupyterLab, move the slider to redraw the profile (headless runs only create the widget).
+
+# %%
+import ipywidgets as widgets
+
+
+def _redraw(sigma_m=1000):
+    one = nb.smoothing_study(raw, [sigma_m])
+    f = nb.plot_smoothing(raw, one["routes"])
+    f.axes[0].set_title(f"sigma = {sigma_m} m: roughness {one['roughness_m'][0]:.4f} m, "
+                        f"deviation {one['deviation_m'][0]:.2f} m")
+    plt.show()
+
+
+slider = widgets.interactive(_redraw, sigma_m=widgets.IntSlider(value=1000, min=100, max=3000, step=100))
+nb.show(slider)
+
+# %%
+i1000 = study["sigma_m"].index(1000.0) if 1000.0 in study["sigma_m"] else None
+numbers = {
+    "sigma_m": study["sigma_m"],
+    "roughness_m": study["roughness_m"],
+    "deviation_m": study["deviation_m"],
+    "n_points": int(raw.distance_m.size),
+    "roughness_raw_points_m": nb.profile_roughness_m(np.interp(study["routes"][0].x_m, raw.distance_m,
+                                                               raw.elevation_m)),
+    "headline": nb.headline("sigma chosen; deviation at 1000 m", "1000 m (no number)",
+                            study["deviation_m"][i1000] if i1000 is not None else None, "m"),
+}
+nb.save_numbers("02_height_smoothing", numbers, figures_dir)
+{k: v for k, v in numbers.items() if k != "headline"}

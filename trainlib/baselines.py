@@ -1,0 +1,188 @@
+"""Baseline strategies: constant power, the cheapest constant power on time, a punctual driver heuristic.
+
+* :func:`constant_power` - the whole trip at one power (thesis Fig. 14: 800 kW, 15540 s, 3453.4 kWh).
+* :func:`constant_levels` - every power level of the train (arrival, energy, on time).
+* :func:`best_constant_on_time` - the lowest level and the lowest constant power on a fine kW
+  grid that arrive by t_max.  The whole fine grid is simulated (in chunks) and the arrival time is
+  checked to be non-increasing in power; the exact crossing power is then refined by bisection.
+* :func:`punctual_heuristic` - a rule a driver can follow, built on the expected speed of the
+  thesis's punctual reward (thesis 3.5): at the start of every segment, with x travelled and t
+  elapsed, the expected speed is ``v_exp = clip((L - x) / (t_max - t), v_min, v_max)`` (the speed
+  that, held for the rest of the trip, arrives exactly on time; ``v_max`` is the train's maximum
+  speed, ``v_exp = v_max`` once late).  The driver picks the *lowest* level whose predicted time
+  over the segment (from the current speed, with the same step physics, i.e. the driver's
+  experience of the train) does not exceed ``segment length / v_exp``; if no level keeps that
+  pace, the highest level.  Behind schedule it pushes, ahead of schedule it eases off.
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from .physics import KMH, TrainParams, simulate_steps_final, simulate_trip
+
+
+def _summary(power_kw, arrival_s, energy_j, t_max_s, v_min=None) -> dict:
+    out = {"power_kw": float(power_kw), "arrival_s": float(arrival_s), "energy_kwh": float(energy_j) / 3.6e6,
+           "late_s": float(arrival_s - t_max_s), "on_time": bool(arrival_s <= t_max_s)}
+    if v_min is not None:
+        out["min_speed_mps"] = float(v_min)
+    return out
+
+
+def _constant_batch(route, power_w, params: TrainParams, v0_mps, mass_kg, chunk: int = 128):
+    """Final state of constant-power trips for each power in ``power_w`` (B,), chunked."""
+    steps = route.steps()
+    vmax = np.minimum(steps.vmax_mps, params.max_speed_mps)
+    m = params.mass_kg if mass_kg is None else mass_kg
+    v0 = params.v_floor_mps if v0_mps is None else v0_mps
+    p = np.asarray(power_w, float)
+    res = [np.empty(p.size) for _ in range(3)]
+    for s in range(0, p.size, chunk):
+        pw = np.repeat(p[s:s + chunk, None], steps.n_steps, axis=1)
+        f = simulate_steps_final(v0, pw, steps.ds_m, steps.dh_m, vmax, m, params.mu, params.cd,
+                                 params.area_m2, params.v_floor_mps, params.g_mps2, params.rho_kgm3)
+        for r, a in zip(res, (f.t_s, f.energy_j, f.v_min_mps)):
+            r[s:s + chunk] = a
+    return res
+
+
+def constant_power(route, power_kw: float, params: TrainParams | None = None, t_max_s: float = 15000.0,
+                   mass_kg: float | None = None, v0_mps: float | None = None) -> dict:
+    """Summary of the trip at constant ``power_kw`` from a standing start (thesis Fig. 14)."""
+    params = params or TrainParams()
+    if not (np.isfinite(power_kw) and power_kw >= 0):
+        raise ValueError(f"constant_power: power_kw must be >= 0, got {power_kw}")
+    trip = simulate_trip(route, power_kw * 1000.0, params, v0_mps, t_max_s, mass_kg=mass_kg)
+    return _summary(power_kw, trip.arrival_s, trip.energy_j[-1], t_max_s, trip.v_min_mps)
+
+
+def constant_levels(route, params: TrainParams | None = None, t_max_s: float = 15000.0,
+                    mass_kg: float | None = None, v0_mps: float | None = None) -> list[dict]:
+    """:func:`constant_power` at every power level of ``params`` (one batch)."""
+    params = params or TrainParams()
+    t, e, vmin = _constant_batch(route, params.power_levels_w, params, v0_mps, mass_kg)
+    return [_summary(p, ti, ei, t_max_s, vi) for p, ti, ei, vi in zip(params.power_levels_kw, t, e, vmin)]
+
+
+def best_constant_on_time(route, params: TrainParams | None = None, t_max_s: float = 15000.0,
+                          mass_kg: float | None = None, fine_kw: float = 1.0, v0_mps: float | None = None,
+                          tol_kw: float = 0.01) -> dict:
+    """Lowest constant level, and lowest constant power on a ``fine_kw`` grid, arriving by t_max.
+
+    Returns ``{"levels": [...], "lowest_level": summary | None, "lowest_fine": summary | None,
+    "crossing_kw": power where the arrival equals t_max (bisection to ``tol_kw``) | None,
+    "monotone": bool, "fine_kw": step}``.  ``monotone`` reports whether the arrival time is
+    non-increasing over the whole fine grid (a ``ValueError`` is raised if it is not, since then
+    "the lowest power on time" would not be a threshold).
+    """
+    params = params or TrainParams()
+    if not (np.isfinite(fine_kw) and fine_kw > 0):
+        raise ValueError(f"best_constant_on_time: fine_kw must be positive, got {fine_kw}")
+    levels = constant_levels(route, params, t_max_s, mass_kg, v0_mps)
+    on = [s for s in levels if s["on_time"]]
+    p_max = params.power_levels_kw[-1]
+    grid = np.arange(0.0, p_max + 0.5 * fine_kw, fine_kw)
+    grid = grid[grid > 0]
+    t, e, vmin = _constant_batch(route, grid * 1000.0, params, v0_mps, mass_kg)
+    monotone = bool(np.all(np.diff(t) <= 1e-9 * t[1:]))
+    if not monotone:
+        k = int(np.flatnonzero(np.diff(t) > 1e-9 * t[1:])[0])
+        raise ValueError(f"best_constant_on_time: arrival time rises from {grid[k]} kW to {grid[k + 1]} kW; "
+                         "no power threshold exists")
+    ok = np.flatnonzero(t <= t_max_s)
+    out = {"levels": levels, "lowest_level": on[0] if on else None, "fine_kw": float(fine_kw),
+           "monotone": monotone, "lowest_fine": None, "crossing_kw": None}
+    if ok.size:
+        j = int(ok[0])
+        out["lowest_fine"] = _summary(grid[j], t[j], e[j], t_max_s, vmin[j])
+        lo, hi = (grid[j - 1] if j > 0 else 0.0), grid[j]
+        while hi - lo > tol_kw:                     # arrival decreases with power (checked above)
+            mid = 0.5 * (lo + hi)
+            tm = _constant_batch(route, [mid * 1000.0], params, v0_mps, mass_kg)[0][0]
+            lo, hi = (lo, mid) if tm <= t_max_s else (mid, hi)
+        out["crossing_kw"] = float(hi)
+        out["crossing"] = constant_power(route, hi, params, t_max_s, mass_kg, v0_mps)
+    return out
+
+
+def punctual_heuristic(route, boundaries_m, params: TrainParams | None = None, t_max_s: float = 15000.0,
+                       v0_mps: float | None = None, mass_kg: float | None = None,
+                       v_min_mps: float = 1.0) -> dict:
+    """The expected-speed driver rule of the module doc; one level per segment of ``boundaries_m``.
+
+    Returns the re-simulated trip summary with ``levels_kw`` and ``expected_speed_mps`` per segment.
+    """
+    params = params or TrainParams()
+    steps = route.steps(boundaries_m)
+    vmax = np.minimum(steps.vmax_mps, params.max_speed_mps)
+    m = params.mass_kg if mass_kg is None else mass_kg
+    levels_w = params.power_levels_w
+    L = route.length_m
+    v = params.v_floor_mps if v0_mps is None else float(v0_mps)
+    t = 0.0
+    chosen, v_exp_all = [], []
+    t0 = time.perf_counter()
+    for i in range(steps.n_segments):
+        sl = steps.segment(i)
+        x = steps.boundaries_m[i]
+        seg_len = steps.boundaries_m[i + 1] - x
+        v_exp = params.max_speed_mps if t >= t_max_s else (L - x) / (t_max_s - t)
+        v_exp = float(np.clip(v_exp, v_min_mps, params.max_speed_mps))
+        f = simulate_steps_final(np.full(levels_w.size, v), np.repeat(levels_w[:, None], sl.stop - sl.start, 1),
+                                 steps.ds_m[sl], steps.dh_m[sl], vmax[sl], m, params.mu, params.cd,
+                                 params.area_m2, params.v_floor_mps, params.g_mps2, params.rho_kgm3)
+        keep = np.flatnonzero(f.t_s <= seg_len / v_exp)
+        k = int(keep[0]) if keep.size else levels_w.size - 1
+        chosen.append(k)
+        v_exp_all.append(v_exp)
+        v, t = float(f.v_mps[k]), t + float(f.t_s[k])
+    levels_kw = np.asarray(params.power_levels_kw)[chosen]
+    trip = simulate_trip(route, levels_kw * 1000.0, params, v0_mps, t_max_s, boundaries_m=steps.boundaries_m,
+                         mass_kg=mass_kg)
+    out = _summary(float(np.mean(levels_kw)), trip.arrival_s, trip.energy_j[-1], t_max_s, trip.v_min_mps)
+    out.pop("power_kw")
+    out.update(levels_kw=levels_kw.tolist(), expected_speed_mps=v_exp_all,
+               seconds=time.perf_counter() - t0, n_segments=steps.n_segments)
+    return out
+
+
+# ---------------------------------------------------------------------------
+# command line
+# ---------------------------------------------------------------------------
+
+def _cli(args) -> int:
+    from .cli import print_json
+    from .segmentation import route_or_synthetic, segment
+
+    route = route_or_synthetic()
+    params = TrainParams()
+    best = best_constant_on_time(route, params, args.t_max, fine_kw=args.fine_kw)
+    seg = segment(route, args.segmentation)
+    heur = punctual_heuristic(route, seg.boundaries_m, params, args.t_max)
+    out = {"route": route.name, "t_max_s": args.t_max, "constant_levels": best["levels"],
+           "lowest_level_on_time": best["lowest_level"], "lowest_fine_on_time": best["lowest_fine"],
+           "crossing_kw": best["crossing_kw"], "fine_kw": best["fine_kw"], "monotone": best["monotone"],
+           "heuristic": {"segmentation": args.segmentation, **heur}}
+    if args.json:
+        print_json(out)
+    else:
+        for s in best["levels"]:
+            print(f"{s['power_kw']:6.0f} kW  arrival {s['arrival_s']:9.1f} s  {s['energy_kwh']:8.1f} kWh"
+                  f"  {'on time' if s['on_time'] else 'late'}")
+        print(f"lowest constant on time: {best['lowest_fine']} (crossing {best['crossing_kw']} kW)")
+        print(f"heuristic: arrival {heur['arrival_s']:.1f} s, {heur['energy_kwh']:.1f} kWh")
+    return 0
+
+
+def register_cli(subparsers) -> None:
+    p = subparsers.add_parser("baselines", help="constant-power and heuristic baselines")
+    p.add_argument("--t-max", type=float, default=15000.0)
+    p.add_argument("--fine-kw", type=float, default=1.0)
+    p.add_argument("--segmentation", default="combined")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_cli)
+
+
+__all__ = ["constant_power", "constant_levels", "best_constant_on_time", "punctual_heuristic", "KMH"]

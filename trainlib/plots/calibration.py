@@ -1,0 +1,140 @@
+"""Figures of the resistance-parameter estimation (thesis 3.3, Figs. 15-16).
+
+* :func:`plot_error_surface` - the Eq. (18) error over the (mu, C_d) grid as heat maps,
+  reset and accumulated mode, with the optima, the true pair of a synthetic
+  recording and the thesis's published pair marked;
+* :func:`plot_speed_comparison` - recorded vs simulated speed along the route, with the
+  simulation reset at every segment (Fig. 15) or carrying its own speed (Fig. 16);
+* :func:`write_figures` - the three PNGs in ``figures/`` from the default recording.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from . import FIGURES_DIR, use_agg_if_headless
+
+THESIS_PUBLISHED = (0.0032, 0.8)
+"""The (mu, C_d) the thesis publishes (close to, not equal to, its fitted values, thesis 3.3)."""
+
+
+def _pyplot():
+    use_agg_if_headless()
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_error_surface(result, path=None, truth=None):
+    """Heat maps of the reset- and accumulated-mode errors over the grid (log colour scale).
+
+    Marks each mode's optimum, the true pair (``truth`` or the recording's metadata)
+    and the thesis's published pair.  Returns the figure; saves a PNG when ``path``.
+    """
+    plt = _pyplot()
+    from matplotlib.colors import LogNorm
+
+    truth = truth if truth is not None else result.truth()
+    mu, cd = result.mu_grid, result.cd_grid
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.8), constrained_layout=True)
+    def grid_min(surf):
+        i, j = np.unravel_index(int(np.argmin(surf)), surf.shape)
+        return float(mu[i]), float(cd[j])
+
+    panels = (("reset", result.surface_reset_mps, grid_min(result.surface_reset_mps)),
+              ("accumulated", result.surface_accumulated_mps, grid_min(result.surface_accumulated_mps)))
+    for ax, (mode, surf, opt) in zip(axes, panels):
+        im = ax.pcolormesh(cd, mu * 1e3, surf, shading="nearest", cmap="viridis",
+                           norm=LogNorm(vmin=float(surf.min()), vmax=float(surf.max())))
+        fig.colorbar(im, ax=ax, label="Eq. (18) error (m/s)")
+        ax.plot(opt[1], opt[0] * 1e3, marker="*", ms=16, color="white", mec="black", ls="none",
+                label=f"grid optimum ({opt[0]:.5f}, {opt[1]:.2f}): {float(surf.min()):.3f} m/s")
+        if truth is not None:
+            ax.plot(truth[1], truth[0] * 1e3, marker="x", ms=12, mew=2.5, color="red", ls="none",
+                    label=f"true ({truth[0]:.5f}, {truth[1]:.2f})")
+        ax.plot(THESIS_PUBLISHED[1], THESIS_PUBLISHED[0] * 1e3, marker="+", ms=12, mew=2, color="0.8",
+                ls="none", label="thesis published (0.0032, 0.80)")
+        ax.set_xlabel("drag coefficient $C_d$")
+        ax.set_ylabel(r"friction coefficient $\mu$ ($\times 10^{-3}$)")
+        title = "reset at every segment (Eq. 18)" if mode == "reset" else "accumulated along chains"
+        ax.set_title(f"{title}, {result.n_scored} segments")
+        ax.legend(loc="upper right", fontsize=8, framealpha=0.85)
+    fig.suptitle(f"Grid search, {mu.size} x {cd.size} = {mu.size * cd.size} pairs, {result.grid_seconds:.2f} s")
+    if path is not None:
+        fig.savefig(path, dpi=120)
+    return fig
+
+
+def plot_speed_comparison(route, recording, mu: float, cd: float, mode: str = "reset", params=None, path=None):
+    """Recorded vs simulated speed along the route (thesis Fig. 15 for "reset", Fig. 16 for "accumulated").
+
+    Reset: the end speed of every segment simulated from its recorded start.
+    Accumulated: the simulation's own speed, restarted after braking segments.
+    Braking segments (excluded from the error) are shaded.
+    """
+    from ..calibration import accumulated_speeds, reset_end_speeds, rmse_mps
+    from ..physics import TrainParams
+
+    if mode not in ("reset", "accumulated"):
+        raise ValueError(f"mode must be 'reset' or 'accumulated', got {mode!r}")
+    plt = _pyplot()
+    params = params or TrainParams()
+    x_km = recording.distance_m / 1000.0
+    scored = recording.scored_segments
+    all_seg = np.arange(recording.n_segments)
+    if mode == "reset":
+        v_sim = reset_end_speeds(route, recording, mu, cd, params, segments=all_seg)[0]
+    else:
+        v_sim = accumulated_speeds(route, recording, mu, cd, params)[0][1:]
+    v_rec = recording.speed_mps[1:]
+    err = rmse_mps(v_rec[scored], v_sim[scored])
+    fig, (ax, axr) = plt.subplots(2, 1, figsize=(13, 6.5), sharex=True, height_ratios=(3, 1),
+                                  constrained_layout=True)
+    for i in np.flatnonzero(~scored):
+        for a in (ax, axr):
+            a.axvspan(x_km[i], x_km[i + 1], color="tab:red", alpha=0.18, lw=0)
+    ax.plot(x_km, recording.speed_mps, color="black", lw=1.0, label="recorded speed")
+    ax.plot(x_km[1:], v_sim, color="tab:orange", lw=1.0, alpha=0.9,
+            label=f"simulated, {'reset to the record at each segment' if mode == 'reset' else 'own speed carried'}")
+    ax.step(route.x_m[:-1] / 1000.0, np.minimum(route.step_speed_limit_mps, params.max_speed_mps), where="post",
+            color="tab:green", lw=0.8, alpha=0.6, label="speed limit")
+    ax.plot([], [], color="tab:red", alpha=0.3, lw=8, label="braking segment (excluded)")
+    ax.set_ylabel("speed (m/s)")
+    ax.legend(loc="lower right", fontsize=8, ncol=2)
+    ax.set_title(f"{'Reset' if mode == 'reset' else 'Accumulated'} mode, mu = {mu:.5f}, C_d = {cd:.2f}: "
+                 f"Eq. (18) error {err:.3f} m/s over {int(scored.sum())} segments")
+    res = v_rec - v_sim
+    axr.plot(x_km[1:][scored], res[scored], ".", ms=3, color="tab:blue")
+    axr.axhline(0, color="0.5", lw=0.8)
+    axr.set_ylabel("recorded - simulated\n(m/s)")
+    axr.set_xlabel("distance along the route (km)")
+    lim = max(1.0, float(np.percentile(np.abs(res[scored]), 99.5)) * 1.2) if scored.any() else 1.0
+    axr.set_ylim(-lim, lim)
+    if path is not None:
+        fig.savefig(path, dpi=120)
+    return fig
+
+
+def write_figures(route=None, recording=None, result=None, out_dir=None) -> list[Path]:
+    """Write calibration_surface.png, calibration_reset.png, calibration_accumulated.png.
+
+    Defaults: the default route, its recorded trip, and a fresh grid search.  The speed
+    plots use the reset-mode optimum (as the thesis's Figs. 15-16 use its optimum).
+    """
+    from ..calibration import grid_search, load_recording
+    from ..route import default_route
+
+    plt = _pyplot()
+    route = route or default_route()
+    recording = recording or load_recording(None, route=route)
+    result = result or grid_search(route, recording)
+    out = Path(out_dir) if out_dir is not None else FIGURES_DIR
+    out.mkdir(parents=True, exist_ok=True)
+    paths = [out / "calibration_surface.png", out / "calibration_reset.png", out / "calibration_accumulated.png"]
+    figs = [plot_error_surface(result, paths[0]),
+            plot_speed_comparison(route, recording, result.mu, result.cd, "reset", result.params, paths[1]),
+            plot_speed_comparison(route, recording, result.mu, result.cd, "accumulated", result.params, paths[2])]
+    for f in figs:
+        plt.close(f)
+    return paths

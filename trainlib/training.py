@@ -1,0 +1,645 @@
+"""DQN training with model selection, run directories and the train/evaluate/recommend commands.
+
+The whole algorithm is :func:`train`, top to bottom (CleanRL style; thesis 2.4-2.5):
+
+1. seeding block: ``numpy.random.default_rng(seed)`` (exploration, replay sampling),
+   ``torch.manual_seed(seed)`` (initial weights, dropout), ``env.reset(seed=seed)`` (mass,
+   boundary noise);
+2. per episode k = 0..N-1: eps_k and alpha_k by Eqs. (24)-(25), (30)-(31); one
+   epsilon-greedy action per segment; each transition into the ring replay buffer; once the
+   buffer holds a batch, one Huber-loss gradient step (Adam) per environment step
+   (Eqs. 26-29), plus a soft target update (Eq. 23) if configured;
+3. target copy every ``target_every`` episodes (when not soft);
+4. every ``eval_every`` episodes a greedy evaluation at the nominal mass without boundary noise;
+   the policy weights of each evaluation are kept;
+5. at the end, model selection by R*_i = R_i + the centred moving average (window w) of the
+   evaluation rewards (Eq. 32); the selected weights are saved as ``model.pt``.
+
+A checkpoint (``checkpoint.pt``: networks, optimiser, buffer, every RNG state, history and the
+evaluation snapshots) is written every ``checkpoint_every`` episodes; ``train(..., resume=True)``
+continues from it and ends bit-identical to an uninterrupted run.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import json
+import math
+import time
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .dqn import QNetwork, ReplayBuffer, greedy_action, halflife_decay, learn_step, soft_update
+from .env import EnvConfig, TrainPowerEnv
+from .physics import TrainParams, simulate_trip
+from .route import RawRoute, Route, SpeedZone, build_route
+
+REPO_DIR = Path(__file__).resolve().parents[1]
+CONFIG_DIR = REPO_DIR / "configs"
+RUNS_DIR = REPO_DIR / "runs"
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """One experiment: route, environment, agent and training loop (thesis 3.6-3.10)."""
+
+    name: str = "baseline"
+    """Experiment name (run directory name by default)."""
+    description: str = ""
+    """Free text: which thesis section and figure the experiment reproduces."""
+    route: str | dict = "default"
+    """"default" (data/kybartai_paneriai), a route file/folder path, or an inline table of points."""
+    route_sigma_m: float | None = 1000.0
+    """Gaussian smoothing sigma of the route in metres (thesis 3.1); None interpolates linearly."""
+    episodes: int = 3000
+    """Number of training episodes N (thesis 3.6)."""
+    seed: int = 0
+    """Seed of every random draw of the run."""
+    gamma: float = 0.99
+    """Discount factor gamma (Eq. 21; thesis 3.6)."""
+    buffer_size: int = 1000
+    """Replay buffer capacity in transitions (thesis 3.6)."""
+    batch_size: int = 128
+    """Replay batch size; learning starts once the buffer holds one batch (thesis 3.6)."""
+    eps_max: float = 1.0
+    """Initial exploration rate epsilon_max (Eq. 24; thesis 3.6)."""
+    eps_halflives: float = 8.0
+    """Number of epsilon half-lives over the N episodes (Eq. 25; thesis 3.6)."""
+    lr_max: float = 1e-4
+    """Initial Adam learning rate alpha_max (Eq. 30; thesis 3.6)."""
+    lr_halflives: float = 2.0
+    """Number of learning-rate half-lives over the N episodes (Eq. 31; thesis 3.6)."""
+    target_update: str = "copy"
+    """Target network update: "copy" every target_every episodes or "soft" with tau per learning step (Eq. 23)."""
+    target_every: int = 20
+    """Episodes between target copies (thesis 3.6)."""
+    tau: float = 0.0016
+    """Soft update rate tau per learning step (Eq. 23; thesis 3.9)."""
+    hidden: int = 128
+    """Width of both hidden layers (thesis 2.4)."""
+    dropout: float = 0.0
+    """Dropout probability between the hidden layers of the policy network (thesis 3.9)."""
+    eval_every: int = 10
+    """Episodes between greedy evaluation runs (thesis 2.5)."""
+    selection_window: int = 10
+    """Window w of the centred moving average of evaluation rewards in Eq. (32)."""
+    checkpoint_every: int = 250
+    """Episodes between checkpoints (the last episode always checkpoints)."""
+    torch_threads: int = 1
+    """torch.set_num_threads during training (1 is fastest for a 128-wide MLP here)."""
+    env: EnvConfig = field(default_factory=EnvConfig)
+    """Environment settings: state, lookahead, reward, segmentation, noise, mass randomisation."""
+    params: TrainParams = field(default_factory=TrainParams)
+    """Train parameters (thesis 3.3)."""
+
+    def __post_init__(self) -> None:
+        ints = ("episodes", "buffer_size", "batch_size", "target_every", "hidden", "eval_every",
+                "selection_window", "checkpoint_every", "torch_threads")
+        for name in ints:
+            v = getattr(self, name)
+            if not (isinstance(v, int) and not isinstance(v, bool) and v >= 1):
+                raise ValueError(f"TrainConfig.{name} must be a positive integer, got {v!r}")
+        if self.batch_size > self.buffer_size:
+            raise ValueError(f"TrainConfig.batch_size ({self.batch_size}) exceeds buffer_size ({self.buffer_size})")
+        if not (0 < self.gamma <= 1):
+            raise ValueError(f"TrainConfig.gamma must lie in (0, 1], got {self.gamma!r}")
+        if not (0 <= self.eps_max <= 1):
+            raise ValueError(f"TrainConfig.eps_max must lie in [0, 1], got {self.eps_max!r}")
+        for name in ("eps_halflives", "lr_halflives"):
+            if not (getattr(self, name) >= 0):
+                raise ValueError(f"TrainConfig.{name} must be >= 0, got {getattr(self, name)!r}")
+        if not (self.lr_max > 0):
+            raise ValueError(f"TrainConfig.lr_max must be positive, got {self.lr_max!r}")
+        if self.target_update not in ("copy", "soft"):
+            raise ValueError(f"TrainConfig.target_update must be 'copy' or 'soft', got {self.target_update!r}")
+        if not (0 < self.tau <= 1):
+            raise ValueError(f"TrainConfig.tau must lie in (0, 1], got {self.tau!r}")
+        if not (0 <= self.dropout < 1):
+            raise ValueError(f"TrainConfig.dropout must lie in [0, 1), got {self.dropout!r}")
+        if not isinstance(self.seed, int):
+            raise ValueError(f"TrainConfig.seed must be an integer, got {self.seed!r}")
+
+    def replace(self, **changes) -> "TrainConfig":
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict:
+        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        d["env"] = self.env.to_dict()
+        d["params"] = self.params.to_dict()
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict, source: str = "config") -> "TrainConfig":
+        """Build from a (TOML or JSON) mapping; an unknown key raises ValueError naming source and key."""
+        d = dict(d)
+        known = {f.name for f in dataclasses.fields(cls)}
+        for key in d:
+            if key not in known:
+                raise ValueError(f"{source}: unknown key {key!r} (known: {sorted(known)})")
+        env = d.pop("env", {})
+        if not isinstance(env, dict):
+            raise ValueError(f"{source}: 'env' must be a table")
+        env_known = {f.name for f in dataclasses.fields(EnvConfig)}
+        for key in env:
+            if key not in env_known:
+                raise ValueError(f"{source}: unknown key 'env.{key}' (known: {sorted(env_known)})")
+        params = d.pop("params", {})
+        if not isinstance(params, dict):
+            raise ValueError(f"{source}: 'params' must be a table")
+        p_known = {f.name for f in dataclasses.fields(TrainParams)}
+        for key in params:
+            if key not in p_known:
+                raise ValueError(f"{source}: unknown key 'params.{key}' (known: {sorted(p_known)})")
+        try:
+            return cls(env=EnvConfig(**env), params=TrainParams.from_dict(params), **d)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"{source}: {exc}") from exc
+
+
+def load_config(path) -> TrainConfig:
+    """Read a TOML experiment file (top-level TrainConfig keys, ``[env]``, ``[params]``, ``route``).
+
+    A relative route path is resolved against the TOML file's folder.
+    """
+    path = Path(path)
+    try:
+        with open(path, "rb") as fh:
+            d = tomllib.load(fh)
+    except FileNotFoundError as exc:
+        raise ValueError(f"{path}: config file not found") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise ValueError(f"{path}: invalid TOML: {exc}") from exc
+    route = d.get("route")
+    if isinstance(route, str) and route != "default":
+        p = Path(route)
+        d["route"] = str(p if p.is_absolute() else (path.parent / p).resolve())
+    d.setdefault("name", path.stem)
+    return TrainConfig.from_dict(d, source=str(path))
+
+
+def build_config_route(config: TrainConfig) -> Route:
+    """The route of an experiment: the default route, a file/folder, or inline points."""
+    spec = config.route
+    sigma = config.route_sigma_m
+    if isinstance(spec, dict):
+        known = {"name", "distance_m", "elevation_m", "zones", "default_limit_kmh"}
+        for key in spec:
+            if key not in known:
+                raise ValueError(f"config {config.name}: unknown key 'route.{key}' (known: {sorted(known)})")
+        zones = tuple(SpeedZone(float(a), float(b), float(c)) for a, b, c in spec.get("zones", []))
+        raw = RawRoute(name=spec.get("name", config.name), source=f"config {config.name} [route]",
+                       distance_m=np.asarray(spec["distance_m"], float),
+                       elevation_m=np.asarray(spec["elevation_m"], float), zones=zones,
+                       default_limit_kmh=float(spec.get("default_limit_kmh", 90.0)))
+        return build_route(raw, sigma_m=sigma, ds_m=config.params.step_m)
+    from .route import default_route, load_route
+
+    if spec == "default":
+        return default_route(sigma_m=sigma, ds_m=config.params.step_m)
+    return load_route(spec, sigma_m=sigma, ds_m=config.params.step_m)
+
+
+# ---------------------------------------------------------------------------
+# evaluation and model selection
+# ---------------------------------------------------------------------------
+
+def run_greedy(policy: QNetwork, env: TrainPowerEnv, mass_kg: float | None = None) -> dict:
+    """One greedy episode at ``mass_kg`` (default nominal) on the nominal boundaries (thesis 2.5)."""
+    was_training = policy.training
+    policy.eval()
+    obs, _ = env.reset(options={"mass_kg": env.params.mass_kg if mass_kg is None else mass_kg, "noise": False})
+    total, infos, actions = 0.0, [], []
+    done = False
+    while not done:
+        a = greedy_action(policy, obs)
+        obs, r, done, _, info = env.step(a)
+        total += r
+        infos.append(info)
+        actions.append(a)
+    policy.train(was_training)
+    last = infos[-1]
+    return {"reward": total, "energy_kwh": last["energy_j"] / 3.6e6, "arrival_s": last["time_s"],
+            "actions": actions, "levels_kw": [i["power_kw"] for i in infos],
+            "not_on_schedule": sum(i["not_on_schedule"] for i in infos),
+            "already_late": sum(i["already_late"] for i in infos),
+            "speed_violated": sum(i["speed_violated"] for i in infos),
+            "target_time_achieved": bool(last["target_time_achieved"]), "infos": infos}
+
+
+def selection_scores(eval_rewards, window: int = 10) -> np.ndarray:
+    """R*_i = R_i + centred moving average of the evaluation rewards (thesis Eq. 32).
+
+    The window covers evaluations i - w//2 .. i + (w-1)//2 (pandas ``rolling(w, center=True)``);
+    near the ends it is truncated to the evaluations that exist.
+    """
+    r = np.asarray(eval_rewards, float)
+    n = r.size
+    lo = np.maximum(np.arange(n) - window // 2, 0)
+    hi = np.minimum(np.arange(n) + (window - 1) // 2, n - 1)
+    c = np.concatenate([[0.0], np.cumsum(r)])
+    return r + (c[hi + 1] - c[lo]) / (hi - lo + 1)
+
+
+HISTORY_FIELDS = ("episode", "reward", "loss", "eps", "alpha", "steps", "energy_kwh", "arrival_s", "mass_kg",
+                  "eval_reward", "eval_energy_kwh", "eval_arrival_s", "selection_score")
+
+
+def _rng_state_json(rng: np.random.Generator) -> str:
+    return json.dumps(rng.bit_generator.state)
+
+
+def _set_rng_state(rng: np.random.Generator, s: str) -> None:
+    rng.bit_generator.state = json.loads(s)
+
+
+# ---------------------------------------------------------------------------
+# the training loop
+# ---------------------------------------------------------------------------
+
+def train(config: TrainConfig, out_dir=None, *, route: Route | None = None, boundaries_m=None,
+          resume: bool = False, stop_after: int | None = None, progress: bool | None = None,
+          reference_dir=None, figures: bool = True) -> dict:
+    """Train a DQN agent (thesis 2.4-2.5) and write the run directory; returns the summary dict.
+
+    ``route``/``boundaries_m`` override the config's route and segmentation (tests).
+    ``resume=True`` continues from ``out_dir/checkpoint.pt``.  ``stop_after=k`` stops after
+    episode k (a checkpoint is written), as if interrupted.  ``reference_dir``: a run whose
+    loss/reward curves are overlaid on the figure.
+    """
+    cfg = config
+    out = Path(out_dir) if out_dir is not None else RUNS_DIR / cfg.name
+    out.mkdir(parents=True, exist_ok=True)
+    route = route if route is not None else build_config_route(cfg)
+    torch.set_num_threads(cfg.torch_threads)
+
+    # --- seeding: every random draw of the run comes from these three ---------------------------
+    rng = np.random.default_rng(cfg.seed)                 # exploration and replay sampling
+    torch.manual_seed(cfg.seed)                           # initial weights, dropout masks
+    env = TrainPowerEnv(route, cfg.env, cfg.params, boundaries_m=boundaries_m)   # reset(seed) below
+    eval_env = TrainPowerEnv(route, cfg.env, cfg.params, boundaries_m=env.nominal_boundaries_m)
+
+    n_obs, n_act = env.obs_dim, env.action_space.n
+    policy = QNetwork(n_obs, n_act, cfg.hidden, cfg.dropout)
+    target = QNetwork(n_obs, n_act, cfg.hidden, 0.0)
+    target.load_state_dict(policy.state_dict())
+    target.eval()
+    optimizer = torch.optim.Adam(policy.parameters(), lr=cfg.lr_max)
+    buffer = ReplayBuffer(cfg.buffer_size, n_obs)
+    history: list[dict] = []
+    snapshots: list[dict] = []          # policy weights at every evaluation
+    start = 0
+    timing = {"physics_s": 0.0, "learn_s": 0.0, "act_s": 0.0, "eval_s": 0.0}
+
+    ckpt_path = out / "checkpoint.pt"
+    if resume:
+        if not ckpt_path.exists():
+            raise ValueError(f"{ckpt_path}: no checkpoint to resume from")
+        ck = torch.load(ckpt_path, weights_only=True)
+        if ck["config"] != json.dumps(cfg.to_dict(), sort_keys=True, default=float):
+            raise ValueError(f"{ckpt_path}: checkpoint was written by a different configuration")
+        policy.load_state_dict(ck["policy"])
+        target.load_state_dict(ck["target"])
+        optimizer.load_state_dict(ck["optimizer"])
+        buffer.load_state_dict(ck["buffer"])
+        _set_rng_state(rng, ck["numpy_rng"])
+        torch.set_rng_state(ck["torch_rng"])
+        _set_rng_state(env.np_random, ck["env_rng"])
+        history = json.loads(ck["history"])
+        snapshots = ck["snapshots"]
+        start = int(ck["episode"])
+        timing = json.loads(ck["timing"])
+
+    def checkpoint(next_episode: int) -> None:
+        torch.save({"config": json.dumps(cfg.to_dict(), sort_keys=True, default=float),
+                    "policy": policy.state_dict(), "target": target.state_dict(),
+                    "optimizer": optimizer.state_dict(), "buffer": buffer.state_dict(),
+                    "numpy_rng": _rng_state_json(rng), "torch_rng": torch.get_rng_state(),
+                    "env_rng": _rng_state_json(env.np_random), "history": json.dumps(history),
+                    "snapshots": snapshots, "episode": next_episode, "timing": json.dumps(timing)},
+                   ckpt_path.with_suffix(".tmp"))
+        ckpt_path.with_suffix(".tmp").replace(ckpt_path)
+
+    from tqdm.auto import tqdm
+
+    n_ep = cfg.episodes
+    end = n_ep if stop_after is None else min(n_ep, int(stop_after))
+    t_wall = time.perf_counter()
+    bar = tqdm(range(start, end), total=n_ep, initial=start, desc=cfg.name, unit="ep",
+               disable=None if progress is None else not progress, mininterval=1.0)
+    for k in bar:
+        eps = float(halflife_decay(k, cfg.eps_max, n_ep, cfg.eps_halflives))          # Eqs. (24)-(25)
+        alpha = float(halflife_decay(k, cfg.lr_max, n_ep, cfg.lr_halflives))          # Eqs. (30)-(31)
+        for group in optimizer.param_groups:
+            group["lr"] = alpha
+        obs, info0 = env.reset(seed=cfg.seed if k == 0 else None)
+        ep_reward, losses, done, n_steps = 0.0, [], False, 0
+        while not done:
+            t0 = time.perf_counter()
+            if rng.random() < eps:
+                action = int(rng.integers(n_act))
+            else:
+                if cfg.dropout > 0:
+                    policy.eval()
+                action = greedy_action(policy, obs)
+                if cfg.dropout > 0:
+                    policy.train()
+            t1 = time.perf_counter()
+            next_obs, reward, done, _, info = env.step(action)
+            t2 = time.perf_counter()
+            buffer.add(obs, action, reward, next_obs, done)
+            if buffer.size >= cfg.batch_size:
+                losses.append(learn_step(policy, target, optimizer, buffer.sample(rng, cfg.batch_size), cfg.gamma))
+                if cfg.target_update == "soft":
+                    soft_update(target, policy, cfg.tau)                              # Eq. (23)
+            timing["act_s"] += t1 - t0
+            timing["physics_s"] += t2 - t1
+            timing["learn_s"] += time.perf_counter() - t2
+            obs = next_obs
+            ep_reward += reward
+            n_steps += 1
+        if cfg.target_update == "copy" and (k + 1) % cfg.target_every == 0:
+            target.load_state_dict(policy.state_dict())
+        row = {"episode": k, "reward": ep_reward, "loss": float(np.mean(losses)) if losses else math.nan,
+               "eps": eps, "alpha": alpha, "steps": n_steps, "energy_kwh": info["energy_j"] / 3.6e6,
+               "arrival_s": info["time_s"], "mass_kg": info0["mass_kg"],
+               "eval_reward": math.nan, "eval_energy_kwh": math.nan, "eval_arrival_s": math.nan,
+               "selection_score": math.nan}
+        if (k + 1) % cfg.eval_every == 0:
+            t0 = time.perf_counter()
+            ev = run_greedy(policy, eval_env)
+            timing["eval_s"] += time.perf_counter() - t0
+            row.update(eval_reward=ev["reward"], eval_energy_kwh=ev["energy_kwh"], eval_arrival_s=ev["arrival_s"])
+            snapshots.append({kk: v.detach().clone() for kk, v in policy.state_dict().items()})
+            bar.set_postfix(eval_R=f"{ev['reward']:.3f}", E=f"{ev['energy_kwh']:.0f}kWh",
+                            t=f"{ev['arrival_s']:.0f}s", refresh=False)
+        history.append(row)
+        if (k + 1) % cfg.checkpoint_every == 0 or k + 1 == end:
+            checkpoint(k + 1)
+    bar.close()
+    wall = time.perf_counter() - t_wall
+
+    done_episodes = len(history)
+    if done_episodes < n_ep:                                  # interrupted on purpose (stop_after)
+        return {"status": "interrupted", "episodes_done": done_episodes, "run_dir": str(out)}
+
+    # --- model selection, thesis Eq. (32) -----------------------------------------------------------
+    eval_rows = [r for r in history if not math.isnan(r["eval_reward"])]
+    if not eval_rows:
+        raise ValueError(f"run {cfg.name}: {n_ep} episodes give no evaluation (eval_every={cfg.eval_every})")
+    scores = selection_scores([r["eval_reward"] for r in eval_rows], cfg.selection_window)
+    for r, s in zip(eval_rows, scores):
+        r["selection_score"] = float(s)
+    best = int(np.argmax(scores))
+    selected = eval_rows[best]
+    torch.save(snapshots[best], out / "model.pt")
+    torch.save(policy.state_dict(), out / "last_model.pt")
+    policy.load_state_dict(snapshots[best])
+    ev = run_greedy(policy, eval_env)
+
+    (out / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2, default=float))
+    np.savetxt(out / "boundaries.csv", env.nominal_boundaries_m, header="boundary_m", comments="", fmt="%.6f")
+    write_history(out / "history.csv", history)
+    summary = {
+        "name": cfg.name, "status": "done", "episodes": n_ep, "seed": cfg.seed, "n_segments": env.n_segments,
+        "obs_dim": n_obs, "selected_episode": int(selected["episode"]),
+        "selected_eval_reward": float(selected["eval_reward"]), "selection_score": float(scores[best]),
+        "eval": {k: v for k, v in ev.items() if k != "infos"},
+        "best_eval_reward": float(max(r["eval_reward"] for r in eval_rows)),
+        "final_eval_reward": float(eval_rows[-1]["eval_reward"]),
+        "wall_s": round(wall, 2), "episodes_per_s": round((n_ep - start) / wall, 3) if wall > 0 else None,
+        "timing_s": {k: round(v, 3) for k, v in timing.items()},
+        "torch_threads": cfg.torch_threads,
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float))
+    if figures:
+        write_run_figures(out, route, cfg, env.nominal_boundaries_m, ev, reference_dir)
+    return summary
+
+
+def write_history(path: Path, history: list[dict]) -> None:
+    with open(path, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=HISTORY_FIELDS)
+        w.writeheader()
+        for row in history:
+            w.writerow({k: ("" if isinstance(row[k], float) and math.isnan(row[k]) else row[k]) for k in HISTORY_FIELDS})
+
+
+def read_history(path) -> dict[str, np.ndarray]:
+    """history.csv as columns of floats (empty cells are NaN)."""
+    with open(path, newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    return {k: np.array([float(r[k]) if r[k] != "" else math.nan for r in rows]) for k in HISTORY_FIELDS}
+
+
+def write_run_figures(out: Path, route: Route, cfg: TrainConfig, boundaries_m, ev: dict, reference_dir=None) -> list[Path]:
+    from .plots.training import plot_learning_curves, plot_trip_profile
+
+    ref = None
+    if reference_dir is not None and (Path(reference_dir) / "history.csv").exists():
+        ref = read_history(Path(reference_dir) / "history.csv")
+    fig_dir = out / "figures"
+    fig_dir.mkdir(exist_ok=True)
+    paths = [plot_learning_curves(read_history(out / "history.csv"), fig_dir / "loss_reward.png",
+                                  reference=ref, title=cfg.name)]
+    trip = simulate_trip(route, np.asarray(ev["levels_kw"]) * 1000.0, cfg.params, t_max_s=cfg.env.t_max_s,
+                         boundaries_m=boundaries_m)
+    paths.append(plot_trip_profile(trip, fig_dir / "trip.png", boundaries_m=boundaries_m,
+                                   t_max_s=cfg.env.t_max_s, title=f"{cfg.name}: selected model"))
+    return paths
+
+
+# ---------------------------------------------------------------------------
+# using a trained run
+# ---------------------------------------------------------------------------
+
+@dataclass(frozen=True, eq=False)
+class TrainedRun:
+    """A finished run directory loaded back: config, route, nominal boundaries, selected policy."""
+
+    path: Path
+    config: TrainConfig
+    route: Route
+    boundaries_m: np.ndarray
+    policy: QNetwork
+
+    def env(self) -> TrainPowerEnv:
+        return TrainPowerEnv(self.route, self.config.env, self.config.params, boundaries_m=self.boundaries_m)
+
+
+def load_run(run_dir, route: Route | None = None) -> TrainedRun:
+    """Read config.json, boundaries.csv and model.pt (``torch.load(weights_only=True)``)."""
+    run_dir = Path(run_dir)
+    for name in ("config.json", "boundaries.csv", "model.pt"):
+        if not (run_dir / name).exists():
+            raise ValueError(f"{run_dir}: missing {name} (not a finished run directory)")
+    cfg = TrainConfig.from_dict(json.loads((run_dir / "config.json").read_text()), source=str(run_dir / "config.json"))
+    route = route if route is not None else build_config_route(cfg)
+    b = np.loadtxt(run_dir / "boundaries.csv", skiprows=1, ndmin=1)
+    env = TrainPowerEnv(route, cfg.env, cfg.params, boundaries_m=b)
+    policy = QNetwork(env.obs_dim, env.action_space.n, cfg.hidden, cfg.dropout)
+    policy.load_state_dict(torch.load(run_dir / "model.pt", weights_only=True))
+    policy.eval()
+    return TrainedRun(run_dir, cfg, route, env.nominal_boundaries_m, policy)
+
+
+def evaluate_run(run: TrainedRun, mass_kg: float | None = None) -> dict:
+    """Greedy trip of the selected model at ``mass_kg`` (default nominal): reward, energy, arrival, flags."""
+    ev = run_greedy(run.policy, run.env(), mass_kg)
+    t_max = run.config.env.t_max_s
+    out = {k: v for k, v in ev.items() if k != "infos"}
+    out.update(mass_kg=run.config.params.mass_kg if mass_kg is None else float(mass_kg), t_max_s=t_max,
+               in_window=bool(run.config.env.early_fraction * t_max <= ev["arrival_s"] <= t_max),
+               punishments=int(ev["not_on_schedule"] + ev["already_late"] + ev["speed_violated"]))
+    return out
+
+
+def recommend(run: TrainedRun, mass_kg: float | None = None, with_optimum: bool = True) -> dict:
+    """The driver's advice: one row per segment plus arrival and energy, beside the exact optimum."""
+    ev = run_greedy(run.policy, run.env(), mass_kg)
+    b = run.boundaries_m
+    rows = []
+    for i, info in enumerate(ev["infos"]):
+        rows.append({"segment": i, "start_km": b[i] / 1000.0, "end_km": b[i + 1] / 1000.0,
+                     "power_kw": info["power_kw"], "speed_end_kmh": info["speed_mps"] * 3.6,
+                     "time_end_s": info["time_s"], "energy_end_kwh": info["energy_j"] / 3.6e6})
+    out = {"mass_kg": run.config.params.mass_kg if mass_kg is None else float(mass_kg),
+           "arrival_s": ev["arrival_s"], "energy_kwh": ev["energy_kwh"], "reward": ev["reward"],
+           "punishments": int(ev["not_on_schedule"] + ev["already_late"] + ev["speed_violated"]),
+           "rows": rows, "optimum": None}
+    if with_optimum:
+        try:
+            from . import optimal
+        except ImportError:
+            optimal = None
+        if optimal is not None:
+            res = optimal.solve(run.route, b, params=run.config.params, t_max_s=run.config.env.t_max_s,
+                                mass_kg=out["mass_kg"])
+            levels = np.asarray(res.levels_kw, float)
+            for r, lv in zip(rows, levels):
+                r["optimal_power_kw"] = float(lv)
+            out["optimum"] = {"energy_kwh": float(res.energy_kwh), "arrival_s": float(res.arrival_s),
+                              "gap_pct": 100.0 * (ev["energy_kwh"] / float(res.energy_kwh) - 1.0)}
+    return out
+
+
+def write_recommendation_csv(rec: dict, path) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fields = ["segment", "start_km", "end_km", "power_kw", "speed_end_kmh", "time_end_s", "energy_end_kwh"]
+    if rec["rows"] and "optimal_power_kw" in rec["rows"][0]:
+        fields.append("optimal_power_kw")
+    with open(path, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=fields, extrasaction="ignore")
+        w.writeheader()
+        for r in rec["rows"]:
+            w.writerow({k: (round(v, 4) if isinstance(v, float) else v) for k, v in r.items()})
+    return path
+
+
+def format_recommendation(rec: dict) -> str:
+    opt = rec["optimum"]
+    head = f"{'seg':>3} {'start km':>9} {'end km':>9} {'power kW':>9} {'v end km/h':>10} {'t end s':>9}"
+    head += f" {'opt kW':>7}" if opt else ""
+    lines = [head]
+    for r in rec["rows"]:
+        line = (f"{r['segment']:>3} {r['start_km']:>9.3f} {r['end_km']:>9.3f} {r['power_kw']:>9.0f} "
+                f"{r['speed_end_kmh']:>10.1f} {r['time_end_s']:>9.0f}")
+        if opt:
+            line += f" {r.get('optimal_power_kw', float('nan')):>7.0f}"
+        lines.append(line)
+    lines.append(f"arrival {rec['arrival_s']:.0f} s, energy {rec['energy_kwh']:.1f} kWh, "
+                 f"punishments {rec['punishments']} (mass {rec['mass_kg'] / 1000:.0f} t)")
+    if opt:
+        lines.append(f"exact optimum: arrival {opt['arrival_s']:.0f} s, energy {opt['energy_kwh']:.1f} kWh; "
+                     f"agent uses {opt['gap_pct']:+.2f} %")
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------
+# command line
+# ---------------------------------------------------------------------------
+
+def _mass_kg(args) -> float | None:
+    if getattr(args, "mass_t", None) is None:
+        return None
+    if not (args.mass_t > 0):
+        raise ValueError(f"--mass-t must be positive, got {args.mass_t}")
+    return float(args.mass_t) * 1000.0
+
+
+def _cmd_train(args) -> int:
+    from .cli import print_json
+
+    cfg = load_config(args.config)
+    changes = {}
+    if args.episodes is not None:
+        changes["episodes"] = args.episodes
+    if args.seed is not None:
+        changes["seed"] = args.seed
+    cfg = cfg.replace(**changes) if changes else cfg
+    out = Path(args.out) if args.out else RUNS_DIR / cfg.name
+    summary = train(cfg, out, resume=args.resume, reference_dir=args.reference)
+    if args.json:
+        print_json(summary)
+    else:
+        e = summary["eval"]
+        print(f"{cfg.name}: {summary['episodes']} episodes in {summary['wall_s']:.0f} s; selected episode "
+              f"{summary['selected_episode']} (R = {summary['selected_eval_reward']:.3f}): arrival "
+              f"{e['arrival_s']:.0f} s, {e['energy_kwh']:.1f} kWh -> {out}")
+    return 0
+
+
+def _cmd_evaluate(args) -> int:
+    from .cli import print_json
+
+    res = evaluate_run(load_run(args.run_dir), _mass_kg(args))
+    if args.json:
+        print_json(res)
+    else:
+        print(f"reward {res['reward']:.4f}, arrival {res['arrival_s']:.0f} s (t_max {res['t_max_s']:.0f}), "
+              f"energy {res['energy_kwh']:.1f} kWh, punishments {res['punishments']}, in window {res['in_window']}")
+    return 0
+
+
+def _cmd_recommend(args) -> int:
+    from .cli import print_json
+
+    rec = recommend(load_run(args.run_dir), _mass_kg(args), with_optimum=not args.no_optimum)
+    if args.csv:
+        write_recommendation_csv(rec, args.csv)
+    if args.json:
+        print_json(rec)
+    else:
+        print(format_recommendation(rec))
+    return 0
+
+
+def register_cli(subparsers) -> None:
+    p = subparsers.add_parser("train", help="train a DQN agent from a TOML experiment config")
+    p.add_argument("config", help="configs/*.toml")
+    p.add_argument("--episodes", type=int, default=None, help="override the number of episodes")
+    p.add_argument("--seed", type=int, default=None, help="override the seed")
+    p.add_argument("--out", default=None, help="run directory (default runs/<name>)")
+    p.add_argument("--resume", action="store_true", help="continue from the run directory's checkpoint")
+    p.add_argument("--reference", default=None, help="run directory whose curves are overlaid")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_cmd_train)
+
+    p = subparsers.add_parser("evaluate", help="greedy trip of a trained run's selected model")
+    p.add_argument("run_dir")
+    p.add_argument("--mass-t", type=float, default=None, help="train mass in tonnes (default nominal)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_cmd_evaluate)
+
+    p = subparsers.add_parser("recommend", help="per-segment power advice of a trained run, beside the optimum")
+    p.add_argument("run_dir")
+    p.add_argument("--mass-t", type=float, default=None, help="train mass in tonnes (default nominal)")
+    p.add_argument("--csv", default=None, help="write the table to this CSV file")
+    p.add_argument("--no-optimum", action="store_true", help="skip the exact optimum")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_cmd_recommend)
