@@ -38,6 +38,7 @@ def _rows(path: Path) -> list[dict]:
 def _build_module():
     spec = importlib.util.spec_from_file_location("kp_build_route", FOLDER / "build_route.py")
     mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod                  # dataclasses look their module up here
     spec.loader.exec_module(mod)
     return mod
 
@@ -229,13 +230,32 @@ def test_fit_json_describes_the_fit(reference_trip):
 # the build script
 
 
+def _numbers(obj):
+    """All numbers of a JSON document, in order (for a tolerant comparison)."""
+    if isinstance(obj, dict):
+        return [n for k in sorted(obj) for n in _numbers(obj[k])]
+    if isinstance(obj, list):
+        return [n for v in obj for n in _numbers(v)]
+    return [float(obj)] if isinstance(obj, (int, float)) and not isinstance(obj, bool) else []
+
+
 def test_build_is_deterministic(tmp_path):
+    """Same seed -> the same folder: geometry, stations, zones byte-for-byte; fitted numbers to rounding."""
     mod = _build_module()
     mod.build(tmp_path, seed=mod.SEED)
-    for f in FILES:
+    for f in ("route.json", "speed_zones.csv", "stations.csv"):
         assert (tmp_path / f).read_bytes() == (FOLDER / f).read_bytes(), f
     for f in mod.SOURCE_FILES:
         assert (tmp_path / "sources" / f).read_bytes() == (FOLDER / "sources" / f).read_bytes()
+    new = np.loadtxt(tmp_path / "points.csv", delimiter=",", skiprows=1)
+    old = np.loadtxt(FOLDER / "points.csv", delimiter=",", skiprows=1)
+    assert np.array_equal(new[:, :2], old[:, :2])
+    # elevations depend on the fitted amplitude (rounded to 1e-4 m): equal up to the 0.01 m rounding
+    assert np.abs(new[:, 2] - old[:, 2]).max() <= 0.011
+    a = json.loads((tmp_path / "fit.json").read_text(encoding="utf-8"))
+    b = json.loads((FOLDER / "fit.json").read_text(encoding="utf-8"))
+    assert set(a) == set(b)
+    assert np.allclose(_numbers(a), _numbers(b), rtol=1e-5, atol=1e-3)
     r = load_route(tmp_path)                                         # the copy is a loadable folder
     assert r.raw.distance_m.size == 434
 

@@ -78,7 +78,8 @@ def cmd_route(args) -> int:
     s = route_summary(r)
     print(f"route {s['name']}  ({s['source']})")
     print(f"  length {s['length_m'] / 1000:.3f} km from {s['n_points']} points; grid {s['n_grid']} points "
-          f"at dS = {s['ds_m']:g} m; sigma = {s['sigma_m']} m")
+          f"at dS = {s['ds_m']:g} m; "
+          + (f"sigma = {s['sigma_m']:g} m" if s['sigma_m'] else "no smoothing (linear interpolation)"))
     print(f"  smoothed height {s['elevation_min_m']:.1f} .. {s['elevation_max_m']:.1f} m, "
           f"max |slope| {s['max_abs_slope']:.4f}")
     print(f"  {s['n_zones']} speed zones, {s['speed_limit_changes']} limit changes, "

@@ -24,9 +24,11 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import json
 import shutil
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -37,35 +39,51 @@ HERE = Path(__file__).resolve().parent
 SOURCES_DIR = HERE / "sources"
 SOURCE_FILES = ("SOURCES.md", "stations_kybartai_paneriai.csv", "speed_and_line_facts.csv")
 
-SEED = 434
-"""Seed of every random draw (lateral deviation, undulation, DEM noise)."""
-N_POINTS = 434
-"""Number of coordinates, as in the thesis's data set (thesis 2.1)."""
+EARTH_RADIUS_M = 6_371_000.0
 TARGET_LENGTH_M = 180_450.0
 """Route length: the thesis's 30 x 6000 m + 450 m (thesis 3.4)."""
-LENGTH_AIM_M = TARGET_LENGTH_M - 0.02
-"""Length the track scale aims at: 2 cm short of 180.45 km, so the 50 m grid ends with a
-49.98 m step instead of a millimetre-long one (the points are rounded to 1e-6 degrees)."""
-EARTH_RADIUS_M = 6_371_000.0
 
-# heights in m for stations without a cited figure: our plausible guesses (not sourced)
-GUESSED_HEIGHTS_M = {"Pilviškiai": 60.0, "Kazlų Rūda": 80.0, "Garliava": 85.0, "Paneriai": 140.0}
+
+@dataclass(frozen=True)
+class BuildConfig:
+    """Everything that shapes the stand-in (written to fit.json as "config")."""
+
+    seed: int = 434
+    """Seed of numpy.random.default_rng for every draw (lateral deviation, undulation, DEM noise)."""
+    n_points: int = 434
+    """Number of coordinates, as in the thesis's data set (thesis 2.1)."""
+    length_aim_m: float = TARGET_LENGTH_M - 0.02
+    """Haversine length aimed at: 2 cm short of 180.45 km, so the 50 m grid ends with a 49.98 m step."""
+    guessed_heights_m: tuple[tuple[str, float], ...] = (
+        ("Pilviškiai", 60.0), ("Kazlų Rūda", 80.0), ("Garliava", 85.0), ("Paneriai", 140.0))
+    """Heights for stations without a published figure: our plausible guesses, not sourced."""
+    north_bow_m: float = 6_000.0
+    """Kaunas -> Kaisiadorys bows this far north of the chord (north of the Kaunas reservoir); our choice."""
+    lateral_modes: int = 3
+    """Sine modes of the seeded lateral deviation per section (zero at both stations)."""
+    undulation_modes: int = 10
+    """Sinusoids in the seeded terrain undulation."""
+    undulation_wavelength_m: tuple[float, float] = (6_000.0, 40_000.0)
+    """Wavelength range of the undulation (log-uniform); amplitude proportional to wavelength."""
+    station_taper_m: float = 2_500.0
+    """The undulation fades to 0 at stations: factor 1 - exp(-(d / taper)^2)."""
+    dem_noise_sd_m: float = 3.0
+    """Point-to-point DEM-like noise (Gaussian sd in m); station points carry none."""
+    amplitude_bracket_m: tuple[float, float] = (0.0, 40.0)
+    """Search interval of the fitted undulation RMS amplitude in m."""
+    tunnel_start_after_kaunas_m: float = 500.0
+    """West portal of the Kaunas tunnel this far east of the station along the track (our approximation)."""
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["guessed_heights_m"] = dict(self.guessed_heights_m)
+        return d
+
+
+DEFAULT_CONFIG = BuildConfig()
+SEED = DEFAULT_CONFIG.seed
+N_POINTS = DEFAULT_CONFIG.n_points
 # Kaisiadorys cites 73 m and 82 m; the sources file uses ~78 m (midpoint, rounded)
-
-NORTH_BOW_M = 6_000.0
-"""Kaunas -> Kaisiadorys bows this far north of the chord (peak near the first third), so the
-track passes north of the Kaunas reservoir (via Palemonas/Pravieniskes per SOURCES.md); the
-size is our choice, not a surveyed alignment."""
-LATERAL_MODES = 3
-"""Sine modes of the seeded lateral deviation per section (zero at both stations)."""
-UNDULATION_MODES = 10
-"""Sinusoids in the seeded terrain undulation."""
-UNDULATION_WAVELENGTH_M = (6_000.0, 40_000.0)
-"""Wavelength range of the undulation (log-uniform); amplitude proportional to wavelength."""
-STATION_TAPER_M = 2_500.0
-"""The undulation fades to 0 at stations: factor 1 - exp(-(d / taper)^2)."""
-DEM_NOISE_SD_M = 3.0
-"""Point-to-point DEM-like noise (Gaussian, sd in m); station points carry no noise."""
 
 # reference trip (thesis 3.2, 3.3, 3.11)
 REF_POWER_W = 800e3
@@ -74,21 +92,17 @@ REF_DS_M = 50.0
 REF_T_MAX_S = 15_000.0
 REF_ARRIVAL_S = 15_540.0
 REF_ENERGY_KWH = 3453.4
-AMPLITUDE_BRACKET_M = (0.0, 40.0)
-"""Search interval of the fitted undulation RMS amplitude in metres."""
 
 DEFAULT_LIMIT_KMH = 90.0
 TUNNEL_LENGTH_M = 1285.0
 """Kaunas railway tunnel length (sources/speed_and_line_facts.csv)."""
-TUNNEL_START_AFTER_KAUNAS_M = 500.0
-"""West portal this far east of Kaunas station along the track (our approximation)."""
 
 
 # ---------------------------------------------------------------------------
 # sources
 # ---------------------------------------------------------------------------
 
-def read_stations(sources_dir: Path = SOURCES_DIR) -> tuple[list[dict], list[str]]:
+def read_stations(sources_dir: Path = SOURCES_DIR, cfg: BuildConfig = DEFAULT_CONFIG) -> tuple[list[dict], list[str]]:
     """Located stations in route order, with height and its provenance; and the omitted names."""
     path = Path(sources_dir) / "stations_kybartai_paneriai.csv"
     located, omitted = [], []
@@ -104,8 +118,8 @@ def read_stations(sources_dir: Path = SOURCES_DIR) -> tuple[list[dict], list[str
                 raise ValueError(f"{path}: row {row_no}: lat/lon not a number") from exc
             if row["elev_m"].strip():
                 h, h_src = float(row["elev_m"]), f"cited ({row['elev_quality']}): {row['elev_source']}"
-            elif name in GUESSED_HEIGHTS_M:
-                h, h_src = GUESSED_HEIGHTS_M[name], "guess (no published figure; plausible value)"
+            elif name in dict(cfg.guessed_heights_m):
+                h, h_src = dict(cfg.guessed_heights_m)[name], "guess (no published figure; plausible value)"
             else:
                 raise ValueError(f"{path}: row {row_no}: {name} has no elevation and no guess")
             located.append({"name": name, "lat": lat, "lon": lon, "coord_quality": row["coord_quality"],
@@ -141,7 +155,8 @@ def allocate_points(chord_m: np.ndarray, n_interior: int) -> np.ndarray:
 class Track:
     """Seeded curved track through the stations; ``points(scale)`` gives lat/lon of all points."""
 
-    def __init__(self, stations: list[dict], rng: np.random.Generator):
+    def __init__(self, stations: list[dict], rng: np.random.Generator, cfg: BuildConfig = DEFAULT_CONFIG):
+        self.cfg = cfg
         lat = np.array([s["lat"] for s in stations])
         lon = np.array([s["lon"] for s in stations])
         self.lat0, self.lon0 = lat.mean(), lon.mean()
@@ -153,21 +168,21 @@ class Track:
         self.names = [s["name"] for s in stations]
         chord = _haversine_m(lat[:-1], lon[:-1], lat[1:], lon[1:])
         self.chord_m = chord
-        self.n_int = allocate_points(chord, N_POINTS - len(stations))
+        self.n_int = allocate_points(chord, cfg.n_points - len(stations))
         n_sec = len(stations) - 1
         # seeded mode amplitudes (relative to the chord), decaying with mode number
-        k = np.arange(1, LATERAL_MODES + 1)
-        self.modes = rng.normal(0.0, 1.0, (n_sec, LATERAL_MODES)) / k
+        k = np.arange(1, cfg.lateral_modes + 1)
+        self.modes = rng.normal(0.0, 1.0, (n_sec, cfg.lateral_modes)) / k
         self.bow = np.zeros(n_sec)
         i = self.names.index("Kaunas")
         if self.names[i + 1] != "Kaišiadorys":
             raise ValueError("stations: expected Kaišiadorys right after Kaunas")
-        self.bow[i] = NORTH_BOW_M
+        self.bow[i] = cfg.north_bow_m
 
     def points(self, scale: float):
-        """lat, lon (N_POINTS,) and the point index of every station, for a deviation scale."""
+        """lat, lon (n_points,) and the point index of every station, for a deviation scale."""
         es, ns, idx = [self.e[:1]], [self.n[:1]], [0]
-        k = np.arange(1, LATERAL_MODES + 1)
+        k = np.arange(1, self.cfg.lateral_modes + 1)
         for s in range(len(self.chord_m)):
             t = np.linspace(0.0, 1.0, self.n_int[s] + 2)[1:]
             de, dn = self.e[s + 1] - self.e[s], self.n[s + 1] - self.n[s]
@@ -188,10 +203,10 @@ class Track:
         return np.round(lat, 6), np.round(lon, 6), idx
 
     def fit_scale(self) -> float:
-        """Deviation scale giving a haversine length of TARGET_LENGTH_M (brentq)."""
+        """Deviation scale giving the haversine length ``cfg.length_aim_m`` (brentq)."""
         def excess(scale):
             lat, lon, _ = self.points(scale)
-            return along_track_m(lat, lon)[-1] - LENGTH_AIM_M
+            return along_track_m(lat, lon)[-1] - self.cfg.length_aim_m
         return brentq(excess, 0.0, 0.5, xtol=1e-10)
 
 
@@ -203,21 +218,22 @@ class Terrain:
     """Raw point elevations: PCHIP through station heights + A * undulation + DEM noise."""
 
     def __init__(self, x_m: np.ndarray, station_idx: np.ndarray, heights_m: np.ndarray,
-                 rng: np.random.Generator):
+                 rng: np.random.Generator, cfg: BuildConfig = DEFAULT_CONFIG):
         self.x = x_m
         xs = x_m[station_idx]
         self.base = PchipInterpolator(xs, heights_m)(x_m)
-        lo, hi = np.log(UNDULATION_WAVELENGTH_M[0]), np.log(UNDULATION_WAVELENGTH_M[1])
-        lam = np.exp(rng.uniform(lo, hi, UNDULATION_MODES))
-        phase = rng.uniform(0.0, 2 * np.pi, UNDULATION_MODES)
-        amp = lam / lam.max() * rng.uniform(0.5, 1.0, UNDULATION_MODES)
+        n_modes = cfg.undulation_modes
+        lo, hi = np.log(cfg.undulation_wavelength_m[0]), np.log(cfg.undulation_wavelength_m[1])
+        lam = np.exp(rng.uniform(lo, hi, n_modes))
+        phase = rng.uniform(0.0, 2 * np.pi, n_modes)
+        amp = lam / lam.max() * rng.uniform(0.5, 1.0, n_modes)
         u = np.sin(2 * np.pi * x_m[:, None] / lam[None, :] + phase[None, :]) @ amp
         d = np.abs(x_m[:, None] - xs[None, :]).min(axis=1)
-        taper = 1.0 - np.exp(-np.square(d / STATION_TAPER_M))
+        taper = 1.0 - np.exp(-np.square(d / cfg.station_taper_m))
         u = u * taper
         self.shape = u / np.sqrt(np.mean(u * u))                       # unit RMS
         self.wavelengths_m, self.phases, self.weights = lam, phase, amp
-        noise = rng.normal(0.0, DEM_NOISE_SD_M, x_m.size)
+        noise = rng.normal(0.0, cfg.dem_noise_sd_m, x_m.size)
         noise[station_idx] = 0.0
         self.noise = noise
 
@@ -229,13 +245,14 @@ class Terrain:
 # speed zones
 # ---------------------------------------------------------------------------
 
-def speed_zones(st: dict[str, float], length_m: float) -> list[dict]:
+def speed_zones(st: dict[str, float], length_m: float, cfg: BuildConfig = DEFAULT_CONFIG) -> list[dict]:
     """Designed speed zones (limits are our choice; no public figures exist, see sources).
 
     16 zones, one starting at 0 and one ending at the route end, the Kaunas station zone
     adjacent to the tunnel zone: 29 points where the limit changes, as in thesis 3.4.
     """
     k = st["Kaunas"]
+    portal = cfg.tunnel_start_after_kaunas_m
     z = [
         (0.0, 2_500.0, 40, "Kybartai border station yard"),
         (st["Vilkaviškis"] - 1_200, st["Vilkaviškis"] + 1_200, 70, "Vilkaviškis station"),
@@ -243,8 +260,8 @@ def speed_zones(st: dict[str, float], length_m: float) -> list[dict]:
         (st["Kazlų Rūda"] - 1_500, st["Kazlų Rūda"] + 1_500, 60, "Kazlų Rūda junction"),
         (73_500.0, 76_500.0, 50, "curve zone near km 75 (thesis 3.2: speed trimmed near km 75 at 800 kW)"),
         (st["Garliava"] - 1_000, st["Garliava"] + 1_000, 70, "Garliava station"),
-        (k - 2_000, k + TUNNEL_START_AFTER_KAUNAS_M, 50, "Kaunas station"),
-        (k + TUNNEL_START_AFTER_KAUNAS_M, k + TUNNEL_START_AFTER_KAUNAS_M + TUNNEL_LENGTH_M, 40,
+        (k - 2_000, k + portal, 50, "Kaunas station"),
+        (k + portal, k + portal + TUNNEL_LENGTH_M, 40,
          "Kaunas tunnel (1285 m, single track)"),
         (k + 8_000, k + 9_500, 70, "Palemonas (approximate position)"),
         (k + 20_000, k + 21_500, 80, "Pravieniškės (approximate position)"),
@@ -298,19 +315,26 @@ def reference_trip(raw):
     return physics.simulate_trip(r, REF_POWER_W, params, v0_mps=None, t_max_s=REF_T_MAX_S), r
 
 
-def generate(seed: int = SEED, sources_dir: Path = SOURCES_DIR, fit: bool = True,
-             amplitude_m: float | None = None) -> dict:
-    """Everything the folder holds, in memory: points, stations, zones and the fit record."""
-    stations, omitted = read_stations(sources_dir)
+def generate(seed: int | None = None, sources_dir: Path = SOURCES_DIR, fit: bool = True,
+             amplitude_m: float | None = None, config: BuildConfig | None = None) -> dict:
+    """Everything the folder holds, in memory: points, stations, zones and the fit record.
+
+    ``seed`` overrides ``config.seed``; ``amplitude_m`` skips the fit.
+    """
+    cfg = config or DEFAULT_CONFIG
+    if seed is not None:
+        cfg = dataclasses.replace(cfg, seed=int(seed))
+    seed = cfg.seed
+    stations, omitted = read_stations(sources_dir, cfg)
     rng = np.random.default_rng(seed)
-    track = Track(stations, rng)
+    track = Track(stations, rng, cfg)
     scale = track.fit_scale()
     lat, lon, idx = track.points(scale)
     x = along_track_m(lat, lon)
     heights = np.array([s["elev_m"] for s in stations])
-    terrain = Terrain(x, idx, heights, rng)
+    terrain = Terrain(x, idx, heights, rng, cfg)
     st_x = {s["name"]: float(x[i]) for s, i in zip(stations, idx)}
-    zones = speed_zones(st_x, float(x[-1]))
+    zones = speed_zones(st_x, float(x[-1]), cfg)
     stops = [float(x[i]) for i in idx]
 
     def arrival(a):
@@ -320,7 +344,7 @@ def generate(seed: int = SEED, sources_dir: Path = SOURCES_DIR, fit: bool = True
     if amplitude_m is None:
         if not fit:
             raise ValueError("generate: give amplitude_m or fit=True")
-        lo, hi = AMPLITUDE_BRACKET_M
+        lo, hi = cfg.amplitude_bracket_m
         t_lo, t_hi = arrival(lo), arrival(hi)
         if not (t_lo < REF_ARRIVAL_S < t_hi):
             raise ValueError(f"fit: arrival {t_lo:.0f}..{t_hi:.0f} s over amplitude {lo}..{hi} m "
@@ -333,7 +357,7 @@ def generate(seed: int = SEED, sources_dir: Path = SOURCES_DIR, fit: bool = True
     return {"stations": stations, "omitted": omitted, "lat": lat, "lon": lon, "x_m": x,
             "station_idx": idx, "elevation_m": elev, "zones": zones, "scale": scale,
             "amplitude_m": amplitude_m, "terrain": terrain, "trip": trip, "route": route_, "seed": seed,
-            "track": track}
+            "track": track, "config": cfg}
 
 
 def fit_record(g: dict) -> dict:
@@ -344,22 +368,25 @@ def fit_record(g: dict) -> dict:
     names = [s["name"] for s in g["stations"]]
     st_x = dict(zip(names, x[g["station_idx"]].tolist()))
     limit = r.speed_limit_mps
+    cfg = g["config"]
     return {
         "seed": g["seed"],
+        "config": cfg.to_dict(),
         "n_points": int(x.size),
         "length_m": round(float(x[-1]), 3),
         "length_target_m": TARGET_LENGTH_M,
         "length_fit": {"parameter": "lateral_deviation_scale", "value": round(g["scale"], 8),
                        "method": "scipy.optimize.brentq on haversine length of the written (rounded) points",
-                       "north_bow_kaunas_kaisiadorys_m": NORTH_BOW_M},
+                       "length_aim_m": cfg.length_aim_m,
+                       "north_bow_kaunas_kaisiadorys_m": cfg.north_bow_m},
         "terrain_fit": {
             "parameter": "undulation_rms_m",
             "value": g["amplitude_m"],
-            "bracket_m": list(AMPLITUDE_BRACKET_M),
+            "bracket_m": list(cfg.amplitude_bracket_m),
             "method": "scipy.optimize.brentq on arrival_s(undulation_rms_m) - 15540",
             "wavelengths_m": np.round(g["terrain"].wavelengths_m, 1).tolist(),
-            "dem_noise_sd_m": DEM_NOISE_SD_M,
-            "station_taper_m": STATION_TAPER_M,
+            "dem_noise_sd_m": cfg.dem_noise_sd_m,
+            "station_taper_m": cfg.station_taper_m,
         },
         "reference_trip": {
             "power_kw": REF_POWER_W / 1e3, "mu": 0.0032, "cd": 0.8, "area_m2": 12.5, "mass_kg": 1.75e6,
@@ -438,10 +465,10 @@ def write(g: dict, out_dir: Path) -> None:
         "description": (
             "Public stand-in for the thesis's private Kybartai-Paneriai data: real station coordinates "
             "and cited town heights (sources/), a seeded curved track of 434 points scaled to 180.45 km, "
-            "seeded terrain undulation (RMS {a} m, fitted so constant 800 kW from 0.1 m/s arrives at "
+            "seeded terrain undulation (RMS {a:.2f} m, fitted so constant 800 kW from 0.1 m/s arrives at "
             "{t:.0f} s vs the thesis's 15540 s) plus {n} m DEM-like noise, and designed speed zones with "
             "29 limit changes. Built by build_route.py (seed {s}); see fit.json and data/README.md."
-        ).format(a=g["amplitude_m"], t=g["trip"].arrival_s, n=DEM_NOISE_SD_M, s=g["seed"]),
+        ).format(a=g["amplitude_m"], t=g["trip"].arrival_s, n=g["config"].dem_noise_sd_m, s=g["seed"]),
         "fit": "fit.json",
     }
     with open(out / "route.json", "w", encoding="utf-8") as fh:
@@ -449,9 +476,10 @@ def write(g: dict, out_dir: Path) -> None:
         fh.write("\n")
 
 
-def build(out_dir=HERE, seed: int = SEED, amplitude_m: float | None = None) -> dict:
+def build(out_dir=HERE, seed: int = SEED, amplitude_m: float | None = None,
+          config: BuildConfig | None = None) -> dict:
     """Generate (and fit unless ``amplitude_m`` is given) and write the folder; returns fit.json's dict."""
-    g = generate(seed=seed, amplitude_m=amplitude_m)
+    g = generate(seed=seed, amplitude_m=amplitude_m, config=config)
     write(g, Path(out_dir))
     return fit_record(g)
 
