@@ -1,5 +1,6 @@
-"""Resistance-parameter estimation from a recorded trip (thesis 2.2 "Resistance Parameter
-Estimation", 3.3, Eq. 18).
+"""Fit friction mu and drag C_d to a recorded trip by the thesis's grid search (Eq. 18).
+
+Thesis 2.2 ("Resistance Parameter Estimation") and 3.3.
 
 A recording is a table of points along the route: ``distance_m``, ``speed_mps``,
 ``power_kw`` and ``braking``.  Row ``i``'s power and braking flag describe the
@@ -28,8 +29,10 @@ Both use the route's 50 m steps split at the recording points
 pairs x segments, padded with zero-length steps.  A recorded start speed below the
 0.1 m/s floor (a standing start) starts the simulation at the floor (thesis 2.4).
 
-The grid optimum is the pair with the lowest reset-mode error, the thesis's
-criterion; the accumulated-mode optimum is reported beside it.  :func:`refine`
+The grid optimum is by default the pair with the lowest reset-mode error, the
+thesis's criterion; the accumulated-mode optimum is reported beside it.  At 0.2 m/s
+speed noise and ~417 m segments the reset mode pins mu but not C_d (drag is small
+beside friction; see :func:`standard_errors`); the accumulated mode pins both.  :func:`refine`
 continues from a grid optimum with :func:`scipy.optimize.minimize`.
 
 :func:`synthesize_recording` makes a recording whose true parameters are known
@@ -340,8 +343,12 @@ def reset_end_speeds(route, recording: Recording, mu, cd, params: TrainParams | 
         return out
     v0_all = _start_speed(recording, params)
     counts = rs.n_steps_per_segment[seg]
-    # segments of equal step count share one padded block (no padding waste in practice)
-    groups = [np.flatnonzero(counts == k) for k in np.unique(counts)]
+    # big batches: segments of equal step count share one block (no padding waste); small
+    # batches (a few pairs, e.g. refine): one block padded to the longest segment (one kernel call)
+    if n_pairs * n_seg >= 20_000:
+        groups = [np.flatnonzero(counts == k) for k in np.unique(counts)]
+    else:
+        groups = [np.arange(n_seg)]
     with _tqdm(n_pairs * n_seg, "calibration reset", progress) as bar:
         for cols in groups:
             sg = seg[cols]
@@ -397,7 +404,9 @@ def accumulated_speeds(route, recording: Recording, mu, cd, params: TrainParams 
             for lo in range(0, k1 - k0, _MAX_CHAIN_STEPS):
                 hi = min(k1 - k0, lo + _MAX_CHAIN_STEPS)
                 sl = slice(k0 + lo, k0 + hi)
-                res = simulate_steps(v, rs.step_power_w[sl], st.ds_m[sl], st.dh_m[sl], rs.vmax_mps[sl],
+                # power passed with one row per pair: the batch size is then explicit in every input
+                power = np.broadcast_to(rs.step_power_w[sl], (n_pairs, hi - lo))
+                res = simulate_steps(v, power, st.ds_m[sl], st.dh_m[sl], rs.vmax_mps[sl],
                                      params.mass_kg, mu, cd, params.area_m2, params.v_floor_mps,
                                      params.g_mps2, params.rho_kgm3)
                 here = (rel > lo) & (rel <= hi)
@@ -460,7 +469,7 @@ class CalibrationResult:
     rmse_accumulated_min_mps: float
     """Lowest accumulated-mode error on the grid."""
     grid_seconds: float
-    """Wall time of the whole grid, both modes."""
+    """Wall time of the whole grid, both modes (after the one-off kernel compilation)."""
     reset_seconds: float
     """Wall time of the reset-mode grid."""
     accumulated_seconds: float
@@ -509,10 +518,45 @@ class CalibrationResult:
                "n_pairs": int(self.mu_grid.size * self.cd_grid.size),
                "n_segments": self.n_segments, "n_scored": self.n_scored, "criterion": self.criterion,
                "recording": self.source}
+        out["mass_kg"], out["area_m2"] = self.params.mass_kg, self.params.area_m2
         t = self.truth()
         if t is not None:
             out["true_mu"], out["true_cd"] = t
         return out
+
+    def to_dict(self) -> dict:
+        """Summary, the train parameters and both surfaces with their axes (JSON-able)."""
+        return {**self.summary(), "params": self.params.to_dict(), "mu_grid": self.mu_grid.tolist(),
+                "cd_grid": self.cd_grid.tolist(), "surface_reset_mps": self.surface_reset_mps.tolist(),
+                "surface_accumulated_mps": self.surface_accumulated_mps.tolist()}
+
+    def save(self, path) -> Path:
+        """Write :meth:`to_dict` as JSON."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(self.to_dict(), indent=1) + "\n")
+        return path
+
+
+_WARM = False
+
+
+def warm_up_kernels() -> float:
+    """Compile (or load from numba's cache) the batch kernels once per process; returns the seconds.
+
+    :func:`grid_search` calls it before starting its clock, so ``grid_seconds`` times the
+    grid, not the one-off compilation.
+    """
+    global _WARM
+    t0 = time.perf_counter()
+    if not _WARM:
+        for b in (1, 8):      # the serial and the parallel kernels, full and final
+            args = (np.full(b, 10.0), np.full((b, 2), 4e5), np.full(2, 50.0), np.zeros(2), np.full(2, 25.0),
+                    1.75e6, np.full(b, 0.003), np.full(b, 0.8), 12.5)
+            simulate_steps(*args)
+            simulate_steps_final(*args)
+        _WARM = True
+    return time.perf_counter() - t0
 
 
 def grid_search(route, recording: Recording, params: TrainParams | None = None, mu_grid=None, cd_grid=None,
@@ -540,6 +584,7 @@ def grid_search(route, recording: Recording, params: TrainParams | None = None, 
         raise ValueError("mu_grid and cd_grid must be non-empty 1-D arrays")
     recording.check_route(route)
     recording.check_usable()
+    warm_up_kernels()
     t0 = time.perf_counter()
     rs = recording_steps(route, recording, params)
     mu, cd = np.meshgrid(mu_grid, cd_grid, indexing="ij")
@@ -560,6 +605,37 @@ def grid_search(route, recording: Recording, params: TrainParams | None = None, 
         grid_seconds=t2 - t0, reset_seconds=t1 - t0, accumulated_seconds=t2 - t1,
         n_segments=recording.n_segments, n_scored=int(recording.scored_segments.sum()), params=params,
         criterion=criterion, source=recording.source, meta=dict(recording.meta))
+
+
+def standard_errors(route, recording: Recording, mu: float, cd: float, params: TrainParams | None = None,
+                    mode: str = "reset", h_mu: float = 1e-6, h_cd: float = 1e-3) -> dict:
+    """Gauss-Newton standard errors of (mu, C_d) at a pair: ``cov = s^2 (J^T J)^-1``.
+
+    ``J`` is the central finite-difference Jacobian of the simulated scored end speeds
+    with respect to (mu, C_d) and ``s`` the RMSE there (iid residuals assumed; in
+    accumulated mode they are only nearly so).  Returns se_mu, se_cd, their
+    correlation and se_cd_given_mu (C_d's standard error with mu known).
+    """
+    params = params or TrainParams()
+    if mode not in ("reset", "accumulated"):
+        raise ValueError(f"mode must be 'reset' or 'accumulated', got {mode!r}")
+    recording.check_usable()
+    rs = recording_steps(route, recording, params)
+    seg = np.flatnonzero(recording.scored_segments)
+    m = np.array([mu, mu + h_mu, mu - h_mu, mu, mu])
+    c = np.array([cd, cd, cd, cd + h_cd, cd - h_cd])
+    if mode == "reset":
+        v = reset_end_speeds(route, recording, m, c, params, segments=seg, rs=rs, progress=False)
+    else:
+        v = accumulated_speeds(route, recording, m, c, params, rs=rs, progress=False)[:, seg + 1]
+    jac = np.stack([(v[1] - v[2]) / (2 * h_mu), (v[3] - v[4]) / (2 * h_cd)], axis=1)
+    resid = recording.speed_mps[seg + 1] - v[0]
+    s2 = float(np.mean(resid * resid))
+    cov = s2 * np.linalg.inv(jac.T @ jac)
+    se = np.sqrt(np.diag(cov))
+    rho = float(cov[0, 1] / (se[0] * se[1]))
+    return {"mode": mode, "mu": float(mu), "cd": float(cd), "rmse_mps": math.sqrt(s2), "se_mu": float(se[0]),
+            "se_cd": float(se[1]), "corr": rho, "se_cd_given_mu": float(se[1] * math.sqrt(max(0.0, 1 - rho * rho)))}
 
 
 @dataclass(frozen=True)
@@ -649,10 +725,18 @@ class DriverConfig:
     """The driver stays this far below the speed limit."""
     start_notch: int = 8
     """Notch for the first stretch (a standing start at full power)."""
+    lookahead_m: float = 2000.0
+    """The driver judges the grade over this distance ahead when picking a notch."""
+    adjust_s: float = 300.0
+    """The driver picks a notch that would reach the wished speed in about this time."""
+    correct_kmh: float = 8.0
+    """Inside a stretch the driver steps one notch when the speed is this far off the wish."""
     n_signal_stops: int = 6
     """Braking events for signals, at random places."""
     signal_points: tuple[int, int] = (1, 3)
     """Length of a signal braking event in recording points."""
+    signal_slowdown: tuple[float, float] = (0.35, 0.75)
+    """A signal event brakes to this fraction of the speed at its start (drawn per event)."""
     brake_decel_mps2: tuple[float, float] = (0.04, 0.12)
     """Extra braking deceleration, drawn per event (m/s^2)."""
     first_event_m: float = 10_000.0
@@ -677,8 +761,6 @@ def synthesize_recording(route, mu: float, cd: float, *, seed: int = 0, noise_mp
 
     Returns ``(recording, true_speed_mps, meta)``.
     """
-    from .route import Steps  # noqa: F401  (type only)
-
     params = params or TrainParams()
     driver = driver or DriverConfig()
     rng = np.random.default_rng(seed)
@@ -691,18 +773,25 @@ def synthesize_recording(route, mu: float, cd: float, *, seed: int = 0, noise_mp
     placeholder = Recording(x, np.zeros(n), np.zeros(n), np.zeros(n, bool), source=source)
     rs = recording_steps(route, placeholder, params)
     st = rs.steps
-    seg_limit = np.array([rs.vmax_mps[rs.point_edge[i]:rs.point_edge[i + 1]].min() for i in range(n - 1)])
+    seg_limit = np.minimum.reduceat(rs.vmax_mps, rs.point_edge[:-1])       # lowest limit of each segment
     seg_len = np.diff(x)
     margin = driver.limit_margin_kmh * KMH
 
-    # signal braking events: start point and length, drawn once
+    # signal braking events: start point, length, deceleration, slow-down, drawn once
     candidates = np.flatnonzero(x[:-1] >= driver.first_event_m)
-    signal = np.zeros(n - 1)
+    signal_event = np.full(n - 1, -1)
+    event_decel, event_frac = [], []
     if candidates.size and driver.n_signal_stops:
         starts = np.sort(rng.choice(candidates, size=min(driver.n_signal_stops, candidates.size), replace=False))
-        for s in starts:
+        for k, s0 in enumerate(starts):
             length = int(rng.integers(driver.signal_points[0], driver.signal_points[1] + 1))
-            signal[s:s + length] = rng.uniform(*driver.brake_decel_mps2)
+            signal_event[s0:s0 + length] = k
+            event_decel.append(float(rng.uniform(*driver.brake_decel_mps2)))
+            event_frac.append(float(rng.uniform(*driver.signal_slowdown)))
+    event_target = {}
+
+    def new_hold() -> int:
+        return int(rng.integers(driver.hold_points[0], driver.hold_points[1] + 1))
 
     v_true = np.empty(n)
     power_kw = np.zeros(n)
@@ -710,8 +799,10 @@ def synthesize_recording(route, mu: float, cd: float, *, seed: int = 0, noise_mp
     decel = np.zeros(n - 1)
     v = params.v_floor_mps if v0_mps is None else float(v0_mps)
     v_true[0] = v
-    notch, hold_left = int(driver.start_notch), int(rng.integers(driver.hold_points[0], driver.hold_points[1] + 1))
+    notch, hold_left = int(driver.start_notch), new_hold()
     target = rng.uniform(*driver.target_kmh) * KMH
+    correct = driver.correct_kmh * KMH
+    v_prev = v
     for i in range(n - 1):
         nxt_limit = seg_limit[i + 1] if i + 1 < n - 1 else seg_limit[i]
         a_brake = 0.0
@@ -719,34 +810,43 @@ def synthesize_recording(route, mu: float, cd: float, *, seed: int = 0, noise_mp
             # slower zone ahead: brake to a little below it over this segment
             vt = max(nxt_limit - margin, 1.0)
             a_brake = float(np.clip((v * v - vt * vt) / (2.0 * seg_len[i]), driver.brake_decel_mps2[0], 0.4))
-        elif signal[i] > 0 and v > 5.0:
-            a_brake = float(signal[i])
+        elif signal_event[i] >= 0:
+            k = int(signal_event[i])
+            vt = event_target.setdefault(k, event_frac[k] * v)
+            need = (v * v - vt * vt) / (2.0 * seg_len[i])
+            if need > 0.01:
+                a_brake = float(min(event_decel[k], need))
         if a_brake > 0:
             p_kw = 0.0
             hold_left = 0                     # re-decide after braking
         else:
             if hold_left <= 0:
+                # a new stretch: wish a speed, estimate the notch that holds it on the grade ahead
+                # and closes the gap in about adjust_s, then err by up to one notch
                 target = min(rng.uniform(*driver.target_kmh) * KMH, seg_limit[i] - margin)
-                if v < target - 1.0:
-                    notch += int(rng.integers(1, 4))
-                elif v > target + 1.0:
-                    notch -= int(rng.integers(1, 4))
-                else:
-                    notch += int(rng.integers(-1, 2))
-                notch = int(np.clip(notch, 0, top))
-                hold_left = int(rng.integers(driver.hold_points[0], driver.hold_points[1] + 1))
-            if v > seg_limit[i] - 0.5 * margin and notch > 0:
-                notch = max(0, notch - 2)      # close to the limit: ease off at once
-                hold_left = int(rng.integers(driver.hold_points[0], driver.hold_points[1] + 1))
-            if v < 4.0 and notch < top - 2:
-                notch = top - 2                # never crawl: at least 1200 kW when slow
+                ahead = min(x[-1], x[i] + driver.lookahead_m)
+                grade = float(route.slope_between(x[i], ahead)) if ahead > x[i] else 0.0
+                force = params.mass_kg * params.g_mps2 * (mu + grade) \
+                    + 0.5 * params.rho_kgm3 * cd * params.area_m2 * target * target
+                p_need = force * target + 0.5 * params.mass_kg * (target * target - v * v) / driver.adjust_s
+                notch = int(np.rint(p_need / (levels[1] * 1000.0))) + int(rng.integers(-1, 2))
+                hold_left = new_hold()
+            elif v < target - correct:
+                notch += 1                     # falling well short of the wish: one notch up
+            elif v > target + correct:
+                notch -= 1
+            notch = int(np.clip(notch, 0, top))
+            if v > seg_limit[i] - 0.5 * margin and v >= v_prev and notch > 0:
+                notch -= 1                     # close to the limit and gaining: ease off
+            if v < 0.5 * target and notch < top - 2:
+                notch = top - 2                # never crawl: at least 1200 kW when far too slow
             p_kw = float(levels[notch])
             hold_left -= 1
         sl = slice(int(rs.point_edge[i]), int(rs.point_edge[i + 1]))
         fin = simulate_steps_final(v, p_kw * 1000.0, st.ds_m[sl], st.dh_m[sl], rs.vmax_mps[sl], params.mass_kg,
                                    mu + a_brake / params.g_mps2, cd, params.area_m2, params.v_floor_mps,
                                    params.g_mps2, params.rho_kgm3)
-        v = float(fin.v_mps[0])
+        v_prev, v = v, float(fin.v_mps[0])
         v_true[i + 1] = v
         power_kw[i] = p_kw
         braking[i] = a_brake > 0
@@ -759,6 +859,7 @@ def synthesize_recording(route, mu: float, cd: float, *, seed: int = 0, noise_mp
         "true_params": {"mu": float(mu), "cd": float(cd), "mass_kg": params.mass_kg, "area_m2": params.area_m2},
         "seed": int(seed), "noise_mps": float(noise_mps), "n_points": int(n),
         "n_braking_segments": int(braking[:-1].sum()),
+        "braking_decel_mps2": {str(int(k)): round(float(decel[k]), 6) for k in np.flatnonzero(braking[:-1])},
         "v0_mps": float(v_true[0]), "driver": dataclasses.asdict(driver),
         "braking_model": "extra deceleration a (m/s^2) simulated as friction mu + a/g, power off",
         "row_convention": "power_kw and braking of row i hold from point i to point i+1; last row unused",
@@ -776,7 +877,10 @@ def register_cli(subparsers) -> None:
                               description=__doc__.splitlines()[0])
     p.add_argument("--recording", default=None, help=f"recording CSV (default {DEFAULT_RECORDING})")
     p.add_argument("--route", default=None, help="route file or folder (default: the default route)")
+    p.add_argument("--criterion", choices=("reset", "accumulated"), default="reset",
+                   help="error that picks the optimum (default: reset, the thesis's Eq. 18)")
     p.add_argument("--refine", action="store_true", help="continue from the grid optimum with scipy")
+    p.add_argument("--save", default=None, help="write the result with both error surfaces as JSON")
     p.add_argument("--figures", action="store_true", help="write figures/calibration_*.png")
     p.add_argument("--json", action="store_true", help="print JSON")
     p.set_defaults(func=_cli)
@@ -788,11 +892,14 @@ def _cli(args) -> int:
 
     route = default_route() if args.route is None else load_route(args.route)
     rec = load_recording(args.recording, route=route)
-    res = grid_search(route, rec)
+    res = grid_search(route, rec, criterion=args.criterion)
     out = res.summary()
     if args.refine:
-        ref = refine(route, rec, res)
-        out["refined"] = {"mu": ref.mu, "cd": ref.cd, "rmse_reset_mps": ref.rmse_mps, "nfev": ref.nfev}
+        ref = refine(route, rec, (res.mu, res.cd), mode=args.criterion)
+        out["refined"] = {"mu": ref.mu, "cd": ref.cd, f"rmse_{args.criterion}_mps": ref.rmse_mps,
+                          "nfev": ref.nfev, "success": ref.success}
+    if args.save:
+        out["saved"] = str(res.save(args.save))
     if args.figures:
         from .plots.calibration import write_figures
 

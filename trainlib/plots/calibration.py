@@ -30,21 +30,22 @@ def plot_error_surface(result, path=None, truth=None):
     """Heat maps of the reset- and accumulated-mode errors over the grid (log colour scale).
 
     Marks each mode's optimum, the true pair (``truth`` or the recording's metadata)
-    and the thesis's published pair.  Returns the figure; saves a PNG when ``path``.
+    and the thesis's published pair; a third panel shows both errors along C_d at
+    each mode's optimal mu (how sharply each mode determines C_d).  Returns the figure; saves a PNG when ``path``.
     """
     plt = _pyplot()
     from matplotlib.colors import LogNorm
 
     truth = truth if truth is not None else result.truth()
     mu, cd = result.mu_grid, result.cd_grid
-    fig, axes = plt.subplots(1, 2, figsize=(12, 4.8), constrained_layout=True)
+    fig, axes = plt.subplots(1, 3, figsize=(17, 4.8), constrained_layout=True, width_ratios=(1, 1, 0.8))
     def grid_min(surf):
         i, j = np.unravel_index(int(np.argmin(surf)), surf.shape)
         return float(mu[i]), float(cd[j])
 
     panels = (("reset", result.surface_reset_mps, grid_min(result.surface_reset_mps)),
               ("accumulated", result.surface_accumulated_mps, grid_min(result.surface_accumulated_mps)))
-    for ax, (mode, surf, opt) in zip(axes, panels):
+    for ax, (mode, surf, opt) in zip(axes[:2], panels):
         im = ax.pcolormesh(cd, mu * 1e3, surf, shading="nearest", cmap="viridis",
                            norm=LogNorm(vmin=float(surf.min()), vmax=float(surf.max())))
         fig.colorbar(im, ax=ax, label="Eq. (18) error (m/s)")
@@ -60,6 +61,20 @@ def plot_error_surface(result, path=None, truth=None):
         title = "reset at every segment (Eq. 18)" if mode == "reset" else "accumulated along chains"
         ax.set_title(f"{title}, {result.n_scored} segments")
         ax.legend(loc="upper right", fontsize=8, framealpha=0.85)
+    # C_d profiles at each mode's optimal mu: how sharply each mode determines C_d
+    axp = axes[2]
+    for (mode, surf, opt), color in zip(panels, ("tab:blue", "tab:orange")):
+        i = int(np.argmin(np.abs(mu - opt[0])))
+        axp.plot(cd, surf[i] - surf[i].min(), marker=".", color=color,
+                 label=f"{mode}, mu = {opt[0]:.5f}")
+    if truth is not None:
+        axp.axvline(truth[1], color="red", lw=1, ls="--", label=f"true C_d {truth[1]:.2f}")
+    axp.set_xlabel("drag coefficient $C_d$")
+    axp.set_ylabel("error above its minimum (m/s)")
+    axp.set_yscale("symlog", linthresh=1e-3)
+    axp.set_ylim(bottom=0.0)
+    axp.set_title("C_d profile at the optimal mu")
+    axp.legend(fontsize=8)
     fig.suptitle(f"Grid search, {mu.size} x {cd.size} = {mu.size * cd.size} pairs, {result.grid_seconds:.2f} s")
     if path is not None:
         fig.savefig(path, dpi=120)
