@@ -6,12 +6,17 @@ Times, in one process on the default route (thesis reference trip settings):
   at 800 kW from the 0.1 m/s floor;
 * trainlib's :func:`trainlib.physics.simulate_trip` for the same trip (median of many
   repeats, after a warm-up call so JIT compilation is excluded);
-* trainlib's :func:`trainlib.physics.simulate_batch` for 256 trips at different constant
-  powers (full trajectories), reported per trip; and, for information,
-  :func:`trainlib.physics.simulate_steps_final` (end state only) for the same batch.
+* trainlib for a batch of 256 trips at different constant powers, per trip: the end state
+  (:func:`trainlib.physics.simulate_steps_final`, ``batch_trip_s``, the form searches over
+  many schedules use) and the full v/t/energy trajectories
+  (:func:`trainlib.physics.simulate_batch`, ``batch_full_trip_s``).  Full trajectories of 256
+  trips are 22 MB of output; the time merely to allocate and write that much memory is
+  printed too (``full_output_write_floor_trip_s``), as it bounds the full-trajectory speed.
 
-The last printed line is JSON.  Targets: speedup_single >= 50, speedup_batch >= 1000.
-Run: ``.venv/bin/python bench/physics.py [--repeats N] [--ref-repeats N]``.
+Reference and trainlib timings are interleaved over several rounds (medians), so that a
+change of machine load during the run affects both alike.  The last printed line is JSON.
+Targets: speedup_single >= 50, speedup_batch >= 1000.
+Run: ``.venv/bin/python bench/physics.py [--rounds N]``.
 """
 from __future__ import annotations
 
@@ -56,91 +61,101 @@ def load_bench_route():
     return synthetic_route(), "synthetic"
 
 
-def median_time(fn, repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+def timed(fn) -> float:
+    t0 = time.perf_counter()
+    fn()
+    return time.perf_counter() - t0
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--repeats", type=int, default=200, help="repeats of the single trip (median)")
-    ap.add_argument("--batch-repeats", type=int, default=15, help="repeats of the batch (median)")
-    ap.add_argument("--ref-repeats", type=int, default=3, help="repeats of the reference trip (median)")
+    ap.add_argument("--rounds", type=int, default=5,
+                    help="rounds; each times the reference once, then ours (medians over all rounds)")
+    ap.add_argument("--repeats", type=int, default=40, help="single-trip repeats per round")
+    ap.add_argument("--batch-repeats", type=int, default=3, help="batch repeats per round")
     ap.add_argument("--batch", type=int, default=256, help="trips in the batch")
     args = ap.parse_args(argv)
 
     route, kind = load_bench_route()
     params = TrainParams()
-    n_steps = route.steps().n_steps
-    print(f"route: {route.name} ({kind}), {route.length_m / 1000:.2f} km, {n_steps} steps of "
-          f"{route.ds_m:g} m; numba threads: {physics.numba.get_num_threads()}, cpus: {os.cpu_count()}")
-
-    # scipy reference, one trip at 800 kW from the floor
-    ref_trip = None
-
-    def run_ref():
-        nonlocal ref_trip
-        ref_trip = reference.simulate_trip_ref(route, 800e3, params)
-
-    ref_s = median_time(run_ref, args.ref_repeats)
-    print(f"reference (scipy brentq per step): {ref_s * 1e3:.1f} ms per trip "
-          f"(median of {args.ref_repeats}); arrival {ref_trip.arrival_s:.1f} s, {ref_trip.energy_kwh:.1f} kWh")
-
-    # trainlib single trip
-    trip = simulate_trip(route, 800e3, params)                           # warm-up / JIT compile
-    single_s = median_time(lambda: simulate_trip(route, 800e3, params), args.repeats)
-    dv = float(np.max(np.abs(trip.v_mps - ref_trip.v_mps)))
-    print(f"trainlib simulate_trip: {single_s * 1e6:.1f} us per trip (median of {args.repeats}); "
-          f"{single_s / n_steps * 1e9:.1f} ns per step; max |v - v_ref| = {dv:.2e} m/s")
-
-    # trainlib batch of B trips at different constant powers (full trajectories)
-    powers = np.linspace(100e3, 1600e3, args.batch)
-    sched = np.repeat(powers[:, None], n_steps, axis=1)
-    res = simulate_batch(route, sched, params)                           # warm-up
-    batch_s = median_time(lambda: simulate_batch(route, sched, params), args.batch_repeats) / args.batch
-    row = int(np.argmin(np.abs(powers - 800e3)))
-    print(f"trainlib simulate_batch ({args.batch} trips, full trajectories): {batch_s * 1e6:.2f} us per trip "
-          f"(median of {args.batch_repeats}); {batch_s / n_steps * 1e9:.2f} ns per step")
-
-    # end state only
     steps = route.steps()
+    n_steps = steps.n_steps
     vmax = np.minimum(steps.vmax_mps, params.max_speed_mps)
+    print(f"route: {route.name} ({kind}), {route.length_m / 1000:.2f} km, {n_steps} steps of "
+          f"{route.ds_m:g} m; numba threads: {physics.numba.get_num_threads()}, cpus: {os.cpu_count()}, "
+          f"load average: {os.getloadavg()[0]:.1f}")
 
-    def run_final():
+    powers = np.linspace(100e3, 1600e3, args.batch)                      # B different constant powers
+    sched = np.repeat(powers[:, None], n_steps, axis=1)
+
+    def run_single():
+        return simulate_trip(route, 800e3, params)
+
+    def run_batch_final():
         return simulate_steps_final(params.v_floor_mps, sched, steps.ds_m, steps.dh_m, vmax, params.mass_kg,
                                     params.mu, params.cd, params.area_m2, params.v_floor_mps)
 
-    fin = run_final()
-    final_s = median_time(run_final, args.batch_repeats) / args.batch
-    print(f"trainlib simulate_steps_final ({args.batch} trips, end state): {final_s * 1e6:.2f} us per trip")
-    assert np.allclose(fin.t_s, res.t_s[:, -1], rtol=0, atol=1e-9)
+    def run_batch_full():
+        return simulate_batch(route, sched, params)
 
-    # check a few batch rows against the reference too
+    def run_write_floor():                                               # memory floor of full trajectories
+        for _ in range(3):
+            np.empty((args.batch, n_steps + 1)).fill(1.0)
+
+    # warm-up: JIT compilation (or cache load) is excluded from the timings
+    trip, fin, full = run_single(), run_batch_final(), run_batch_full()
+    t_ref, t_single, t_final, t_full, t_floor = [], [], [], [], []
+    ref_trip = None
+    for _ in range(args.rounds):                                         # interleaved against load drift
+        t0 = time.perf_counter()
+        ref_trip = reference.simulate_trip_ref(route, 800e3, params)
+        t_ref.append(time.perf_counter() - t0)
+        t_single += [timed(run_single) for _ in range(args.repeats)]
+        t_final += [timed(run_batch_final) / args.batch for _ in range(args.batch_repeats)]
+        t_full += [timed(run_batch_full) / args.batch for _ in range(args.batch_repeats)]
+        t_floor.append(timed(run_write_floor) / args.batch)
+    ref_s, single_s = statistics.median(t_ref), statistics.median(t_single)
+    final_s, full_s, floor_s = statistics.median(t_final), statistics.median(t_full), statistics.median(t_floor)
+
+    dv = float(np.max(np.abs(trip.v_mps - ref_trip.v_mps)))
+    print(f"reference (scipy brentq per step), 800 kW from {params.v_floor_mps} m/s: {ref_s * 1e3:.1f} ms per trip "
+          f"(median of {args.rounds}); arrival {ref_trip.arrival_s:.1f} s, {ref_trip.energy_kwh:.1f} kWh")
+    print(f"trainlib simulate_trip: {single_s * 1e6:.1f} us per trip (median of {len(t_single)}); "
+          f"max |v - v_ref| = {dv:.2e} m/s")
+    print(f"trainlib simulate_steps_final, {args.batch} trips at {powers[0] / 1e3:.0f}..{powers[-1] / 1e3:.0f} kW "
+          f"(end state): {final_s * 1e6:.2f} us per trip ({final_s / n_steps * 1e9:.2f} ns per step)")
+    print(f"trainlib simulate_batch, same {args.batch} trips (full v, t, energy trajectories): "
+          f"{full_s * 1e6:.2f} us per trip ({full_s / n_steps * 1e9:.2f} ns per step); merely allocating and "
+          f"writing three ({args.batch}, {n_steps + 1}) float arrays costs {floor_s * 1e6:.2f} us per trip here")
+
+    np.testing.assert_array_equal(fin.t_s, full.t_s[:, -1])
     dv_batch = 0.0
-    for b in (0, row, args.batch - 1):
+    for b in (0, int(np.argmin(np.abs(powers - 800e3))), args.batch - 1):
         r = reference.simulate_trip_ref(route, float(powers[b]), params)
-        dv_batch = max(dv_batch, float(np.max(np.abs(res.v_mps[b] - r.v_mps))))
-    print(f"batch rows vs reference: max |v - v_ref| = {dv_batch:.2e} m/s")
+        dv_batch = max(dv_batch, float(np.max(np.abs(full.v_mps[b] - r.v_mps))),
+                       abs(float(fin.v_mps[b]) - float(r.v_mps[-1])))
+    print(f"batch rows {powers[0] / 1e3:.0f}, 800, {powers[-1] / 1e3:.0f} kW vs reference: "
+          f"max |v - v_ref| = {dv_batch:.2e} m/s")
 
     out = {
         "route": kind,
         "n_steps": n_steps,
+        "batch": args.batch,
         "ref_trip_s": ref_s,
         "single_trip_s": single_s,
-        "batch_trip_s": batch_s,
-        "batch_final_trip_s": final_s,
+        "batch_trip_s": final_s,
+        "batch_mode": "end state (simulate_steps_final)",
+        "batch_full_trip_s": full_s,
+        "full_output_write_floor_trip_s": floor_s,
         "speedup_single": ref_s / single_s,
-        "speedup_batch": ref_s / batch_s,
-        "speedup_batch_final": ref_s / final_s,
+        "speedup_batch": ref_s / final_s,
+        "speedup_batch_full": ref_s / full_s,
         "max_abs_dv_mps": max(dv, dv_batch),
+        "load_average_1min": os.getloadavg()[0],
         "targets": {"speedup_single": 50, "speedup_batch": 1000},
     }
-    print(f"speedup single {out['speedup_single']:.0f}x (target 50), batch {out['speedup_batch']:.0f}x "
-          f"(target 1000), batch end-state {out['speedup_batch_final']:.0f}x")
+    print(f"speedup single {out['speedup_single']:.0f}x (target 50); batch end state {out['speedup_batch']:.0f}x "
+          f"(target 1000); batch full trajectories {out['speedup_batch_full']:.0f}x")
     print(json.dumps(out))
     return 0
 

@@ -201,91 +201,367 @@ def exit_speed(v0_mps, power_w, ds_m, dh_m, vmax_mps, mass_kg, mu, cd, area_m2,
 
 
 # ---------------------------------------------------------------------------
-# Compiled batch kernel (the fast path)
+# Compiled batch kernels (the fast path)
 # ---------------------------------------------------------------------------
+# Per unit mass and multiplied by u = v0 + v1 > 0, the residual phi of the module
+# docstring becomes the cubic
+#
+#     F(u) = ((a u - v0) u + c) u - q,   a = 1/2 + k/m,  c = g (dh + mu dS_diag),  q = 2 P dS_diag / m,
+#
+# with F'' = 6 a u - 2 v0 > 0 for u > v0 (a > 1/2): F is convex there and has a
+# single root u* > v0 + v_floor unless the step stalls (F(v0 + v_floor) >= 0).
+# By convexity, Newton's method from any start in the convex region with F' > 0
+# lands at or above u* after one step and then decreases monotonically to u*;
+# no bracket bookkeeping is needed.  Along a trip the start repeats the previous
+# step's speed change, u = 2 v0 + (v0 - v_prev) (on the first step u = 2 v0, i.e.
+# v1 = v0, whose Newton step is the linearised step); below v0 + v_floor it is
+# raised to v0 + v_floor; if F' <= 0 there, the start is the upper bound of
+# :func:`exit_speed_bracket`.  The iteration stops when the predicted
+# remaining error F'' d^2 / (2 F') of the last Newton step d is below
+# _TOL_U_MPS.  A root above the speed limit is not needed: F(v0 + vmax) <= 0
+# means the exit speed truncates to vmax, detected before iterating.
+#
+# The batch kernel runs blocks of trips ("lanes") in lock-step with a
+# branch-free, SIMD-vectorised step: one Halley step from the same start, then
+# one Newton step; this certifies all but ~0.3 % of the steps of a real trip.
+# Lanes whose result is not certified (predicted error above the tolerance,
+# F' <= 0 at the start, a result below v0 + v_floor, or NaN) are redone by the
+# scalar solver, so both paths return the same root to ~1e-13 m/s.  Single
+# trips and small batches use the scalar solver directly (_serial_kernel).
 
-@numba.njit(cache=True, fastmath=False, inline="always")
+_TOL_U_MPS = 1e-13
+"""Predicted error of u = v0 + v1 after the last Newton step, m/s."""
+_MAX_ITER = 200
+_LANES_MAX = 64
+"""Most trips per block of the lane kernel."""
+_CHUNK_STEPS = 256
+"""Steps per chunk of the lane kernel (inputs and outputs are staged per chunk)."""
+_SERIAL_MAX_BATCH = 1
+"""Batches up to this size use the scalar kernel (single trips); larger ones the lane kernel."""
+_PARALLEL_MIN_WORK = 1 << 18
+"""Trip-steps (B * K) from which the lane kernel runs on several threads (~2 ms of work)."""
+_FASTMATH = {"contract"}
+"""Only FMA contraction (about 10 % faster; results within ~1e-13 m/s of the plain path).  No
+reassociation or no-NaN assumptions: the lane kernel relies on NaN comparisons being false."""
+
+
+@numba.njit(cache=True, error_model="numpy", fastmath=_FASTMATH, inline="always")
+def _solve_u(v0, a, c, q, v_floor, vmax, u_start):
+    """Root u = v0 + v1 of F (see above) by Newton from ``u_start`` (at least v0 + v_floor);
+    -1.0 if the step stalls; v0 + vmax if v1 >= vmax."""
+    uf = v0 + v_floor
+    if ((a * uf - v0) * uf + c) * uf - q >= 0.0:
+        return -1.0
+    ut = v0 + vmax
+    if ((a * ut - v0) * ut + c) * ut - q <= 0.0:
+        return ut
+    u = u_start
+    if not u > uf:
+        u = uf
+    f1 = (3.0 * a * u - 2.0 * v0) * u + c
+    if f1 <= 0.0:
+        arg = v0 * v0 + 2.0 * q / v0 - 2.0 * c
+        vh = math.sqrt(arg if arg > 0.0 else 0.0) + 1.0
+        if vh < v_floor + 1.0:
+            vh = v_floor + 1.0
+        u = v0 + vh
+        f1 = (3.0 * a * u - 2.0 * v0) * u + c
+    for _ in range(_MAX_ITER):
+        d = (((a * u - v0) * u + c) * u - q) / f1
+        u -= d
+        if d * d * (6.0 * a * (u + abs(d)) - 2.0 * v0) <= 2.0 * _TOL_U_MPS * f1:
+            break
+        f1 = (3.0 * a * u - 2.0 * v0) * u + c
+    return u
+
+
+@numba.njit(cache=True, error_model="numpy", fastmath=_FASTMATH, inline="always")
 def _exit_speed_scalar(v0, p, ds, dh, vmax, m, mu, cd, area, v_floor, g, rho):
+    """Exit speed and step time of one step (scalars): the compiled counterpart of :func:`exit_speed`."""
     ds_diag = math.sqrt(ds * ds + dh * dh)
     if ds_diag <= 0.0:
         return v0, 0.0
-    k = rho * cd * area * ds_diag / 8.0
-    c0 = m * g * (dh + mu * ds_diag) - 0.5 * m * v0 * v0
-    two_p_ds = 2.0 * p * ds_diag
-    lo = v_floor
-    u = v0 + lo
-    if c0 + 0.5 * m * lo * lo + k * u * u - two_p_ds / u >= 0.0:
-        v = v_floor  # stall: the floor speed (thesis 2.4)
-    else:
-        arg = v0 * v0 + 4.0 * p * ds_diag / (m * v0) - 2.0 * g * (dh + mu * ds_diag)
-        hi = math.sqrt(arg if arg > 0.0 else 0.0) + 1.0
-        if hi < lo + 1.0:
-            hi = lo + 1.0
-        v = v0
-        if v <= lo or v >= hi:
-            v = 0.5 * (lo + hi)
-        for _ in range(_NEWTON_MAX_ITER):
-            u = v0 + v
-            f = c0 + 0.5 * m * v * v + k * u * u - two_p_ds / u
-            if f < 0.0:
-                lo = v
-            else:
-                hi = v
-            v_new = v - f / (m * v + 2.0 * k * u + two_p_ds / (u * u))
-            if v_new <= lo or v_new >= hi:
-                v_new = 0.5 * (lo + hi)
-            if abs(v_new - v) < _NEWTON_TOL_MPS:
-                v = v_new
-                break
-            v = v_new
+    inv_m = 1.0 / m
+    u = _solve_u(v0, 0.5 + 0.125 * rho * cd * area * ds_diag * inv_m, g * (dh + mu * ds_diag),
+                 2.0 * p * ds_diag * inv_m, v_floor, vmax, 2.0 * v0)
+    v = v_floor if u < 0.0 else u - v0
     if v > vmax:
         v = vmax
     return v, 2.0 * ds_diag / (v0 + v)
 
 
-@numba.njit(cache=True, parallel=True)
-def _simulate_kernel(v0, power, ds, dh, vmax, mass, mu, cd, area, v_floor, g, rho,
-                     out_v, out_t, out_e):
-    n_batch, n_steps = power.shape
-    for b in numba.prange(n_batch):
+@numba.njit(cache=True, error_model="numpy", fastmath=_FASTMATH)
+def _serial_kernel(v0, power, ds, dh, vmax, mass, mu, cd, area, v_floor, g, rho, full,
+                   out_v, out_t, out_e, fin_v, fin_t, fin_e, fin_vmin):
+    """One trip after the other, scalar solver; inputs (1 or B, K); ``full`` fills out_* (B, K+1)."""
+    n_batch = v0.shape[0]
+    n_steps = power.shape[1]
+    for b in range(n_batch):
+        rp = b if power.shape[0] > 1 else 0
+        rs = b if ds.shape[0] > 1 else 0
+        rh = b if dh.shape[0] > 1 else 0
+        rv = b if vmax.shape[0] > 1 else 0
+        inv_m = 1.0 / mass[b]
+        air = 0.125 * rho * cd[b] * area[b] * inv_m
+        mu_b = mu[b]
         v = v0[b]
-        t = 0.0
-        e = 0.0
-        out_v[b, 0] = v
-        out_t[b, 0] = 0.0
-        out_e[b, 0] = 0.0
-        for j in range(n_steps):
-            p = power[b, j]
-            v, dt = _exit_speed_scalar(v, p, ds[b, j], dh[b, j], vmax[b, j], mass[b], mu[b], cd[b],
-                                       area[b], v_floor, g, rho)
-            t += dt
-            e += p * dt                                                   # Eq. (17)
-            out_v[b, j + 1] = v
-            out_t[b, j + 1] = t
-            out_e[b, j + 1] = e
-
-
-@numba.njit(cache=True, parallel=True)
-def _simulate_final_kernel(v0, power, ds, dh, vmax, mass, mu, cd, area, v_floor, g, rho,
-                           out_v, out_t, out_e, out_vmin):
-    n_batch, n_steps = power.shape
-    for b in numba.prange(n_batch):
-        v = v0[b]
+        v_prev = v
         t = 0.0
         e = 0.0
         vmin = v
+        if full:
+            out_v[b, 0] = v
+            out_t[b, 0] = 0.0
+            out_e[b, 0] = 0.0
         for j in range(n_steps):
-            p = power[b, j]
-            v, dt = _exit_speed_scalar(v, p, ds[b, j], dh[b, j], vmax[b, j], mass[b], mu[b], cd[b],
-                                       area[b], v_floor, g, rho)
-            t += dt
-            e += p * dt
-            if v < vmin:
-                vmin = v
-        out_v[b] = v
-        out_t[b] = t
-        out_e[b] = e
-        out_vmin[b] = vmin
+            p = power[rp, j]
+            dh_j = dh[rh, j]
+            ds_j = ds[rs, j]
+            dsd = math.sqrt(ds_j * ds_j + dh_j * dh_j)                   # Eq. (16)
+            if dsd > 0.0:
+                vm = vmax[rv, j]
+                # start: the previous step's speed change repeated (u = 2 v + (v - v_prev))
+                u = _solve_u(v, 0.5 + air * dsd, g * (dh_j + mu_b * dsd), 2.0 * p * dsd * inv_m, v_floor, vm,
+                             3.0 * v - v_prev)
+                v1 = v_floor if u < 0.0 else u - v
+                if v1 > vm:
+                    v1 = vm
+                dt = 2.0 * dsd / (v + v1)                                # Eq. (17)
+                v_prev = v
+                v = v1
+                t += dt
+                e += p * dt
+                if v < vmin:
+                    vmin = v
+            if full:
+                out_v[b, j + 1] = v
+                out_t[b, j + 1] = t
+                out_e[b, j + 1] = e
+        fin_v[b] = v
+        fin_t[b] = t
+        fin_e[b] = e
+        fin_vmin[b] = vmin
+
+
+@numba.njit(cache=True, error_model="numpy", fastmath=_FASTMATH)
+def _lane_block(blk, lanes, v0, power, ds, dh, vmax, mass, mu, cd, area, v_floor, g, rho, full,
+                out_v, out_t, out_e, fin_v, fin_t, fin_e, fin_vmin):
+    """Block ``blk`` of ``lanes`` trips in lock-step, SIMD over the trips of the block."""
+    n_batch = v0.shape[0]
+    n_steps = power.shape[1]
+    ch = _CHUNK_STEPS
+    shared_dsd = ds.shape[0] == 1 and dh.shape[0] == 1
+    b0 = blk * lanes
+    nl = min(lanes, n_batch - b0)
+    v_cur = np.empty(nl)
+    v_prev = np.empty(nl)
+    t_cur = np.zeros(nl)
+    e_cur = np.zeros(nl)
+    v_new = np.empty(nl)
+    t_new = np.empty(nl)
+    e_new = np.empty(nl)
+    inv_m = np.empty(nl)
+    air = np.empty(nl)
+    mu_l = np.empty(nl)
+    vmin = np.empty(nl)
+    redo = np.zeros(nl)
+    c_pw = np.empty((ch, nl))
+    c_dh = np.empty((ch, nl))
+    c_dsd = np.empty((ch, nl))
+    c_vm = np.empty((ch, nl))
+    c_v = np.empty((ch, nl))
+    c_t = np.empty((ch, nl))
+    c_e = np.empty((ch, nl))
+    for l in range(nl):
+        b = b0 + l
+        v_cur[l] = v0[b]
+        v_prev[l] = v0[b]
+        vmin[l] = v0[b]
+        inv_m[l] = 1.0 / mass[b]
+        air[l] = 0.125 * rho * cd[b] * area[b] * inv_m[l]
+        mu_l[l] = mu[b]
+        if full:
+            out_v[b, 0] = v0[b]
+            out_t[b, 0] = 0.0
+            out_e[b, 0] = 0.0
+    for j0 in range(0, n_steps, ch):
+        nc = min(ch, n_steps - j0)
+        # stage the chunk's inputs as (step, lane): shared rows broadcast along the lanes,
+        # per-trip rows read contiguously trip by trip
+        if shared_dsd:
+            for jj in range(nc):
+                x = ds[0, j0 + jj]
+                y = dh[0, j0 + jj]
+                s = math.sqrt(x * x + y * y)                         # Eq. (16)
+                for l in range(nl):
+                    c_dsd[jj, l] = s
+                    c_dh[jj, l] = y
+        else:
+            for l in range(nl):
+                rs = b0 + l if ds.shape[0] > 1 else 0
+                rh = b0 + l if dh.shape[0] > 1 else 0
+                for jj in range(nc):
+                    x = ds[rs, j0 + jj]
+                    y = dh[rh, j0 + jj]
+                    c_dh[jj, l] = y
+                    c_dsd[jj, l] = math.sqrt(x * x + y * y)
+        if power.shape[0] == 1:
+            for jj in range(nc):
+                x = power[0, j0 + jj]
+                for l in range(nl):
+                    c_pw[jj, l] = x
+        else:
+            for l in range(nl):
+                for jj in range(nc):
+                    c_pw[jj, l] = power[b0 + l, j0 + jj]
+        if vmax.shape[0] == 1:
+            for jj in range(nc):
+                x = vmax[0, j0 + jj]
+                for l in range(nl):
+                    c_vm[jj, l] = x
+        else:
+            for l in range(nl):
+                for jj in range(nc):
+                    c_vm[jj, l] = vmax[b0 + l, j0 + jj]
+        for jj in range(nc):
+            # branch-free step of all lanes (SIMD-vectorised by LLVM)
+            for l in range(nl):
+                v = v_cur[l]
+                dsd = c_dsd[jj, l]
+                p = c_pw[jj, l]
+                vm = c_vm[jj, l]
+                a = 0.5 + air[l] * dsd
+                c = g * (c_dh[jj, l] + mu_l[l] * dsd)
+                q = 2.0 * p * dsd * inv_m[l]
+                uf = v + v_floor
+                stall = ((a * uf - v) * uf + c) * uf - q >= 0.0
+                ut = v + vm
+                trunc = ((a * ut - v) * ut + c) * ut - q <= 0.0
+                u = 3.0 * v - v_prev[l]                  # repeat the previous step's speed change
+                u = u if u > uf else uf
+                f = ((a * u - v) * u + c) * u - q
+                f1 = (3.0 * a * u - 2.0 * v) * u + c
+                good = f1 > 0.0
+                u -= 2.0 * f * f1 / (2.0 * f1 * f1 - f * (6.0 * a * u - 2.0 * v))   # one Halley step
+                f1 = (3.0 * a * u - 2.0 * v) * u + c
+                d = (((a * u - v) * u + c) * u - q) / f1                        # one Newton step
+                u -= d
+                conv = good & (u > uf) & (d * d * (6.0 * a * (u + abs(d)) - 2.0 * v)
+                                          <= 2.0 * _TOL_U_MPS * f1)
+                v1 = v_floor if stall else (vm if trunc else u - v)
+                v1 = v1 if v1 < vm else vm
+                v1 = v1 if dsd > 0.0 else v
+                redo[l] = 0.0 if (stall | trunc | conv | (dsd <= 0.0)) else 1.0
+                dt = 2.0 * dsd / (v + v1)                                    # Eq. (17)
+                t = t_cur[l] + dt
+                e = e_cur[l] + p * dt
+                v_new[l] = v1
+                t_new[l] = t
+                e_new[l] = e
+                c_v[jj, l] = v1
+                c_t[jj, l] = t
+                c_e[jj, l] = e
+            # lanes the fixed iteration did not certify: the scalar solver (rare)
+            for l in range(nl):
+                if redo[l] != 0.0:
+                    v = v_cur[l]
+                    dsd = c_dsd[jj, l]
+                    p = c_pw[jj, l]
+                    vm = c_vm[jj, l]
+                    u = _solve_u(v, 0.5 + air[l] * dsd, g * (c_dh[jj, l] + mu_l[l] * dsd),
+                                 2.0 * p * dsd * inv_m[l], v_floor, vm, 2.0 * v)
+                    v1 = v_floor if u < 0.0 else u - v
+                    if v1 > vm:
+                        v1 = vm
+                    dt = 2.0 * dsd / (v + v1)
+                    v_new[l] = v1
+                    t_new[l] = t_cur[l] + dt
+                    e_new[l] = e_cur[l] + p * dt
+                    c_v[jj, l] = v1
+                    c_t[jj, l] = t_new[l]
+                    c_e[jj, l] = e_new[l]
+            if not full:
+                for l in range(nl):
+                    x = v_new[l]
+                    vmin[l] = x if x < vmin[l] else vmin[l]
+            v_prev, v_cur, v_new = v_cur, v_new, v_prev
+            t_cur, t_new = t_new, t_cur
+            e_cur, e_new = e_new, e_cur
+        if full:                                     # write the chunk out, each trip's row contiguously
+            for l in range(nl):
+                b = b0 + l
+                m = vmin[l]
+                for jj in range(nc):
+                    x = c_v[jj, l]
+                    if x < m:
+                        m = x
+                    out_v[b, j0 + jj + 1] = x
+                    out_t[b, j0 + jj + 1] = c_t[jj, l]
+                    out_e[b, j0 + jj + 1] = c_e[jj, l]
+                vmin[l] = m
+    for l in range(nl):
+        b = b0 + l
+        fin_v[b] = v_cur[l]
+        fin_t[b] = t_cur[l]
+        fin_e[b] = e_cur[l]
+        fin_vmin[b] = vmin[l]
+
+
+@numba.njit(cache=True, error_model="numpy", fastmath=_FASTMATH, parallel=True)
+def _lanes_kernel(v0, power, ds, dh, vmax, mass, mu, cd, area, v_floor, g, rho, lanes, full,
+                  out_v, out_t, out_e, fin_v, fin_t, fin_e, fin_vmin):
+    """Blocks of ``lanes`` trips, in parallel over the blocks."""
+    n_blocks = (v0.shape[0] + lanes - 1) // lanes
+    for blk in numba.prange(n_blocks):
+        _lane_block(blk, lanes, v0, power, ds, dh, vmax, mass, mu, cd, area, v_floor, g, rho, full,
+                    out_v, out_t, out_e, fin_v, fin_t, fin_e, fin_vmin)
+
+
+@numba.njit(cache=True, error_model="numpy", fastmath=_FASTMATH)
+def _lanes_kernel_serial(v0, power, ds, dh, vmax, mass, mu, cd, area, v_floor, g, rho, lanes, full,
+                         out_v, out_t, out_e, fin_v, fin_t, fin_e, fin_vmin):
+    """Blocks of ``lanes`` trips, one after the other in the calling thread."""
+    n_blocks = (v0.shape[0] + lanes - 1) // lanes
+    for blk in range(n_blocks):
+        _lane_block(blk, lanes, v0, power, ds, dh, vmax, mass, mu, cd, area, v_floor, g, rho, full,
+                    out_v, out_t, out_e, fin_v, fin_t, fin_e, fin_vmin)
+
+
+def _lane_width(n_batch: int, threads: int) -> int:
+    """Trips per block: enough blocks for every thread, at most _LANES_MAX trips each."""
+    return int(min(_LANES_MAX, max(1, -(-n_batch // max(1, threads)))))
+
+
+def _call_kernel(args, v_floor, g, rho, full, out, fin):
+    """Dispatch: scalar kernel for tiny batches; lane kernel, threaded only for big batches.
+
+    A parallel region costs little on an idle machine but up to a scheduler time slice
+    (~10 ms) when the cores are busy with other processes, so only work of at least
+    _PARALLEL_MIN_WORK trip-steps uses the threads.
+    """
+    n_batch, n_steps = args[0].shape[0], args[1].shape[1]
+    threads = numba.get_num_threads()
+    if n_batch <= _SERIAL_MAX_BATCH:
+        _serial_kernel(*args, v_floor, g, rho, full, *out, *fin)
+    elif threads > 1 and n_batch * n_steps >= _PARALLEL_MIN_WORK and n_batch >= 2 * threads:
+        _lanes_kernel(*args, v_floor, g, rho, _lane_width(n_batch, threads), full, *out, *fin)
+    else:
+        _lanes_kernel_serial(*args, v_floor, g, rho, _lane_width(n_batch, 1), full, *out, *fin)
+
+
+def _simulate_kernel(v0, power, ds, dh, vmax, mass, mu, cd, area, v_floor, g, rho, out_v, out_t, out_e):
+    """Fill out_v, out_t, out_e (B, K+1) for inputs from :func:`_prepare` (serial or lane kernel)."""
+    fin = tuple(np.empty(v0.shape[0]) for _ in range(4))
+    _call_kernel((v0, power, ds, dh, vmax, mass, mu, cd, area), v_floor, g, rho, True,
+                 (out_v, out_t, out_e), fin)
+
+
+def _simulate_final_kernel(v0, power, ds, dh, vmax, mass, mu, cd, area, v_floor, g, rho,
+                           out_v, out_t, out_e, out_vmin):
+    """Fill the end state (B,) for inputs from :func:`_prepare` (serial or lane kernel)."""
+    dummy = np.empty((1, 1))
+    _call_kernel((v0, power, ds, dh, vmax, mass, mu, cd, area), v_floor, g, rho, False,
+                 (dummy, dummy, dummy), (out_v, out_t, out_e, out_vmin))
 
 
 @dataclass(frozen=True, eq=False)
@@ -308,7 +584,17 @@ class FinalState:
     """Lowest speed reached over the steps (exit speeds and the start speed)."""
 
 
+def _c_writable(a: np.ndarray, shape) -> np.ndarray:
+    """``a`` broadcast to ``shape`` as a C-contiguous, writable float array (one compiled kernel type)."""
+    if a.shape != tuple(shape):
+        a = np.broadcast_to(a, shape)
+    a = np.ascontiguousarray(a, dtype=float)
+    return a if a.flags.writeable else a.copy()
+
+
 def _prepare(v0_mps, power_w, ds_m, dh_m, vmax_mps, mass_kg, mu, cd, area_m2):
+    """Validate and shape the inputs: v0 and train parameters (B,); power (B, K) (callers read B and
+    K from it); ds, dh and vmax (1, K) when shared by all trips (not copied B times) or (B, K)."""
     power = np.asarray(power_w, float)
     ds = np.asarray(ds_m, float)
     dh = np.asarray(dh_m, float)
@@ -323,21 +609,29 @@ def _prepare(v0_mps, power_w, ds_m, dh_m, vmax_mps, mass_kg, mu, cd, area_m2):
     (n_batch,) = batch_shape
     full = (n_batch, n_steps)
 
-    def mat(a, name):
+    def mat(a, name, shared_ok=True):
         a = np.atleast_1d(a)
+        if a.ndim == 1:
+            a = a[None, :]
+        rows = 1 if shared_ok and a.ndim == 2 and a.shape[0] == 1 else n_batch
         try:
-            return np.ascontiguousarray(np.broadcast_to(a if a.ndim == 2 else a[None, :], full))
+            return _c_writable(a, (rows, n_steps))
         except ValueError as exc:
             raise ValueError(f"{name} of shape {a.shape} does not broadcast to (B, K) = {full}") from exc
 
     out = (
-        np.ascontiguousarray(np.broadcast_to(v0, (n_batch,))),
-        mat(power, "power_w"), mat(ds, "ds_m"), mat(dh, "dh_m"), mat(vmax, "vmax_mps"),
-        *(np.ascontiguousarray(np.broadcast_to(p, (n_batch,))) for p in per),
+        _c_writable(v0, (n_batch,)),
+        mat(power, "power_w", shared_ok=False), mat(ds, "ds_m"), mat(dh, "dh_m"), mat(vmax, "vmax_mps"),
+        *(_c_writable(p, (n_batch,)) for p in per),
     )
     if np.any(out[0] <= 0) or not np.all(np.isfinite(out[0])):
         raise ValueError("start speed v0_mps must be positive and finite")
-    if np.any(out[1] < 0) or np.any(out[2] < 0) or np.any(out[4] <= 0):
+    lows = {}
+    for name, arr in zip(("power_w", "ds_m", "dh_m", "vmax_mps", "mass_kg", "mu", "cd", "area_m2"), out[1:]):
+        lows[name] = arr.min() if arr.size else 0.0                      # one pass; NaN propagates
+        if np.isnan(lows[name]):
+            raise ValueError(f"{name} contains NaN")
+    if lows["power_w"] < 0 or lows["ds_m"] < 0 or (out[4].size and lows["vmax_mps"] <= 0):
         raise ValueError("power_w and ds_m must be >= 0 and vmax_mps > 0")
     return out
 
