@@ -173,3 +173,10 @@ def test_cli_segment_json(capsys):
     assert out["n_segments"] == b.size - 1 == out["counts"]["segments"]
     assert math.isclose(b[-1], out["length_m"])
     assert np.all(np.diff(b[:-1]) == 6000.0)
+
+
+def test_segmentation_plot(tmp_path, synth):
+    from trainlib.plots.segmentation import plot_segmentation
+
+    p = plot_segmentation(segment(synth, "combined"), tmp_path / "s.png")
+    assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

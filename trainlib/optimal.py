@@ -5,47 +5,58 @@ physics of :mod:`trainlib.physics` (thesis Eq. 10), a start speed v0, the train'
 Choose one level per segment, minimise the engine energy E (Eq. 17) subject to the arrival time
 T <= t_max (and, optionally, T >= t_min, e.g. 0.9 t_max, the thesis's goal window).
 
-Method (label-setting search with exact simulation, Lagrangian bounds and dominance):
+Method (Lagrangian DP for bounds and an incumbent, then a label search with exact simulation):
 
-1. *Speed-grid tables.*  For every segment i, grid speed v_g (``n_speed`` points from the floor
-   to the train's maximum) and level p, the exact segment transition (exit speed, time, energy)
-   from one batch of the compiled kernel.
+1. *Speed-grid tables.*  For every segment i, grid speed v_g (``n_speed`` = 481 points from the
+   floor to the train's maximum) and level p, the exact segment transition (exit speed, time,
+   energy): one kernel batch per segment.
 2. *Lagrangian relaxation.*  For multipliers lambda (W = J/s) a backward DP over the tables,
    ``V_i(v) = min_p [dE + lambda dt + V_{i+1}(v')]`` with V linear in v between grid points,
-   gives the cost-to-go of ``E + lambda T``; the greedy forward policy gives a trip time T(lambda)
-   that decreases with lambda.  Bisection on lambda brackets T(lambda) = t_max.  The schedule on
-   the feasible side, fully re-simulated, is the incumbent (an upper bound).  Its
-   ``V_0(v0) - lambda t_max`` is the Lagrangian lower bound (exact Lagrangian duality up to the
-   speed-grid interpolation).  A pure Lagrangian DP only reaches points on the convex hull of the
-   energy-time trade-off, hence step 3.
-3. *Exact search.*  Forward over the segments keep labels (v, t, E, back-pointer): every label is
+   is the cost-to-go of ``E + lambda T``.  A log-spaced sweep and a bisection on lambda (greedy
+   policy on the tables) bracket T(lambda) = t_max; the greedy schedules of ``n_candidates``
+   lambdas near the bracket are simulated exactly in one batch and the least-energy one that
+   arrives in time is the incumbent (an upper bound).  ``max_lambda [V_0(v0) - lambda t_max]`` is
+   the Lagrangian lower bound; it is exact duality only up to the speed-grid interpolation of V
+   (on the default route it is within ~0.01 kWh; it can overshoot the optimum by that much).
+   A Lagrangian DP alone only reaches points on the convex hull of the energy-time trade-off
+   (the duality gap is real: up to ~1 % on small hilly instances), hence step 3.
+3. *Label search.*  Forward over the segments keep labels (v, t, E, back-pointer): every label is
    a real partial schedule whose state comes from exact simulation of its segments from its exact
-   speed (no rounding to a grid).  Each label is expanded by all levels in one kernel batch.
-   A new label is dropped when
+   speed (no rounding to a grid).  Each boundary's labels are expanded by all levels in one kernel
+   batch.  A new label is dropped when
 
    * it cannot arrive in time even at full power: ``t + T_fast(v) > t_max + feas_slack_s``
-     (T_fast from the full-power table);
+     (T_fast interpolated from the full-power table, 5 s slack);
    * its Lagrangian bound exceeds the incumbent:
-     ``E + V_{i+1}(v) - lambda (t_max - t) > E_inc (1 + prune_slack_rel)``
-     (valid for every completion arriving by t_max, for any lambda >= 0);
+     ``E + max_lambda [V_{i+1}(v) - lambda (t_max - t)] > E_inc (1 + prune_slack_rel)``
+     (a valid bound for every completion arriving by t_max, up to the interpolation of V);
    * it is dominated: another label at the same boundary has speed >= v, time <= t and energy
      <= E.  This is exact because the step map is monotone in the entry speed at speeds above
-     ``v_mono`` (``d phi / d v0 < 0`` in Eq. 10, see :func:`monotone_speed_mps`): a faster
-     entry gives a pointwise faster trajectory, a shorter time and less energy (E = sum P dt)
-     for every completion.  Labels below ``v_mono`` (standing start, stalls) are never dropped by
-     dominance.  (With ``t_min`` set, arriving earlier is not always better, so a label only
-     dominates within the same 1 s bucket of elapsed time.)
+     ``v_mono`` (``d phi / d v0 < 0`` in Eq. 10, see :func:`monotone_speed_mps`, ~4.5 m/s): a
+     faster entry gives a pointwise faster trajectory, a shorter time and less energy
+     (E = sum P dt) for every completion, as long as the slower trajectory stays above v_mono.
+     Labels below ``v_mono`` (standing start, stalls) are never dropped by dominance.
+   * *the goal window* (``t_min``): the plain problem is solved first; if its optimum arrives at
+     or after t_min it is the window optimum (exact).  Otherwise the window is searched with
+     dominance only inside ``bucket_time_s`` buckets of elapsed time (arriving earlier is then not
+     always better), which is weaker: expect up to ~0.2 % above the optimum for windows of seconds.
+   * *discretisation*: labels in the same (``bucket_speed_mps`` = 0.05 m/s, ``bucket_time_s`` = 1 s)
+     bucket are merged, keeping the least E, the least t and the least E + lambda t of the bucket.
+     Setting both to 0 turns merging off (pure dominance: exhaustive up to the bound prunings).
 
-   The answer is the least-energy label at the destination with t_min <= T <= t_max, and its
-   schedule is re-simulated in one full trip (the reported energy and time are the re-simulated
-   ones).  Exactness: the search is exhaustive except for the two bound-based prunings, which use
-   the grid-interpolated V and T_fast with slacks (defaults: 0.2 % of the energy and 5 s); the
-   tests compare with brute-force enumeration, and refining ``n_speed``/the slacks leaves the
-   energy unchanged.
+4. *Local repair.*  :func:`local_improve` (one level up/down, or one down and a nearby one up;
+   each round one exact batch) polishes the best schedule found.
+
+The reported energy and time are always those of a full re-simulation of the returned schedule,
+which never loses to the incumbent.  What is exact: with merging off, the search enumerates every
+non-dominated schedule that the bounds cannot exclude; the tests match brute-force enumeration of
+all 9^5 (and 5^7, with a moving start and the goal window) schedules to 1e-9.  With the default
+merging the result is exact up to the (0.05 m/s, 1 s) buckets; on the default route refining to
+961 speed points and (0.02 m/s, 0.5 s) buckets changes the energy by ~0.0004 % (bench/optimal.py),
+and the gap to the Lagrangian lower bound is ~0.03 kWh (0.001 %).
 """
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass, field
 
@@ -59,20 +70,27 @@ from .physics import TrainParams, Trip, simulate_steps_final, simulate_trip
 class SolverConfig:
     """Discretisation and pruning settings of :func:`solve` (serialise beside results)."""
 
-    n_speed: int = 241
+    n_speed: int = 481
     """Speed-grid points for the bound tables (floor .. train maximum)."""
     n_lambda: int = 40
     """Multipliers in the initial log-spaced lambda sweep."""
     bisect_iter: int = 30
-    """Bisection steps on lambda."""
-    prune_slack_rel: float = 2e-3
+    """Bisection steps on lambda (greedy policy on the tables)."""
+    n_candidates: int = 48
+    """Lambdas near the bracket whose greedy schedules are simulated exactly (incumbent)."""
+    prune_slack_rel: float = 1e-5
     """Relative slack on the incumbent energy before a label is cut by its Lagrangian bound."""
     feas_slack_s: float = 5.0
     """Seconds of slack on the full-power reachability test."""
     dominance: bool = True
     """Drop dominated labels (speed >=, time <=, energy <=) above v_mono."""
-    max_labels: int = 400_000
-    """Hard cap on labels at one boundary (ValueError if exceeded)."""
+    bucket_speed_mps: float = 0.05
+    """Labels within one (speed, time) bucket are merged (the least E, t and E + lambda t kept): speed width."""
+    bucket_time_s: float = 1.0
+    """Time width of the merge buckets (0 in both: no merging, pure dominance)."""
+    label_budget: int = 8000
+    """Labels kept at one boundary: beyond it that boundary's buckets are doubled until it fits
+    (the largest factor is reported as ``coarsen_max``; 1 means the stated buckets held)."""
 
     def to_dict(self) -> dict:
         return dict(self.__dict__)
@@ -286,52 +304,71 @@ class Problem:
             v, T, E = nv[rows, k], T + nt[rows, k], E + ne[rows, k]
         return levels, T, E
 
+    def sweep(self):
+        """Log-spaced lambdas (0 and 1e-3..1e3 P_max), their V (n+1, Lam, G) and table-greedy T (cached)."""
+        if getattr(self, "_sweep", None) is None:
+            p_max = self.levels_w.max()
+            lams = np.concatenate([[0.0], np.geomspace(1e-3 * p_max, 1e3 * p_max, self.config.n_lambda - 1)])
+            V = self.backward(lams)
+            _, T, _ = self.greedy(V, lams)
+            self._sweep = (lams, V, T)
+        return self._sweep
+
+    def simulate_many(self, levels_idx):
+        """Exact full trips of many schedules (B, n) of level indices in one batch: FinalState (B,)."""
+        lv = np.atleast_2d(np.asarray(levels_idx))
+        pw = self.levels_w[lv][:, self.steps.segment_index]
+        p = self.params
+        self.n_simulated += pw.size
+        return simulate_steps_final(self.v0, pw, self.steps.ds_m, self.steps.dh_m, self.vmax, self.mass,
+                                    p.mu, p.cd, p.area_m2, p.v_floor_mps, p.g_mps2, p.rho_kgm3)
+
     def simulate(self, levels_idx) -> Trip:
         """Full re-simulation of one schedule of level indices (n,)."""
         return simulate_trip(self.route, self.levels_w[np.asarray(levels_idx)], self.params, self.v0,
                              boundaries_m=self.boundaries_m, mass_kg=self.mass)
 
 
-def _lagrange(problem: Problem, t_max_s: float, t_min_s: float | None):
-    """Bracket T(lambda) = t_max; return lambda, V, the incumbent (levels, E, T) and the lower bound."""
+def _lagrange(problem: Problem, t_max_s: float, t_min_s: float | None, t_check_s: float | None = None):
+    """Lagrangian step (module doc step 2).
+
+    The log-spaced lambda sweep and a bisection, both with the greedy policy on the tables (no
+    kernel calls), bracket T(lambda) = t_max.  The greedy schedules of ``n_candidates`` lambdas
+    around the bracket are then simulated exactly in one batch; the least-energy one that arrives
+    in time is the incumbent.  Returns lambda, the bound tables V for a set of lambdas, the
+    incumbent (levels, E_J, T_s) and the Lagrangian lower bound in J.  ``t_check_s`` (default
+    t_max_s) is the latest arrival an incumbent may have (used to aim inside a goal window).
+    """
     cfg = problem.config
-    p_max = problem.levels_w.max()
-    lams = np.concatenate([[0.0], np.geomspace(1e-3 * p_max, 1e3 * p_max, cfg.n_lambda - 1)])
-    V = problem.backward(lams)
-    lv, T, _ = problem.greedy(V, lams)
-    ok = np.flatnonzero(T <= t_max_s)
-    if ok.size == 0:
-        return None
-    hi = int(ok[0])
-    if hi == 0:
-        lam_lo = lam_hi = 0.0
-    else:
-        lam_lo, lam_hi = lams[hi - 1], lams[hi]
-        for _ in range(cfg.bisect_iter):
-            mid = 0.5 * (lam_lo + lam_hi)
-            Vm = problem.backward([mid])
-            _, Tm, _ = problem.greedy(Vm, [mid])
-            lam_lo, lam_hi = (lam_lo, mid) if Tm[0] <= t_max_s else (mid, lam_hi)
-    # incumbent: the feasible-side greedy schedule, fully re-simulated; raise lambda until feasible
-    incumbent = None
-    lam = lam_hi
-    for _ in range(60):
-        Vl = problem.backward([lam])
-        lv, _, _ = problem.greedy(Vl, [lam])
-        trip = problem.simulate(lv[0])
-        if trip.arrival_s <= t_max_s and (t_min_s is None or trip.arrival_s >= t_min_s):
-            incumbent = (lv[0], float(trip.energy_j[-1]), trip.arrival_s)
-            break
-        if trip.arrival_s > t_max_s:
-            lam = lam * 1.05 + 1.0
-        else:
-            break
-    V_bound = problem.backward([lam_hi])[:, 0, :]
-    lower = float(problem.interp(V_bound[0], problem.v0) - lam_hi * t_max_s)
-    return {"lambda": lam_hi, "lambda_lo": lam_lo, "V": V_bound, "incumbent": incumbent, "lower_j": lower}
+    t_check_s = t_max_s if t_check_s is None else t_check_s
+    lams, V_sweep, T_sweep = problem.sweep()
+    ok = np.flatnonzero(T_sweep <= t_max_s)
+    hi = int(ok[0]) if ok.size else lams.size - 1
+    lam_lo, lam_hi = (lams[hi - 1] if hi > 0 else 0.0), lams[hi]
+    for _ in range(cfg.bisect_iter if hi > 0 else 0):
+        mid = 0.5 * (lam_lo + lam_hi)
+        _, Tm, _ = problem.greedy(problem.backward([mid]), [mid])
+        lam_lo, lam_hi = (lam_lo, mid) if Tm[0] <= t_max_s else (mid, lam_hi)
+    local = np.unique(np.concatenate([[lam_lo, lam_hi], lam_hi * np.geomspace(0.85, 1.5, cfg.n_candidates)]))
+    V_local = problem.backward(local)
+    lev, _, _ = problem.greedy(V_local, local)
+    lev = np.unique(lev, axis=0)
+    fin = problem.simulate_many(lev)
+    ok = fin.t_s <= t_check_s
+    if t_min_s is not None:
+        ok &= fin.t_s >= t_min_s
+    best = None
+    if ok.any():
+        j = int(np.flatnonzero(ok)[np.argmin(fin.energy_j[ok])])
+        best = (lev[j], float(fin.energy_j[j]), float(fin.t_s[j]))
+    lam_set = np.concatenate([lams, local])
+    V_bound = np.concatenate([V_sweep, V_local], axis=1)                          # (n+1, Lam, G)
+    lower = float(np.max(problem.interp(V_bound[0], problem.v0) - lam_set * t_max_s))
+    return {"lambda": lam_hi, "lambda_lo": lam_lo, "lambdas": lam_set, "V": V_bound,
+            "incumbent": best, "lower_j": lower, "candidates": int(lev.shape[0])}
 
 
-def _search(problem: Problem, t_max_s, t_min_s, lam, V, e_inc, progress=True):
+def _search(problem: Problem, t_max_s, t_min_s, lam, V, e_inc, lam_star=0.0, progress=True):
     """Label-setting search (module doc step 3). Returns (levels_idx, E, T, stats) or None."""
     from tqdm.auto import tqdm
 
@@ -343,7 +380,8 @@ def _search(problem: Problem, t_max_s, t_min_s, lam, V, e_inc, progress=True):
     e = np.zeros(1)
     parents, levels = [], []
     counts = []
-    t_bucket = 1.0 if t_min_s is not None else 0.0
+    t_bucket = max(cfg.bucket_time_s, 1e-9) if t_min_s is not None else 0.0
+    coarsen = 1.0
     for i in tqdm(range(problem.n), desc="optimum", disable=None if progress else True, leave=False):
         nv, nt, ne, _ = problem.transition(i, v)
         nt = nt + t[:, None]
@@ -352,14 +390,30 @@ def _search(problem: Problem, t_max_s, t_min_s, lam, V, e_inc, progress=True):
         lev = np.tile(np.arange(problem.n_levels), v.size)
         nv, nt, ne = nv.ravel(), nt.ravel(), ne.ravel()
         keep = nt + problem.interp(Tf[i + 1], nv) <= t_max_s + cfg.feas_slack_s
-        if lam is not None and np.isfinite(e_cut):
-            lb = ne + problem.interp(V[i + 1], nv) - lam * (t_max_s - nt)
-            keep &= lb <= e_cut
         idx = np.flatnonzero(keep)
+        if lam is not None and np.isfinite(e_cut) and idx.size:
+            # convex-hull (Lagrangian) bound, the best over the lambda set, for each label
+            lb = np.full(idx.size, -np.inf)
+            for c in range(0, idx.size, 20000):
+                sl = idx[c:c + 20000]
+                vals = problem.interp(V[i + 1], nv[sl]) - lam[:, None] * (t_max_s - nt[sl])[None, :]
+                lb[c:c + 20000] = ne[sl] + vals.max(axis=0)
+            idx = idx[lb <= e_cut]
         if cfg.dominance and idx.size > 1:
             idx = idx[_pareto_keep(nv[idx], nt[idx], ne[idx], problem.v_mono, t_bucket)]
-        if idx.size > cfg.max_labels:
-            raise ValueError(f"optimal.solve: {idx.size} labels at boundary {i + 1} exceed max_labels={cfg.max_labels}")
+        dv, dt, factor = cfg.bucket_speed_mps, cfg.bucket_time_s, 1.0
+        merged = idx
+        while True:
+            if (dv > 0 or dt > 0) and idx.size > 1:
+                merged = _merge_buckets(idx, nv, nt, ne, dv, dt, lam_star)
+            if merged.size <= cfg.label_budget:
+                break
+            # too many labels: coarsen the buckets of this boundary (reported in the result)
+            factor *= 2.0
+            dv = 2.0 * dv if dv > 0 else 0.05
+            dt = 2.0 * dt if dt > 0 else 1.0
+        idx = merged
+        coarsen = max(coarsen, factor)
         if idx.size == 0:
             return None
         v, t, e = nv[idx], nt[idx], ne[idx]
@@ -376,17 +430,73 @@ def _search(problem: Problem, t_max_s, t_min_s, lam, V, e_inc, progress=True):
     for i in range(problem.n - 1, -1, -1):
         sched[i] = levels[i][j]
         j = parents[i][j]
-    return sched, counts
+    return sched, counts, coarsen
+
+
+def _merge_buckets(idx, nv, nt, ne, dv, dt, lam_star):
+    """Labels ``idx`` merged by (speed, time) buckets: per bucket keep least E, least t, least E + lam* t."""
+    kv = np.floor(nv[idx] / dv) if dv > 0 else nv[idx]
+    kt = np.floor(nt[idx] / dt) if dt > 0 else nt[idx]
+    keep_b = np.zeros(idx.size, bool)
+    for score in (ne[idx], nt[idx], ne[idx] + lam_star * nt[idx]):
+        o = np.lexsort((score, kt, kv))
+        first = np.ones(o.size, bool)
+        first[1:] = (kv[o][1:] != kv[o][:-1]) | (kt[o][1:] != kt[o][:-1])
+        keep_b[o[first]] = True
+    return idx[keep_b]
+
+
+def local_improve(problem: Problem, levels_idx, t_max_s: float, t_min_s: float | None = None,
+                  max_rounds: int = 10, window: int = 8):
+    """Steepest-descent repair of a feasible schedule by exact full re-simulation.
+
+    Moves: one segment one level up or down; one segment down and another (at most ``window``
+    segments away) up.  All moves of a round are simulated in one batch; the feasible move with
+    the largest energy saving is taken, until none saves energy.  Returns (levels, E_J, T_s, rounds).
+    """
+    lv = np.asarray(levels_idx, dtype=np.int64).copy()
+    n, L = problem.n, problem.n_levels
+    f0 = problem.simulate_many(lv)
+    e_best, t_best = float(f0.energy_j[0]), float(f0.t_s[0])
+    ii, jj = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
+    near = (ii != jj) & (np.abs(ii - jj) <= window)
+    pi, pj = ii[near], jj[near]
+    rounds = 0
+    for rounds in range(1, max_rounds + 1):
+        cand = []
+        for d in (-1, 1):
+            c = np.repeat(lv[None], n, axis=0)
+            c[np.arange(n), np.arange(n)] += d
+            cand.append(c)
+        c = np.repeat(lv[None], pi.size, axis=0)
+        c[np.arange(pi.size), pi] -= 1
+        c[np.arange(pi.size), pj] += 1
+        cand.append(c)
+        cand = np.concatenate(cand)
+        cand = cand[np.all((cand >= 0) & (cand < L), axis=1)]
+        if cand.size == 0:
+            break
+        f = problem.simulate_many(cand)
+        ok = (f.t_s <= t_max_s) & (f.energy_j < e_best * (1 - 1e-12))
+        if t_min_s is not None:
+            ok &= f.t_s >= t_min_s
+        if not ok.any():
+            break
+        j = int(np.flatnonzero(ok)[np.argmin(f.energy_j[ok])])
+        lv, e_best, t_best = cand[j], float(f.energy_j[j]), float(f.t_s[j])
+    return lv, e_best, t_best, rounds
 
 
 def solve(route, boundaries_m, params: TrainParams | None = None, t_max_s: float = 15000.0,
           v0_mps: float | None = None, t_min_s: float | None = None, mass_kg: float | None = None,
           config: SolverConfig | None = None, problem: Problem | None = None,
-          progress: bool = True) -> OptimalResult:
+          search: bool = True, improve: bool = True, progress: bool = True) -> OptimalResult:
     """Least-energy schedule, one level per segment, arriving by ``t_max_s`` (module doc).
 
-    Raises ``ValueError`` if not even full power arrives by ``t_max_s`` (or nothing fits the
-    window [t_min_s, t_max_s]).  Pass a prepared :class:`Problem` to reuse its tables.
+    ``search=False`` skips the label search (the best exactly feasible Lagrangian schedule,
+    with the lower bound beside it); ``improve`` then runs :func:`local_improve` on the result.  Raises ``ValueError`` if not even full power
+    arrives by ``t_max_s`` (or nothing fits the window [t_min_s, t_max_s]).  Pass a prepared
+    :class:`Problem` to reuse its tables.
     """
     t0 = time.perf_counter()
     if not (np.isfinite(t_max_s) and t_max_s > 0):
@@ -395,39 +505,60 @@ def solve(route, boundaries_m, params: TrainParams | None = None, t_max_s: float
         raise ValueError(f"optimal.solve: t_min_s must lie in [0, t_max_s), got {t_min_s}")
     if problem is None:
         problem = Problem(route, boundaries_m, params, v0_mps, mass_kg, config)
+    if t_min_s is not None:
+        # the window problem is the plain one plus T >= t_min: if the plain optimum already
+        # arrives inside the window it is the window optimum too (a relaxation's optimum that is
+        # feasible is optimal); only otherwise search the window itself
+        plain = solve(route, boundaries_m, params, t_max_s, v0_mps, None, mass_kg, config, problem,
+                      search, improve, progress)
+        if plain.arrival_s >= t_min_s:
+            meta = dict(plain.meta, t_min_s=t_min_s, window_active=False)
+            return OptimalResult(plain.levels_kw, plain.energy_kwh, plain.arrival_s, plain.boundaries_m,
+                                 time.perf_counter() - t0, plain.trip, plain.lower_bound_kwh, meta)
     sims0 = problem.n_simulated
-    lag = _lagrange(problem, t_max_s, t_min_s)
     fast = problem.simulate(np.full(problem.n, problem.n_levels - 1))
-    if lag is None and fast.arrival_s > t_max_s:
-        raise ValueError(f"optimal.solve: even full power arrives at {fast.arrival_s:.1f} s > t_max_s={t_max_s}")
     if fast.arrival_s > t_max_s:
         raise ValueError(f"optimal.solve: even full power arrives at {fast.arrival_s:.1f} s > t_max_s={t_max_s}")
-    inc = lag["incumbent"] if lag else None
-    e_inc = inc[1] if inc else np.inf
-    found = _search(problem, t_max_s, t_min_s, lag["lambda"] if lag else None,
-                    lag["V"] if lag else None, e_inc, progress)
+    lag = _lagrange(problem, t_max_s, t_min_s)
+    inc = lag["incumbent"]
+    if inc is None and t_min_s is not None:          # aim the Lagrangian step inside the window
+        for target in np.linspace(t_min_s, t_max_s, 6)[1:-1][::-1]:
+            inc = _lagrange(problem, float(target), t_min_s, t_max_s)["incumbent"]
+            if inc is not None:
+                break
+    if inc is None and fast.arrival_s <= t_max_s and (t_min_s is None or fast.arrival_s >= t_min_s):
+        inc = (np.full(problem.n, problem.n_levels - 1), float(fast.energy_j[-1]), fast.arrival_s)
+    t_lag = time.perf_counter() - t0
+    found = None
+    if search:
+        found = _search(problem, t_max_s, t_min_s, lag["lambdas"], lag["V"],
+                        inc[1] if inc else np.inf, lag["lambda"], progress)
     if found is None:
         if inc is None:
             raise ValueError(f"optimal.solve: no schedule arrives within [{t_min_s}, {t_max_s}] s")
-        sched, counts = inc[0], []
+        sched, counts, coarsen = inc[0], [], 1.0
     else:
-        sched, counts = found
+        sched, counts, coarsen = found
+    rounds = 0
+    if improve:
+        f = problem.simulate_many(sched)
+        if f.t_s[0] <= t_max_s and (t_min_s is None or f.t_s[0] >= t_min_s):
+            sched, _, _, rounds = local_improve(problem, sched, t_max_s, t_min_s)
     trip = problem.simulate(sched)
-    if inc is not None and (trip.energy_j[-1] > inc[1] or trip.arrival_s > t_max_s):
+    late = trip.arrival_s > t_max_s or (t_min_s is not None and trip.arrival_s < t_min_s)
+    if inc is not None and (trip.energy_j[-1] > inc[1] or late):
         sched = inc[0]                                   # never worse than the feasible incumbent
         trip = problem.simulate(sched)
     trip = Trip(**{**trip.__dict__, "t_max_s": t_max_s})
     levels_kw = np.asarray(problem.params.power_levels_kw)[sched]
-    meta = {"n_segments": problem.n, "t_max_s": t_max_s, "t_min_s": t_min_s,
+    meta = {"n_segments": problem.n, "t_max_s": t_max_s, "t_min_s": t_min_s, "searched": bool(search),
             "labels_max": max(counts) if counts else 0, "labels_total": int(sum(counts)),
-            "lambda_w": lag["lambda"] if lag else None,
-            "incumbent_kwh": (inc[1] / 3.6e6) if inc else None,
-            "step_evaluations": int(problem.n_simulated - sims0), "v_mono_mps": problem.v_mono,
-            "config": problem.config.to_dict()}
-    lower = lag["lower_j"] / 3.6e6 if lag else float("nan")
+            "improve_rounds": rounds, "coarsen_max": coarsen, "window_active": t_min_s is not None, "lambda_w": lag["lambda"], "incumbent_kwh": (inc[1] / 3.6e6) if inc else None,
+            "lagrange_seconds": t_lag, "step_evaluations": int(problem.n_simulated - sims0),
+            "v_mono_mps": problem.v_mono, "config": problem.config.to_dict()}
     return OptimalResult(levels_kw=levels_kw, energy_kwh=trip.energy_kwh, arrival_s=trip.arrival_s,
                          boundaries_m=problem.boundaries_m, seconds=time.perf_counter() - t0, trip=trip,
-                         lower_bound_kwh=lower, meta=meta)
+                         lower_bound_kwh=lag["lower_j"] / 3.6e6, meta=meta)
 
 
 def brute_force(route, boundaries_m, params: TrainParams | None = None, t_max_s: float = 15000.0,
@@ -465,10 +596,12 @@ def brute_force(route, boundaries_m, params: TrainParams | None = None, t_max_s:
 
 def tradeoff_curve(route, boundaries_m, params: TrainParams | None = None, t_max_s: float = 15000.0,
                    n_points: int = 24, t_hi_factor: float = 1.2, v0_mps: float | None = None,
-                   mass_kg: float | None = None, config: SolverConfig | None = None, progress: bool = True) -> dict:
+                   mass_kg: float | None = None, config: SolverConfig | None = None, search: bool = False,
+                   progress: bool = True) -> dict:
     """Least energy for arrival targets from the fastest trip (full power) to ``t_hi_factor * t_max``.
 
-    Each point is :func:`solve` for that target (tables shared).  Returns arrays ``target_s``,
+    Each point is :func:`solve` for that target (tables shared); ``search=False`` (default) keeps
+    the Lagrangian schedules, each with its lower bound, so the gap to the optimum is reported.  Returns arrays ``target_s``,
     ``arrival_s``, ``energy_kwh``, ``lower_bound_kwh`` and the seconds taken.
     """
     from tqdm.auto import tqdm
@@ -480,7 +613,8 @@ def tradeoff_curve(route, boundaries_m, params: TrainParams | None = None, t_max
     targets[0] = fast.arrival_s + 1e-6
     out = {"target_s": [], "arrival_s": [], "energy_kwh": [], "lower_bound_kwh": [], "levels_kw": []}
     for T in tqdm(targets, desc="trade-off", disable=None if progress else True):
-        r = solve(route, problem.boundaries_m, problem.params, float(T), problem=problem, progress=False)
+        r = solve(route, problem.boundaries_m, problem.params, float(T), problem=problem, search=search,
+                  progress=False)
         out["target_s"].append(float(T))
         out["arrival_s"].append(r.arrival_s)
         out["energy_kwh"].append(r.energy_kwh)

@@ -324,7 +324,7 @@ def synthetic_route(length_m: float = 180_450.0, seed: int = 0, sigma_m: float |
 
     Elevation: 120 m plus a sum of sines (wavelengths 9-40 km, amplitudes 3-15 m) and seeded
     N(0, 1 m) noise on 100 m samples, smoothed like a DEM profile.  Zones: 60 km/h at both ends
-    and around three stations, 80 km/h in two stretches.
+    and around three stations, 80 km/h in two stretches (zones beyond a shorter ``length_m`` dropped).
     """
     rng = np.random.default_rng(seed)
     x = np.arange(0.0, length_m, 100.0)
@@ -333,7 +333,10 @@ def synthetic_route(length_m: float = 180_450.0, seed: int = 0, sigma_m: float |
          + 4.0 * np.sin(2 * np.pi * x / 9_000.0 + 2.0) + rng.normal(0.0, 1.0, x.size))
     zones = (SpeedZone(0.0, 2500.0, 60.0), SpeedZone(40_000.0, 43_000.0, 60.0),
              SpeedZone(70_000.0, 82_000.0, 80.0), SpeedZone(101_000.0, 104_500.0, 50.0),
-             SpeedZone(130_000.0, 139_000.0, 80.0), SpeedZone(178_000.0, length_m, 60.0))
+             SpeedZone(130_000.0, 139_000.0, 80.0), SpeedZone(length_m - 2450.0, length_m, 60.0))
+    # shorter routes keep the zones that start inside them (cut at the end)
+    zones = tuple(SpeedZone(z.start_m, min(z.end_m, length_m), z.limit_kmh) for z in zones
+                  if 0.0 <= z.start_m < length_m - 1.0 and z.end_m > z.start_m)
     raw = RawRoute("synthetic", f"trainlib.segmentation.synthetic_route(seed={seed})", x, h, zones=zones)
     return build_route(raw, sigma_m=sigma_m)
 
