@@ -12,6 +12,9 @@ Times, in one process on the default route (thesis reference trip settings):
   (:func:`trainlib.physics.simulate_batch`, ``batch_full_trip_s``).  Full trajectories of 256
   trips are 22 MB of output; the time merely to allocate and write that much memory is
   printed too (``full_output_write_floor_trip_s``), as it bounds the full-trajectory speed.
+  Full trajectories run single-threaded unless the batch is huge
+  (``physics._PARALLEL_FULL_FACTOR``); the same batch forced onto the threaded lane kernel is
+  timed too (``batch_full_threaded_trip_s``), to keep that choice checked.
 
 Reference and trainlib timings are interleaved over several rounds (medians), so that a
 change of machine load during the run affects both alike.  The last printed line is JSON.
@@ -98,13 +101,21 @@ def main(argv=None) -> int:
     def run_batch_full():
         return simulate_batch(route, sched, params)
 
+    def run_batch_full_threaded():                                       # the same, forced onto the threads
+        factor = physics._PARALLEL_FULL_FACTOR
+        physics._PARALLEL_FULL_FACTOR = 1
+        try:
+            return simulate_batch(route, sched, params)
+        finally:
+            physics._PARALLEL_FULL_FACTOR = factor
+
     def run_write_floor():                                               # memory floor of full trajectories
         for _ in range(3):
             np.empty((args.batch, n_steps + 1)).fill(1.0)
 
     # warm-up: JIT compilation (or cache load) is excluded from the timings
-    trip, fin, full = run_single(), run_batch_final(), run_batch_full()
-    t_ref, t_single, t_final, t_full, t_floor = [], [], [], [], []
+    trip, fin, full, full_thr = run_single(), run_batch_final(), run_batch_full(), run_batch_full_threaded()
+    t_ref, t_single, t_final, t_full, t_full_thr, t_floor = [], [], [], [], [], []
     ref_trip = None
     for _ in range(args.rounds):                                         # interleaved against load drift
         t0 = time.perf_counter()
@@ -113,9 +124,11 @@ def main(argv=None) -> int:
         t_single += [timed(run_single) for _ in range(args.repeats)]
         t_final += [timed(run_batch_final) / args.batch for _ in range(args.batch_repeats)]
         t_full += [timed(run_batch_full) / args.batch for _ in range(args.batch_repeats)]
+        t_full_thr += [timed(run_batch_full_threaded) / args.batch for _ in range(args.batch_repeats)]
         t_floor.append(timed(run_write_floor) / args.batch)
     ref_s, single_s = statistics.median(t_ref), statistics.median(t_single)
     final_s, full_s, floor_s = statistics.median(t_final), statistics.median(t_full), statistics.median(t_floor)
+    full_thr_s = statistics.median(t_full_thr)
 
     dv = float(np.max(np.abs(trip.v_mps - ref_trip.v_mps)))
     print(f"reference (scipy brentq per step), 800 kW from {params.v_floor_mps} m/s: {ref_s * 1e3:.1f} ms per trip "
@@ -127,8 +140,12 @@ def main(argv=None) -> int:
     print(f"trainlib simulate_batch, same {args.batch} trips (full v, t, energy trajectories): "
           f"{full_s * 1e6:.2f} us per trip ({full_s / n_steps * 1e9:.2f} ns per step); merely allocating and "
           f"writing three ({args.batch}, {n_steps + 1}) float arrays costs {floor_s * 1e6:.2f} us per trip here")
+    print(f"  the same on the threaded lane kernel ({physics.numba.get_num_threads()} threads): "
+          f"{full_thr_s * 1e6:.2f} us per trip")
 
     np.testing.assert_array_equal(fin.t_s, full.t_s[:, -1])
+    for a, b in ((full.v_mps, full_thr.v_mps), (full.t_s, full_thr.t_s), (full.energy_j, full_thr.energy_j)):
+        np.testing.assert_array_equal(a, b)
     dv_batch = 0.0
     for b in (0, int(np.argmin(np.abs(powers - 800e3))), args.batch - 1):
         r = reference.simulate_trip_ref(route, float(powers[b]), params)
@@ -146,6 +163,7 @@ def main(argv=None) -> int:
         "batch_trip_s": final_s,
         "batch_mode": "end state (simulate_steps_final)",
         "batch_full_trip_s": full_s,
+        "batch_full_threaded_trip_s": full_thr_s,
         "full_output_write_floor_trip_s": floor_s,
         "speedup_single": ref_s / single_s,
         "speedup_batch": ref_s / final_s,

@@ -240,6 +240,12 @@ _SERIAL_MAX_BATCH = 1
 """Batches up to this size use the scalar kernel (single trips); larger ones the lane kernel."""
 _PARALLEL_MIN_WORK = 1 << 18
 """Trip-steps (B * K) from which the lane kernel runs on several threads (~2 ms of work)."""
+_PARALLEL_FULL_FACTOR = 64
+"""Full trajectories use the threads only from this many times _PARALLEL_MIN_WORK (~17 M trip-steps).
+Writing the (B, K+1) rows out is ~40 % of a full run's CPU time and gains nothing from threads: on the
+shared 2-core machine (load ~4) the threaded full run of 256 default-route trips took 1.5x the wall time
+of the single-threaded one (94 vs 61 us per trip; 93 vs 81 at 1024 trips), the end state 1.15x (49 vs
+42).  Much of the loss is libgomp spin-waiting (OMP_WAIT_POLICY=passive: 66 vs 57 us full)."""
 _FASTMATH = {"contract"}
 """Only FMA contraction (about 10 % faster; results within ~1e-13 m/s of the plain path).  No
 reassociation or no-NaN assumptions: the lane kernel relies on NaN comparisons being false."""
@@ -537,13 +543,15 @@ def _call_kernel(args, v_floor, g, rho, full, out, fin):
 
     A parallel region costs little on an idle machine but up to a scheduler time slice
     (~10 ms) when the cores are busy with other processes, so only work of at least
-    _PARALLEL_MIN_WORK trip-steps uses the threads.
+    _PARALLEL_MIN_WORK trip-steps (times _PARALLEL_FULL_FACTOR for full trajectories) uses
+    the threads.
     """
     n_batch, n_steps = args[0].shape[0], args[1].shape[1]
     threads = numba.get_num_threads()
+    min_work = _PARALLEL_MIN_WORK * (_PARALLEL_FULL_FACTOR if full else 1)
     if n_batch <= _SERIAL_MAX_BATCH:
         _serial_kernel(*args, v_floor, g, rho, full, *out, *fin)
-    elif threads > 1 and n_batch * n_steps >= _PARALLEL_MIN_WORK and n_batch >= 2 * threads:
+    elif threads > 1 and n_batch * n_steps >= min_work and n_batch >= 2 * threads:
         _lanes_kernel(*args, v_floor, g, rho, _lane_width(n_batch, threads), full, *out, *fin)
     else:
         _lanes_kernel_serial(*args, v_floor, g, rho, _lane_width(n_batch, 1), full, *out, *fin)
