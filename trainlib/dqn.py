@@ -95,14 +95,15 @@ def learn_step(policy: QNetwork, target: QNetwork, optimizer: torch.optim.Optimi
     """
     obs, actions, rewards, next_obs, dones = batch
     with torch.no_grad():
-        q_next = target(next_obs).max(dim=1).values
+        q_next = target(next_obs).amax(dim=1)
         td_target = rewards + gamma * (1.0 - dones) * q_next                  # thesis Eq. (26)
     q = policy(obs).gather(1, actions[:, None]).squeeze(1)
-    loss = huber(q - td_target)                                                # thesis Eqs. (27)-(29)
+    # thesis Eqs. (27)-(29): torch's fused huber_loss with delta 1 equals huber(q - td_target) (tested)
+    loss = nn.functional.huber_loss(q, td_target, delta=1.0)
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
     optimizer.step()
-    return float(loss.detach())
+    return loss.item()
 
 
 @torch.no_grad()

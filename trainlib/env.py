@@ -47,7 +47,6 @@ import math
 from dataclasses import dataclass
 
 import gymnasium as gym
-import numba
 import numpy as np
 from gymnasium import spaces
 
@@ -196,8 +195,10 @@ class TrainPowerEnv(gym.Env):
         else:
             low += [-np.inf] * n_look
             high += [np.inf] * n_look
-        self.observation_space = spaces.Box(np.array(low, np.float32), np.array(high, np.float32),
-                                            dtype=np.float32)
+        big = float(np.finfo(np.float32).max)        # "unbounded" without infinities in the Box
+        low = np.clip(np.array(low, float), -big, big).astype(np.float32)
+        high = np.clip(np.array(high, float), -big, big).astype(np.float32)
+        self.observation_space = spaces.Box(low, high, dtype=np.float32)
         self.obs_dim = n_state + n_look
         self._episode = None
 
@@ -304,15 +305,9 @@ class TrainPowerEnv(gym.Env):
         steps = ep["steps"]
         sl = steps.segment(i)
         power_w = float(self.power_levels_w[int(action)])
-        # one trip: run the compiled kernel on this thread only (waking the parallel pool for a batch
-        # of one costs 1-3 ms on a busy 2-core machine, ten times the simulation itself)
-        n_threads = numba.get_num_threads()
-        numba.set_num_threads(1)
-        try:
-            res = simulate_steps(self._v, power_w, steps.ds_m[sl], steps.dh_m[sl], ep["vmax"][sl], ep["mass_kg"],
-                                 p.mu, p.cd, p.area_m2, p.v_floor_mps, p.g_mps2, p.rho_kgm3)
-        finally:
-            numba.set_num_threads(n_threads)
+        # a batch of one runs the serial kernel (physics._SERIAL_MAX_BATCH): no thread-pool wake-up
+        res = simulate_steps(self._v, power_w, steps.ds_m[sl], steps.dh_m[sl], ep["vmax"][sl], ep["mass_kg"],
+                             p.mu, p.cd, p.area_m2, p.v_floor_mps, p.g_mps2, p.rho_kgm3)
         v_exit = res.v_mps[0]
         seg_time_s = float(res.t_s[0, -1])
         seg_energy_j = float(res.energy_j[0, -1])

@@ -60,20 +60,31 @@ def plot_learning_curves(history: dict, path, reference: dict | None = None, tit
 
 
 def plot_trip_profile(trip, path, boundaries_m=None, t_max_s: float = 15000.0, title: str = "",
-                      tolerance: float = 0.1) -> Path:
-    """Trip profile like thesis Fig. 21: time with the +-10 % schedule band, power, speed, height.
+                      tolerance: float = 0.1, route=None) -> Path:
+    """Trip profile like thesis Figs. 21, 40: time with the +-10 % schedule band, power, speed, height.
 
-    Uses :func:`trainlib.plots.trip.plot_trip` when that module provides it.
+    Uses :func:`trainlib.plots.trip.plot_trip` (thesis Fig. 14 layout) when that module exists;
+    otherwise draws one panel with twin axes.
     """
     try:
         from .trip import plot_trip  # default-route helper's figure, if present
     except ImportError:
         plot_trip = None
     if plot_trip is not None:
-        try:
-            return Path(plot_trip(trip, path, title=title))
-        except TypeError:
-            pass
+        import matplotlib.pyplot as plt
+
+        fig = plot_trip(trip, route=route, path=None, title=title, t_max_s=t_max_s)
+        ax = fig.axes[0]                                    # the time panel: add the schedule band
+        xk = np.asarray(trip.x_m, float)
+        sched = t_max_s * xk / xk[-1]
+        ax.fill_between(xk / 1000.0, (1 - tolerance) * sched, (1 + tolerance) * sched, color="C0", alpha=0.12,
+                        label=f"schedule band +-{100 * tolerance:.0f} %")
+        ax.legend(fontsize=8, loc="upper left")
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fig.savefig(path, dpi=120)
+        plt.close(fig)
+        return path
     from . import use_agg_if_headless
 
     use_agg_if_headless()

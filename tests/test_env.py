@@ -1,0 +1,222 @@
+"""TrainPowerEnv: Gymnasium API, reward terms against hand computation, encodings, randomisation."""
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+from trainlib.env import ENV_ID, SLOPE_SCALE, EnvConfig, TrainPowerEnv
+from trainlib.physics import TrainParams
+from trainlib.route import RawRoute, SpeedZone, build_route
+
+
+def flat_route(length_m=3000.0, limit_kmh=18.0, zones=()):
+    x = np.array([0.0, length_m])
+    return build_route(RawRoute("flat", "test", x, np.zeros(2), zones=zones, default_limit_kmh=limit_kmh),
+                       sigma_m=None)
+
+
+def ramp_route(length_m=20000.0, grade=0.002, zones=()):
+    x = np.linspace(0.0, length_m, 5)
+    return build_route(RawRoute("ramp", "test", x, grade * x, zones=zones), sigma_m=None)
+
+
+def hilly_route():
+    x = np.linspace(0.0, 20000.0, 81)
+    return build_route(RawRoute("hills", "test", x, 20.0 * np.sin(x / 3000.0),
+                                zones=(SpeedZone(5000.0, 7000.0, 40.0),)), sigma_m=None)
+
+
+B3 = np.array([0.0, 1000.0, 2000.0, 3000.0])
+# Speed pinned at 5 m/s: the floor equals the 18 km/h limit, so every 50 m step takes exactly
+# 2 * 50 / (5 + 5) = 10 s whatever the power, and a 1000 m segment 200 s.
+PINNED = TrainParams(v_floor_mps=5.0)
+
+
+def run(env, actions, **reset_kw):
+    env.reset(seed=0, **reset_kw)
+    out = []
+    for a in actions:
+        out.append(env.step(a))
+    return out
+
+
+@pytest.mark.parametrize("state", ["raw", "regularised"])
+@pytest.mark.parametrize("lookahead", ["none", "discrete", "fractional", "metadata"])
+def test_check_env_passes(state, lookahead):
+    env = TrainPowerEnv(hilly_route(), EnvConfig(t_max_s=1500.0, state=state, lookahead=lookahead,
+                                                 boundary_noise_m=5.0, mass_sigma=0.05),
+                        boundaries_m=np.arange(0.0, 20001.0, 4000.0))
+    check_env(env, skip_render_check=True)
+    assert env.action_space == gym.spaces.Discrete(9)
+    assert env.observation_space.dtype == np.float32
+
+
+def test_registered_id_makes_the_env():
+    env = gym.make(ENV_ID, route=flat_route(), config=EnvConfig(t_max_s=660.0), boundaries_m=B3)
+    obs, _ = env.reset(seed=1)
+    assert obs.shape == (4,)
+    env.close()
+
+
+def test_punctual_reward_by_hand():
+    """Pinned speed: t_spent = 200 s per segment; expected speeds from (L - S) / (t_max - t)."""
+    env = TrainPowerEnv(flat_route(), EnvConfig(t_max_s=660.0), PINNED, boundaries_m=B3)
+    steps = run(env, [4, 0, 8])
+    v_exp = [3000 / 660, 2000 / 460, 1000 / 260]
+    want_base = [0.5 * (1 - abs(1 - 200.0 / (1000.0 / v))) for v in v_exp]
+    for (obs, r, term, trunc, info), base, v in zip(steps, want_base, v_exp):
+        assert info["segment_time_s"] == pytest.approx(200.0, rel=1e-12)
+        assert info["expected_speed_mps"] == pytest.approx(v, rel=1e-12)
+        assert info["r_base"] == pytest.approx(base, rel=1e-12)
+        assert not (info["not_on_schedule"] or info["already_late"] or info["speed_violated"])
+    # schedule band at x = 3000: [594, 726] s; arrival 600 s is also inside the goal window [594, 660]
+    assert steps[-1][2] and not steps[-1][3]
+    assert steps[-1][4]["target_time_achieved"]
+    total = sum(s[1] for s in steps)
+    assert total == pytest.approx(sum(want_base) / 3 + 1.0, rel=1e-12)
+
+
+def test_energy_reward_by_hand():
+    env = TrainPowerEnv(flat_route(), EnvConfig(t_max_s=660.0, reward="energy"), PINNED, boundaries_m=B3)
+    steps = run(env, [4, 0, 8])
+    e_max_seg = 1.6e6 * 660.0 / 3                                  # E_max S_seg / S_total
+    for (obs, r, term, trunc, info), p_w in zip(steps, [8e5, 0.0, 1.6e6]):
+        assert info["segment_energy_j"] == pytest.approx(p_w * 200.0, rel=1e-12)   # E = P t
+        assert info["r_base"] == pytest.approx(1 - p_w * 200.0 / e_max_seg, rel=1e-12)
+    assert sum(s[1] for s in steps) == pytest.approx(
+        (1 - 1.6e8 / e_max_seg + 1 + 1 - 3.2e8 / e_max_seg) / 3 + 1.0, rel=1e-12)
+    assert steps[-1][4]["energy_j"] == pytest.approx((8e5 + 1.6e6) * 200.0, rel=1e-12)
+
+
+def test_schedule_and_late_punishments_by_hand():
+    """t_max 500 s: expected speed clipped to v_max = 5 m/s; off the band every segment, late at the end."""
+    env = TrainPowerEnv(flat_route(), EnvConfig(t_max_s=500.0), PINNED, boundaries_m=B3)
+    steps = run(env, [8, 8, 8])
+    flags = [(s[4]["not_on_schedule"], s[4]["already_late"], s[4]["speed_violated"]) for s in steps]
+    # segment ends: t = 200, 400, 600 s vs bands [150, 183], [300, 367], [450, 550]
+    assert flags == [(True, False, False), (True, False, False), (True, True, False)]
+    assert all(s[4]["expected_speed_mps"] == pytest.approx(5.0) for s in steps)
+    assert [s[4]["r_base"] for s in steps] == pytest.approx([0.5, 0.5, 0.5])
+    assert not steps[-1][4]["target_time_achieved"]
+    assert sum(s[1] for s in steps) == pytest.approx((0.3 + 0.3 - 0.1) / 3, rel=1e-12)
+
+
+def test_stall_gives_truncated_base_and_speed_punishment():
+    """0 kW from the 0.1 m/s floor on flat track: stalled, 500 s per 50 m step (analytic)."""
+    env = TrainPowerEnv(flat_route(), EnvConfig(t_max_s=660.0), TrainParams(), boundaries_m=B3)
+    env.reset(seed=0)
+    obs, r, term, trunc, info = env.step(0)
+    assert info["speed_mps"] == pytest.approx(0.1)
+    assert info["segment_time_s"] == pytest.approx(20 * 500.0, rel=1e-12)
+    assert info["r_base"] == -1.0                          # 0.5 (1 - |1 - 10000/220|) < -1, truncated
+    assert info["speed_violated"] and info["already_late"] and info["not_on_schedule"]
+    assert r == pytest.approx((-1.0 - 0.2 - 0.4 - 0.4) / 3, rel=1e-12)
+
+
+def test_early_arrival_gets_no_goal():
+    """Pinned trip arrives at 600 s; with t_max 700 s the window [630, 700] is missed (too early)."""
+    env = TrainPowerEnv(flat_route(), EnvConfig(t_max_s=700.0), PINNED, boundaries_m=B3)
+    steps = run(env, [8, 8, 8])
+    assert steps[-1][4]["time_s"] == pytest.approx(600.0)
+    assert not steps[-1][4]["target_time_achieved"] and steps[-1][4]["r_goal"] == 0.0
+
+
+def test_regularised_state_values():
+    env = TrainPowerEnv(flat_route(), EnvConfig(t_max_s=660.0), PINNED, boundaries_m=B3)
+    obs, _ = env.reset(seed=0)
+    assert obs == pytest.approx([0.0, 1.0, 0.0, 1.0])
+    obs, *_ = env.step(3)
+    assert obs == pytest.approx([1 / 3, 1.0, 200 / 660, 1.0], rel=1e-6)
+    raw = TrainPowerEnv(flat_route(), EnvConfig(t_max_s=660.0, state="raw"), PINNED, boundaries_m=B3)
+    raw.reset(seed=0)
+    obs, *_ = raw.step(3)
+    assert obs == pytest.approx([1000.0, 5.0, 200.0], rel=1e-6)
+
+
+def test_lookahead_on_a_constant_grade():
+    """On a constant 0.002 grade every window slope is 0.002 -> 0.5 after division by 0.004."""
+    route = ramp_route(grade=0.002)
+    b = np.array([0.0, 3000.0, 9000.0, 20000.0])
+    for la, n in (("discrete", 4), ("fractional", 4)):
+        env = TrainPowerEnv(route, EnvConfig(lookahead=la), boundaries_m=b)
+        obs, _ = env.reset(seed=0)
+        assert obs.shape == (4 + n,)
+        assert obs[4:] == pytest.approx(np.full(n, 0.002 / SLOPE_SCALE), rel=1e-6)
+    # at the last segment the fractional "first third of the next" lies past the end: 0
+    env = TrainPowerEnv(route, EnvConfig(lookahead="fractional"), boundaries_m=b)
+    env.reset(seed=0)
+    env.step(8)
+    obs, *_ = env.step(8)
+    assert obs[4:] == pytest.approx([0.5, 0.5, 0.5, 0.0], rel=1e-6)
+    # discrete: windows of 2000 m from 18 km; the one beyond 20 km is flat (0)
+    env = TrainPowerEnv(route, EnvConfig(lookahead="discrete"),
+                        boundaries_m=np.array([0.0, 18000.0, 20000.0]))
+    env.reset(seed=0)
+    obs, *_ = env.step(8)
+    assert obs[4:] == pytest.approx([0.5, 0.0, 0.0, 0.0], abs=1e-6)
+
+
+def test_segment_metadata_values():
+    route = ramp_route(grade=0.002, zones=(SpeedZone(4000.0, 5000.0, 45.0),))
+    b = np.array([0.0, 3000.0, 9000.0, 20000.0])
+    env = TrainPowerEnv(route, EnvConfig(lookahead="metadata"), boundaries_m=b)
+    obs, _ = env.reset(seed=0)
+    assert obs.shape == (10,)
+    # route cap 90 km/h; segment 1 (3-9 km) contains the 45 km/h zone; longest segment 11 km
+    assert obs[4:] == pytest.approx([1.0, 0.5, 3 / 11, 0.5, 0.5, 6 / 11], rel=1e-6)
+    for _ in range(2):
+        obs, *_ = env.step(8)
+    assert obs[4:] == pytest.approx([1.0, 0.5, 1.0, 0.0, 0.0, 0.0], rel=1e-6)
+
+
+def test_mass_randomisation_recovers_sigma_and_is_seeded():
+    env = TrainPowerEnv(flat_route(), EnvConfig(t_max_s=660.0, mass_sigma=0.05), boundaries_m=B3)
+    m = [env.reset(seed=7)[1]["mass_kg"]] + [env.reset()[1]["mass_kg"] for _ in range(799)]
+    rel = np.array(m) / 1.75e6
+    assert abs(rel.mean() - 1.0) < 4 * 0.05 / np.sqrt(800)
+    assert rel.std() == pytest.approx(0.05, rel=0.15)
+    env2 = TrainPowerEnv(flat_route(), EnvConfig(t_max_s=660.0, mass_sigma=0.05), boundaries_m=B3)
+    m2 = [env2.reset(seed=7)[1]["mass_kg"]] + [env2.reset()[1]["mass_kg"] for _ in range(9)]
+    assert m2 == m[:10]
+    obs, info = env.reset(options={"mass_kg": 1.6e6})
+    assert info["mass_kg"] == 1.6e6 and obs[3] == pytest.approx(1.6e6 / 1.75e6)
+
+
+def test_boundary_noise_sigma_and_option_off():
+    route = hilly_route()
+    b = np.arange(0.0, 20001.0, 4000.0)
+    env = TrainPowerEnv(route, EnvConfig(boundary_noise_m=5.0), boundaries_m=b)
+    d = np.array([env.reset(seed=3 if i == 0 else None)[1]["boundaries_m"] - b for i in range(300)])
+    assert np.all(d[:, [0, -1]] == 0)
+    assert d[:, 1:-1].std() == pytest.approx(5.0, rel=0.1)
+    assert np.array_equal(env.reset(options={"noise": False})[1]["boundaries_m"], b)
+
+
+def test_bad_input_raises():
+    with pytest.raises(ValueError, match="lookahead"):
+        EnvConfig(lookahead="sideways")
+    env = TrainPowerEnv(flat_route(), EnvConfig(t_max_s=660.0), boundaries_m=B3)
+    with pytest.raises(ValueError, match="unknown option"):
+        env.reset(options={"mass": 1.0})
+    with pytest.raises(ValueError, match="boundary"):
+        TrainPowerEnv(flat_route(), boundaries_m=[0.0, 2000.0, 1000.0, 3000.0])
+
+
+def test_segment_stepping_equals_one_whole_trip():
+    """Stepping segment by segment reproduces simulate_trip over the whole route (same physics, one call)."""
+    from trainlib.physics import simulate_trip
+
+    route = hilly_route()
+    b = np.array([0.0, 2500.0, 6000.0, 7000.0, 13000.0, 20000.0])
+    env = TrainPowerEnv(route, EnvConfig(t_max_s=1500.0), boundaries_m=b)
+    actions = [8, 3, 0, 6, 2]
+    steps = run(env, actions, options={"mass_kg": 1.9e6})
+    trip = simulate_trip(route, np.array(actions) * 200e3, boundaries_m=b, mass_kg=1.9e6)
+    last = steps[-1][4]
+    assert last["time_s"] == pytest.approx(trip.arrival_s, rel=1e-12)
+    assert last["energy_j"] == pytest.approx(trip.energy_j[-1], rel=1e-12)
+    assert last["speed_mps"] == pytest.approx(trip.v_mps[-1], rel=1e-12)
+    ends = np.searchsorted(trip.x_m, b[1:])
+    assert [s[4]["time_s"] for s in steps] == pytest.approx(trip.t_s[ends].tolist(), rel=1e-12)

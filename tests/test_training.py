@@ -1,0 +1,170 @@
+"""Training loop: config files, determinism, resume = uninterrupted, run directory, CLI."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from trainlib.env import EnvConfig
+from trainlib.physics import simulate_trip
+from trainlib.route import RawRoute, build_route
+from trainlib.training import (TrainConfig, evaluate_run, load_config, load_run, read_history, recommend,
+                               train)
+
+REPO = Path(__file__).resolve().parents[1]
+
+X = np.linspace(0.0, 12000.0, 25)
+H = 10.0 * np.sin(X / 2000.0)
+ROUTE = build_route(RawRoute("hills", "test", X, H), sigma_m=None)
+B = np.arange(0.0, 12001.0, 2000.0)
+
+
+def tiny_config(**kw) -> TrainConfig:
+    env = EnvConfig(t_max_s=1000.0, lookahead="metadata", reward="energy", boundary_noise_m=5.0, mass_sigma=0.05)
+    base = dict(name="tiny", episodes=24, batch_size=16, buffer_size=64, eval_every=4, checkpoint_every=5,
+                dropout=0.2, env=env)
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def weights(path):
+    return torch.load(path, weights_only=True)
+
+
+def test_same_seed_same_history_other_seed_differs(tmp_path):
+    cfg = tiny_config()
+    a = train(cfg, tmp_path / "a", route=ROUTE, boundaries_m=B, progress=False, figures=False)
+    b = train(cfg, tmp_path / "b", route=ROUTE, boundaries_m=B, progress=False, figures=False)
+    c = train(cfg.replace(seed=1), tmp_path / "c", route=ROUTE, boundaries_m=B, progress=False, figures=False)
+    assert (tmp_path / "a/history.csv").read_text() == (tmp_path / "b/history.csv").read_text()
+    assert (tmp_path / "a/history.csv").read_text() != (tmp_path / "c/history.csv").read_text()
+    assert a["selected_episode"] == b["selected_episode"]
+    wa, wb = weights(tmp_path / "a/model.pt"), weights(tmp_path / "b/model.pt")
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
+
+
+def test_resume_equals_uninterrupted(tmp_path):
+    cfg = tiny_config(target_update="soft", tau=0.05)
+    full = train(cfg, tmp_path / "full", route=ROUTE, boundaries_m=B, progress=False, figures=False)
+    part = train(cfg, tmp_path / "part", route=ROUTE, boundaries_m=B, progress=False, figures=False, stop_after=11)
+    assert part["status"] == "interrupted" and part["episodes_done"] == 11
+    assert not (tmp_path / "part/model.pt").exists()
+    resumed = train(cfg, tmp_path / "part", route=ROUTE, boundaries_m=B, progress=False, figures=False, resume=True)
+    assert (tmp_path / "full/history.csv").read_text() == (tmp_path / "part/history.csv").read_text()
+    for name in ("model.pt", "last_model.pt"):
+        wf, wp = weights(tmp_path / "full" / name), weights(tmp_path / "part" / name)
+        assert all(torch.equal(wf[k], wp[k]) for k in wf)
+    assert full["eval"]["energy_kwh"] == resumed["eval"]["energy_kwh"]
+    with pytest.raises(ValueError, match="different configuration"):
+        train(cfg.replace(gamma=0.9), tmp_path / "part", route=ROUTE, boundaries_m=B, progress=False, resume=True)
+
+
+def test_history_schedules_and_model_selection(tmp_path):
+    cfg = tiny_config(episodes=40, eps_halflives=4.0, lr_halflives=2.0)
+    s = train(cfg, tmp_path / "r", route=ROUTE, boundaries_m=B, progress=False, figures=False)
+    h = read_history(tmp_path / "r/history.csv")
+    k = h["episode"]
+    assert np.allclose(h["eps"], 2.0 ** (-k / 10.0))                      # t_half = 40 / 4
+    assert np.allclose(h["alpha"], 1e-4 * 2.0 ** (-k / 20.0))
+    ev = np.isfinite(h["eval_reward"])
+    assert k[ev].tolist() == [3, 7, 11, 15, 19, 23, 27, 31, 35, 39]
+    r = h["eval_reward"][ev]
+    i = int(np.argmax(h["selection_score"][ev]))
+    assert s["selected_episode"] == int(k[ev][i])
+    # the saved model reproduces the selected evaluation (nominal mass, no boundary noise)
+    run = load_run(tmp_path / "r", route=ROUTE)
+    assert evaluate_run(run)["reward"] == pytest.approx(r[i], rel=1e-12)
+    # the first learning step happens once the buffer holds a batch (16 transitions = episode 2)
+    assert np.isnan(h["loss"][:2]).all() and np.isfinite(h["loss"][3:]).all()
+
+
+def test_recommendation_matches_an_independent_trip(tmp_path):
+    train(tiny_config(episodes=8), tmp_path / "r", route=ROUTE, boundaries_m=B, progress=False, figures=False)
+    run = load_run(tmp_path / "r", route=ROUTE)
+    rec = recommend(run, mass_kg=1.6e6, with_optimum=True)
+    levels = np.array([r["power_kw"] for r in rec["rows"]])
+    trip = simulate_trip(ROUTE, levels * 1000.0, run.config.params, boundaries_m=B, mass_kg=1.6e6)
+    assert rec["arrival_s"] == pytest.approx(trip.arrival_s, rel=1e-12)
+    assert rec["energy_kwh"] == pytest.approx(trip.energy_kwh, rel=1e-12)
+    assert [r["end_km"] for r in rec["rows"]] == pytest.approx(B[1:] / 1000.0)
+    if rec["optimum"] is not None:                       # the exact optimum never uses more energy on time
+        assert rec["optimum"]["arrival_s"] <= 1000.0 + 1e-6
+        if rec["arrival_s"] <= 1000.0:
+            assert rec["optimum"]["energy_kwh"] <= rec["energy_kwh"] + 1e-9
+
+
+def test_config_errors_name_file_and_key(tmp_path):
+    p = tmp_path / "bad.toml"
+    p.write_text('episodes = 10\nbogus = 1\n')
+    with pytest.raises(ValueError, match=r"bad\.toml.*'bogus'"):
+        load_config(p)
+    p.write_text('episodes = 10\n[env]\nreward = "energy"\nlookahed = "discrete"\n')
+    with pytest.raises(ValueError, match=r"bad\.toml.*'env\.lookahed'"):
+        load_config(p)
+    p.write_text('episodes = -3\n')
+    with pytest.raises(ValueError, match=r"bad\.toml.*episodes"):
+        load_config(p)
+
+
+def test_every_experiment_config_loads():
+    names = sorted(f.stem for f in (REPO / "configs").glob("*.toml"))
+    for n in ("baseline", "iter1_no_regularisation", "iter1_boundary_noise", "iter1_equal_lengths",
+              "iter1_simple_lookahead", "iter2_combined", "iter2_energy_reward", "iter3_mass_randomisation",
+              "iter3_slope_segmentation", "iter3_dropout", "iter3_soft_update", "iter4_combined",
+              "iter4_three_stage", "final"):
+        assert n in names
+    final = load_config(REPO / "configs/final.toml")
+    assert (final.episodes, final.gamma, final.buffer_size, final.batch_size) == (5000, 0.995, 2000, 256)
+    assert (final.env.segmentation, final.env.lookahead, final.env.reward) == ("combined", "metadata", "energy")
+    base = load_config(REPO / "configs/baseline.toml")
+    assert (base.episodes, base.gamma, base.buffer_size, base.batch_size, base.target_every) == (3000, 0.99, 1000, 128, 20)
+    assert (base.eps_max, base.eps_halflives, base.lr_max, base.lr_halflives) == (1.0, 8.0, 1e-4, 2.0)
+
+
+def test_cli_train_evaluate_recommend(tmp_path, capsys):
+    cfg = tmp_path / "small.toml"
+    cfg.write_text(f"""
+name = "small"
+route_sigma_m = 0.0
+episodes = 500
+batch_size = 16
+buffer_size = 64
+eval_every = 5
+[route]
+distance_m = {X.tolist()}
+elevation_m = {H.tolist()}
+zones = [[4000.0, 5000.0, 50.0]]
+[env]
+t_max_s = 1000.0
+segmentation = "fixed"
+segment_length_m = 2000.0
+lookahead = "fractional"
+reward = "energy"
+""")
+    out = tmp_path / "run"
+    py = [sys.executable, "-m", "trainlib"]
+    r = subprocess.run(py + ["train", str(cfg), "--episodes", "15", "--seed", "2", "--out", str(out), "--json"],
+                       capture_output=True, text=True, cwd=REPO, timeout=120)
+    assert r.returncode == 0, r.stderr
+    summary = json.loads(r.stdout.strip().splitlines()[-1])
+    assert summary["episodes"] == 15 and summary["seed"] == 2
+    for name in ("config.json", "model.pt", "history.csv", "summary.json", "figures/loss_reward.png", "figures/trip.png"):
+        assert (out / name).is_file(), name
+    assert len((out / "history.csv").read_text().splitlines()) == 16
+    # evaluate and recommend through the same command-line entry point, in-process (faster)
+    from trainlib.cli import main as cli_main
+
+    assert cli_main(["evaluate", str(out), "--mass-t", "1600", "--json"]) == 0
+    ev = json.loads(capsys.readouterr().out)
+    assert ev["mass_kg"] == 1.6e6 and len(ev["levels_kw"]) == 6
+    csv_path = tmp_path / "advice.csv"
+    assert cli_main(["recommend", str(out), "--csv", str(csv_path), "--no-optimum"]) == 0
+    assert "arrival" in capsys.readouterr().out
+    assert csv_path.read_text().splitlines()[0].startswith("segment,start_km,end_km,power_kw")
+    assert cli_main(["evaluate", str(tmp_path)]) == 2
+    assert "missing config.json" in capsys.readouterr().err

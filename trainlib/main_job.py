@@ -1,0 +1,169 @@
+"""The main job (``make run``): train the final model on the default route and compare it (thesis 3.10-3.11).
+
+``python -m trainlib main [--episodes N]`` trains ``configs/final.toml`` (5000 episodes; N for a
+short demonstration) into ``runs/main/`` and writes
+
+* ``runs/main/recommendation.csv``: the driver's advice per segment beside the exact optimum;
+* ``runs/main/comparison.json`` and ``figures/main_comparison.png``: the selected model against the
+  constant-800 kW trip (thesis 3.11), the lowest constant power that is on time, and the exact
+  optimum (:mod:`trainlib.optimal`) for the same segmentation and mass;
+* ``figures/main_trip.png`` and ``figures/main_loss_reward.png`` (copies of the run's figures).
+"""
+from __future__ import annotations
+
+import json
+import shutil
+import sys
+import time
+from pathlib import Path
+
+from .training import CONFIG_DIR, RUNS_DIR, format_recommendation, load_config, load_run, recommend, train, \
+    write_recommendation_csv, write_run_figures
+
+FINAL_CONFIG = CONFIG_DIR / "final.toml"
+
+
+def compare(run, rec: dict) -> dict:
+    """Energy and arrival of the model vs constant 800 kW, the best on-time constant and the optimum."""
+    from . import baselines
+
+    cfg = run.config
+    t_max = cfg.env.t_max_s
+    out = {"model": {"energy_kwh": rec["energy_kwh"], "arrival_s": rec["arrival_s"],
+                     "punishments": rec["punishments"],
+                     "in_window": bool(cfg.env.early_fraction * t_max <= rec["arrival_s"] <= t_max)}}
+    c800 = baselines.constant_power(run.route, 800.0, cfg.params, t_max)
+    out["constant_800kw"] = {"energy_kwh": float(c800["energy_kwh"]), "arrival_s": float(c800["arrival_s"])}
+    try:
+        best = baselines.best_constant_on_time(run.route, cfg.params, t_max)
+        pick = best.get("crossing") or best.get("lowest_fine")
+        if pick is not None:
+            out["best_constant_on_time"] = {"power_kw": float(pick["power_kw"]), "energy_kwh": float(pick["energy_kwh"]),
+                                            "arrival_s": float(pick["arrival_s"])}
+        if best.get("lowest_level") is not None:
+            lv = best["lowest_level"]
+            out["lowest_level_on_time"] = {"power_kw": float(lv["power_kw"]), "energy_kwh": float(lv["energy_kwh"]),
+                                           "arrival_s": float(lv["arrival_s"])}
+    except ValueError as exc:
+        out["best_constant_on_time"] = {"error": str(exc)}
+    if rec.get("optimum"):
+        out["optimum"] = {k: rec["optimum"][k] for k in ("energy_kwh", "arrival_s")}
+    elif rec.get("optimum_error"):
+        out["optimum"] = {"error": rec["optimum_error"]}
+    e = rec["energy_kwh"]
+    for key in ("constant_800kw", "best_constant_on_time", "lowest_level_on_time", "optimum"):
+        ref = out.get(key, {}).get("energy_kwh")
+        if ref:
+            out[key]["model_saving_pct"] = 100.0 * (1.0 - e / ref)
+    return out
+
+
+def plot_comparison(cmp: dict, path) -> Path:
+    from .plots import use_agg_if_headless
+
+    use_agg_if_headless()
+    import matplotlib.pyplot as plt
+
+    labels, energy, arrival = [], [], []
+    for key, name in (("constant_800kw", "constant 800 kW"), ("best_constant_on_time", "best constant on time"),
+                      ("model", "DQN (selected)"), ("optimum", "exact optimum")):
+        d = cmp.get(key, {})
+        if "energy_kwh" in d:
+            labels.append(name)
+            energy.append(d["energy_kwh"])
+            arrival.append(d["arrival_s"])
+    fig, ax = plt.subplots(figsize=(8, 4))
+    bars = ax.bar(labels, energy, color=["0.6", "0.75", "C0", "C2"][:len(labels)])
+    for b, e, t in zip(bars, energy, arrival):
+        ax.text(b.get_x() + b.get_width() / 2, e, f"{e:.0f} kWh\n{t:.0f} s", ha="center", va="bottom", fontsize=8)
+    ax.set_ylabel("trip energy (kWh)")
+    ax.set_ylim(0, max(energy) * 1.2)
+    ax.set_title("default route, nominal mass")
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def recommend_with_optimum(run, mass_kg=None) -> dict:
+    """:func:`trainlib.training.recommend`; if the optimum cannot be computed, say why and go on."""
+    try:
+        return recommend(run, mass_kg, with_optimum=True)
+    except (ValueError, ImportError) as exc:
+        rec = recommend(run, mass_kg, with_optimum=False)
+        rec["optimum_error"] = str(exc)
+        return rec
+
+
+def main_job(episodes: int | None = None, out_dir=None, figures_dir=None, seed: int | None = None,
+             from_run=None) -> dict:
+    """Train (or, with ``from_run``, reuse a finished run directory of the final config) and compare."""
+    from .plots import FIGURES_DIR
+
+    cfg = load_config(FINAL_CONFIG)
+    changes = {k: v for k, v in (("episodes", episodes), ("seed", seed)) if v is not None}
+    cfg = cfg.replace(name="main", **changes)
+    out = Path(out_dir) if out_dir else RUNS_DIR / "main"
+    figs = Path(figures_dir) if figures_dir else FIGURES_DIR
+    t0 = time.perf_counter()
+    if from_run is not None:
+        out = Path(from_run)
+        summary = json.loads((out / "summary.json").read_text()) if (out / "summary.json").exists() else None
+        if summary is None:
+            raise ValueError(f"{out}: missing summary.json (not a finished run directory)")
+        print(f"main: reusing the finished run {out}", file=sys.stderr)
+    else:
+        print(f"main: training {cfg.episodes} episodes of {FINAL_CONFIG.name} into {out}", file=sys.stderr)
+        summary = train(cfg, out)
+    run = load_run(out)
+    print("main: exact optimum and baselines ...", file=sys.stderr)
+    rec = recommend_with_optimum(run)
+    write_recommendation_csv(rec, out / "recommendation.csv")
+    cmp = compare(run, rec)
+    cmp["training"] = {k: summary[k] for k in ("episodes", "selected_episode", "selected_eval_reward", "wall_s",
+                                               "episodes_per_s", "n_segments")}
+    cmp["wall_s"] = round(time.perf_counter() - t0, 1)
+    (out / "comparison.json").write_text(json.dumps(cmp, indent=2, default=float))
+    figs.mkdir(parents=True, exist_ok=True)
+    write_run_figures(out, run.route, run.config, run.boundaries_m, {"levels_kw": [r["power_kw"] for r in rec["rows"]]})
+    shutil.copyfile(out / "figures" / "trip.png", figs / "main_trip.png")
+    shutil.copyfile(out / "figures" / "loss_reward.png", figs / "main_loss_reward.png")
+    plot_comparison(cmp, figs / "main_comparison.png")
+    print(format_recommendation(rec))
+    return cmp
+
+
+def _cmd_main(args) -> int:
+    from .cli import print_json
+
+    cmp = main_job(args.episodes, args.out, figures_dir=args.figures, seed=args.seed, from_run=args.from_run)
+    if args.json:
+        print_json(cmp)
+    else:
+        for key in ("constant_800kw", "best_constant_on_time", "optimum"):
+            d = cmp.get(key, {})
+            if "energy_kwh" in d:
+                print(f"{key:>22}: {d['energy_kwh']:8.1f} kWh, arrival {d['arrival_s']:7.0f} s; "
+                      f"model saves {d.get('model_saving_pct', float('nan')):+.2f} %")
+            elif "error" in d:
+                print(f"{key:>22}: not available ({d['error']})")
+        m = cmp["model"]
+        print(f"{'model':>22}: {m['energy_kwh']:8.1f} kWh, arrival {m['arrival_s']:7.0f} s, "
+              f"punishments {m['punishments']}, in window {m['in_window']}; total {cmp['wall_s']:.0f} s")
+        if not m["in_window"]:
+            print("note: the model does not arrive inside [0.9 t_max, t_max]; its energy savings are not "
+                  "comparable (train longer, e.g. the default 5000 episodes)")
+    return 0
+
+
+def register_cli(subparsers) -> None:
+    p = subparsers.add_parser("main", help="train the final model on the default route and compare it (make run)")
+    p.add_argument("--episodes", type=int, default=None, help="episodes (default 5000; e.g. 300 for a demo)")
+    p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--out", default=None, help="run directory (default runs/main)")
+    p.add_argument("--figures", default=None, help="figure folder (default figures/)")
+    p.add_argument("--from-run", default=None, help="skip training: compare this finished run directory")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_cmd_main)
