@@ -91,7 +91,7 @@ numbers = {
     "n_points": int(raw.distance_m.size),
     "roughness_raw_points_m": nb.profile_roughness_m(np.interp(study["routes"][0].x_m, raw.distance_m,
                                                                raw.elevation_m)),
-    "headline": nb.headline("sigma chosen; deviation at 1000 m", "1000 m (no number)",
+    "headline": nb.headline("RMS deviation from the points at the chosen sigma = 1000 m", "-",
                             study["deviation_m"][i1000] if i1000 is not None else None, "m"),
 }
 nb.save_numbers("02_height_smoothing", numbers, figures_dir)

@@ -145,10 +145,12 @@ def test_route_map_has_one_marker_per_point_and_a_legend(tmp_path):
         nbs.route_map(raw, np.zeros(3), "x")
 
 
-def test_save_numbers_converts_numpy_and_rejects_nothing(tmp_path):
+def test_save_numbers_converts_numpy_nan_and_repository_paths(tmp_path):
     path = nbs.save_numbers("99_x", {"a": np.float64(1.5), "b": np.arange(3), "c": float("nan"),
-                                     "d": np.bool_(True), "e": {"f": np.int64(2)}}, tmp_path)
-    assert json.loads(path.read_text()) == {"a": 1.5, "b": [0, 1, 2], "c": None, "d": True, "e": {"f": 2}}
+                                     "d": np.bool_(True), "e": {"f": np.int64(2)},
+                                     "p": str(nbs.REPO_DIR / "runs" / "x"), "q": "/elsewhere/y"}, tmp_path)
+    assert json.loads(path.read_text()) == {"a": 1.5, "b": [0, 1, 2], "c": None, "d": True, "e": {"f": 2},
+                                            "p": "runs/x", "q": "/elsewhere/y"}
 
 
 def test_readme_table_lists_every_notebook(tmp_path):
@@ -156,7 +158,7 @@ def test_readme_table_lists_every_notebook(tmp_path):
     table = nbs.readme_table(tmp_path).splitlines()
     assert len(table) == 2 + len(nbs.NOTEBOOKS)
     row = next(r for r in table if r.startswith("| 03_train_simulation"))
-    assert "15540 s" in row and "1.512e+04 s" in row and "3.2" in row
+    assert "15540 s" in row and "15123.4 s" in row and "3.2" in row
 
 
 def test_cli_check_passes_for_written_notebooks(capsys):
@@ -197,22 +199,254 @@ def check_02(n, fig_dir):
     assert (fig_dir / "02_height_smoothing.png").stat().st_size > 10_000
 
 
-CHECKS = {"01": check_01, "02": check_02}
+def check_03(n, fig_dir):
+    # constant power: energy is exactly P * T (independent of the speed profile)
+    assert n["energy_kwh"] == pytest.approx(n["power_kw"] * n["arrival_s"] / 3600.0, rel=1e-9)
+    assert n["late_s"] == pytest.approx(n["arrival_s"] - 15000.0)
+    assert n["arrival_s"] == pytest.approx(15540.0, rel=0.02)          # the thesis's reference trip
+    assert n["max_speed_mps"] <= n["max_speed_limit_mps"] + 1e-9 and n["min_speed_mps"] >= 0.1 - 1e-12
+    lv = n["levels"]
+    assert [s["power_kw"] for s in lv] == [200.0 * i for i in range(9)]
+    arrivals = [s["arrival_s"] for s in lv]
+    assert all(a > b for a, b in zip(arrivals, arrivals[1:])), "more power must arrive sooner"
+    for s in lv:
+        assert s["energy_kwh"] == pytest.approx(s["power_kw"] * s["arrival_s"] / 3600.0, rel=1e-9)
+        assert s["on_time"] == (s["arrival_s"] <= 15000.0)
+    assert (fig_dir / "03_train_simulation.png").exists()
+
+
+def check_04(n, fig_dir):
+    # the recording is synthetic with known parameters: the grid must find them within one step.
+    # Reset mode (the thesis's criterion) pins mu only: drag is ~2 kN against ~47 kN of friction,
+    # so its C_d is undetermined (its standard error says so); accumulated mode pins both.
+    assert abs(n["mu"] - n["true_mu"]) <= n["mu_step"] * (1 + 1e-6)
+    assert n["standard_errors"]["reset"]["se_cd"] > 5 * n["standard_errors"]["accumulated"]["se_cd_given_mu"]
+    assert abs(n["mu_accumulated"] - n["true_mu"]) <= n["mu_step"] * (1 + 1e-6)
+    assert abs(n["cd_accumulated"] - n["true_cd"]) <= n["cd_step"] * (1 + 1e-6)
+    assert 0 < n["n_scored"] < n["n_segments"]                         # braking segments excluded
+    assert 0.1 < n["rmse_reset_mps"] < 0.6                             # noise is 0.2 m/s per point
+    assert n["rmse_accumulated_min_mps"] <= n["rmse_accumulated_mps"] + 1e-12
+    for name in ("04_error_surface.png", "04_speed_reset.png", "04_speed_accumulated.png"):
+        assert (fig_dir / name).exists()
+
+
+def check_05(n, fig_dir):
+    c = n["combined_counts"]
+    assert n["speed_boundaries"] > 0 and n["slope_boundaries"] > 0
+    assert c["speed"] + c["slope"] + c.get("split", 0) == c["boundaries"] == c["segments"] - 1
+    assert c["speed"] == n["speed_boundaries"]
+    assert c["slope"] <= n["slope_boundaries"]
+    assert n["combined_lengths_max_m"] <= n["max_length_m"] + 1e-6
+    assert n["fixed_segments"] == n["equal_segments"] == math.ceil(180_450.0 / 6000.0)  # thesis 3.6-3.7: 31
+    curve = n["threshold_curve"]
+    assert all(a >= b for a, b in zip(curve["slope_boundaries"], curve["slope_boundaries"][1:]))
+    assert 0 < n["noise_shift_rms_m"] < 15.0                            # N(0, 5 m) shifts
+    for name in ("05_fig17_speed_boundaries.png", "05_fig18_slope_boundaries.png", "05_fig19_combined.png"):
+        assert (fig_dir / name).exists()
+
+
+def check_06(n, fig_dir):
+    t_max, e_max = n["t_max_s"], n["e_max_kwh"]
+    assert e_max == pytest.approx(1600.0 * t_max / 3600.0)
+    for name, by_reward in n["trips"].items():
+        for reward, r in by_reward.items():
+            assert r["total"] == pytest.approx(r["base"] + r["punish"] + r["goal"], abs=1e-9)
+            in_window = 0.9 * t_max <= r["arrival_s"] <= t_max
+            assert r["goal"] == (1.0 if in_window else 0.0), name
+            assert (r["already_late"] > 0) == (r["arrival_s"] > t_max), name
+            assert len(r["levels_kw"]) == n["n_segments"]
+        # Eq. (37) summed over the route: 1 - E_total / E_max
+        e = by_reward["energy"]
+        assert e["base"] == pytest.approx(1.0 - e["energy_kwh"] / e_max, abs=1e-9)
+        assert by_reward["punctual"]["punish"] == pytest.approx(by_reward["energy"]["punish"], abs=1e-12)
+    assert n["trips"]["1600 kW then coast (stalls)"]["punctual"]["speed_violated"] > 0
+    assert n["trips"]["constant 800 kW (late)"]["punctual"]["already_late"] > 0
+
+
+def _check_experiment(e):
+    levels = [200.0 * i for i in range(9)]
+    assert e["training_rewards_finite"]
+    assert _finite(e["best_eval_reward"], e["selected_eval_reward"], e["eval_reward"], e["arrival_s"], e["energy_kwh"])
+    assert e["best_eval_reward"] >= e["selected_eval_reward"] - 1e-12
+    assert len(e["levels_kw"]) == e["n_segments"] and all(v in levels for v in e["levels_kw"])
+    assert e["schedule_valid"]
+    assert e["energy_kwh"] >= 0 and e["arrival_s"] > 0
+    for f in e["figures"]:
+        assert f.endswith(".png")
+
+
+def check_07(n, fig_dir):
+    b = n["baseline"]
+    _check_experiment(b)
+    assert b["n_segments"] == 31                                        # 6000 m segments, last 450 m
+    assert (fig_dir / "07_baseline_loss_reward.png").exists() and (fig_dir / "07_baseline_trip.png").exists()
+
+
+def check_08(n, fig_dir):
+    _check_experiment(n["baseline"])
+    for e in n["experiments"].values():
+        _check_experiment(e)
+    ex = n["experiments"]
+    assert ex["iter1_no_regularisation"]["state"] == "raw" and ex["iter1_no_regularisation"]["obs_dim"] == 3
+    assert ex["iter1_simple_lookahead"]["obs_dim"] == 4 + 4             # M = 4 lookahead slopes
+    assert ex["iter1_equal_lengths"]["n_segments"] == 31
+
+
+def check_09(n, fig_dir):
+    _check_experiment(n["reference"])
+    _check_experiment(n["energy_reward"])
+    assert n["energy_reward"]["reward"] == "energy" and n["reference"]["reward"] == "punctual"
+
+
+def check_10(n, fig_dir):
+    from trainlib import segmentation
+    from trainlib.route import default_route
+
+    _check_experiment(n["reference"])
+    for e in n["experiments"].values():
+        _check_experiment(e)
+    assert n["experiments"]["iter3_slope_segmentation"]["n_segments"] == \
+        segmentation.segment(default_route(), "slope").n_segments
+
+
+def check_11(n, fig_dir):
+    for k in ("iter4_combined", "iter4_three_stage", "final"):
+        _check_experiment(n[k])
+    assert n["final"]["episodes"] > n["iter4_three_stage"]["episodes"]
+    assert n["iter4_three_stage"]["lookahead"] == "metadata" and n["iter4_three_stage"]["obs_dim"] == 4 + 6
+
+
+def check_12(n, fig_dir):
+    _check_experiment(n["final"])
+    c = n["comparison"]
+    opt = c["optimum"]
+    t_max = 15000.0
+    assert opt["arrival_s"] <= t_max + 1e-6
+    # the exact optimum can be beaten by nothing that is on time with the same segments
+    assert opt["energy_kwh"] <= c["best_constant_on_time"]["energy_kwh"] + 1e-6
+    assert opt["energy_kwh"] <= c["lowest_level_on_time"]["energy_kwh"] + 1e-6
+    if c["model"]["arrival_s"] <= t_max:
+        assert opt["energy_kwh"] <= c["model"]["energy_kwh"] + 1e-6
+    if c["heuristic"]["arrival_s"] <= t_max:
+        assert opt["energy_kwh"] <= c["heuristic"]["energy_kwh"] + 1e-6
+    c800 = c["constant_800kw"]
+    assert c800["energy_kwh"] == pytest.approx(800.0 * c800["arrival_s"] / 3600.0, rel=1e-9)
+    curve = n["curve"]
+    pts = sorted(zip(curve["arrival_s"], curve["energy_kwh"]))
+    assert all(e1 >= e2 - 1e-6 for (_, e1), (_, e2) in zip(pts, pts[1:])), "more time never costs more energy"
+    assert len(n["model_levels_kw"]) == n["final"]["n_segments"] == len(n["optimum_levels_kw"])
+    masses = [m["mass_t"] for m in n["masses"]]
+    assert 1750.0 in masses
+    heavier = sorted(n["masses"], key=lambda m: m["mass_t"])
+    e800 = [m["constant_800kw_kwh"] for m in heavier]
+    assert all(a < b for a, b in zip(e800, e800[1:])), "a heavier train at 800 kW takes longer, so more energy"
+    assert len(n["table"]) >= 10
+    for name in ("12_model_vs_optimum.png", "12_energy_time_curve.png"):
+        assert (fig_dir / name).exists()
+
+
+def check_13(n, fig_dir):
+    assert n["tracks"]
+    for name, r in n["tracks"].items():
+        assert r["n_segments"] >= 2
+        assert r["optimum"]["arrival_s"] <= r["t_max_s"] + 1e-6
+        assert r["optimum"]["energy_kwh"] <= r["best_constant_on_time"]["energy_kwh"] + 1e-6
+        assert r["constant_800kw"]["arrival_s"] > r["t_max_s"]              # t_max = T(800 kW) / 1.036
+        assert len(r["optimum"]["levels_kw"]) == r["n_segments"]
+        _check_experiment(r["agent"])
+        assert r["agent"]["n_segments"] == r["n_segments"]
+
+
+CHECKS = {f"{i:02d}": globals()[f"check_{i:02d}"] for i in range(1, 14)}
+
+
+@pytest.fixture(scope="session")
+def shared_runs(tmp_path_factory):
+    """One runs folder for all notebooks, so a run shared by two notebooks is trained once."""
+    return tmp_path_factory.mktemp("notebook_runs")
 
 
 @pytest.mark.notebooks
 @pytest.mark.parametrize("info", nbs.NOTEBOOKS, ids=[n.name for n in nbs.NOTEBOOKS])
-def test_notebook_executes_in_fast_mode(info, tmp_path):
+def test_notebook_executes_in_fast_mode(info, tmp_path, shared_runs):
     if not info.py_path.exists():
         pytest.skip(f"{info.name} not written yet")
     missing = info.missing_modules()
     if missing:
         pytest.skip(f"{info.name} needs {', '.join(missing)}, not written yet")
     fig_dir = tmp_path / "figures"
-    run = nbs.run_notebook(info.name, tmp_path, figures_dir=fig_dir, fast=True)
+    params = {"runs_dir": str(shared_runs)} if int(info.number) >= 7 else {}
+    run = nbs.run_notebook(info.name, tmp_path, params, figures_dir=fig_dir, fast=True)
     executed = nbformat.read(run.output_path, as_version=4)
     errors = [o for c in executed.cells if c.cell_type == "code" for o in c.get("outputs", [])
               if o.get("output_type") == "error"]
     assert not errors
     assert run.numbers.get("headline"), "every notebook reports a headline number"
     CHECKS[info.number](run.numbers, fig_dir)
+
+
+def test_kernel_is_the_current_interpreter():
+    import sys
+
+    from jupyter_client.kernelspec import KernelSpecManager
+
+    with nbs._kernel(None) as name:
+        spec = KernelSpecManager().get_kernel_spec(name)
+        exe = spec.argv[0]
+        assert exe in ("python", "python3") or exe == sys.executable
+
+
+def test_kernel_falls_back_to_a_private_spec_when_python3_is_missing(monkeypatch):
+    import os
+    import sys
+
+    from jupyter_client.kernelspec import KernelSpecManager, NoSuchKernel
+
+    real = KernelSpecManager.get_kernel_spec
+
+    def fake(self, name):
+        if name == nbs.KERNEL_NAME:
+            raise NoSuchKernel(name)
+        return real(self, name)
+
+    monkeypatch.setattr(KernelSpecManager, "get_kernel_spec", fake)
+    before = os.environ.get("JUPYTER_PATH")
+    with nbs._kernel(None) as name:
+        assert name != nbs.KERNEL_NAME
+        assert KernelSpecManager().get_kernel_spec(name).argv[0] == sys.executable
+    assert os.environ.get("JUPYTER_PATH") == before
+
+
+def test_levels_to_actions():
+    from trainlib.physics import TrainParams
+
+    assert nbs.levels_to_actions(TrainParams(), [0.0, 800.0, 1600.0]) == [0, 4, 8]
+    with pytest.raises(ValueError, match="levels_kw\\[1\\]"):
+        nbs.levels_to_actions(TrainParams(), [0.0, 750.0])
+
+
+def test_rollout_splits_the_reward_into_the_terms_of_eq33():
+    from trainlib.env import EnvConfig, TrainPowerEnv
+    from trainlib.physics import TrainParams
+
+    route = build_route(_synthetic_raw(), sigma_m=1000.0)
+    t_max = 2500.0
+    env = TrainPowerEnv(route, EnvConfig(t_max_s=t_max, reward="energy", segmentation="fixed"), TrainParams())
+    assert env.n_segments == 5
+    r = nbs.rollout(env, [8] * 5)
+    assert r["total"] == pytest.approx(r["base"] + r["punish"] + r["goal"], abs=1e-12)
+    # Eq. (37) summed over segments weighted by c_frac: 1 - E / (P_max t_max)
+    assert r["base"] == pytest.approx(1.0 - r["energy_kwh"] * 3.6e6 / (1.6e6 * t_max), abs=1e-9)
+    assert r["levels_kw"] == [1600.0] * 5
+    assert r["goal"] == (1.0 if 0.9 * t_max <= r["arrival_s"] <= t_max else 0.0)
+    with pytest.raises(ValueError, match="5 segments"):
+        nbs.rollout(env, [8] * 4)
+
+
+def test_first_episode_at_least_and_budget():
+    h = {"episode": np.arange(6), "eval_reward": np.array([np.nan, 0.5, np.nan, 1.2, np.nan, 0.9])}
+    assert nbs.first_episode_at_least(h, 1.0) == 3
+    assert nbs.first_episode_at_least(h, 2.0) is None
+    assert nbs.rl_budget(False) == {}
+    assert nbs.rl_budget(True)["episodes"] < 3000
+    assert nbs.rl_budget(False, episodes=7) == {"episodes": 7}

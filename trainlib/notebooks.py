@@ -38,6 +38,8 @@ EXECUTED_DIR = NOTEBOOKS_DIR / "_executed"
 """Ignored folder that receives executed notebooks (see .gitignore)."""
 FIGURES_DIR = REPO_DIR / "figures"
 """Default destination of the notebooks' figures and JSON numbers."""
+FAST_CELL_TIMEOUT_S = 600.0
+"""Per-cell execution timeout in fast mode (a stuck cell fails instead of hanging the suite)."""
 KERNEL_NAME = "python3"
 """Kernel spec the notebooks declare and papermill uses (ipykernel's default)."""
 
@@ -86,7 +88,7 @@ NOTEBOOKS: tuple[NotebookInfo, ...] = (
     NotebookInfo("04", "resistance_estimation", "Resistance estimation", "3.3", "Figs. 15-16",
                  ("trainlib.calibration", "trainlib.plots.calibration")),
     NotebookInfo("05", "route_segmentation", "Route segmentation", "3.4", "Figs. 17-19",
-                 ("trainlib.readers", "trainlib.segmentation", "trainlib.plots.segmentation")),
+                 ("trainlib.readers", "trainlib.segmentation")),
     NotebookInfo("06", "reward_functions", "Reward functions", "3.5", "Eqs. 33-37",
                  ("trainlib.readers", "trainlib.segmentation", "trainlib.env")),
     NotebookInfo("07", "rl_baseline", "RL baseline", "3.6", "Figs. 20-21", ("trainlib.readers",) + _RL),
@@ -129,6 +131,8 @@ def figures_path(figures_dir=None) -> Path:
 
 
 def _jsonable(obj):
+    if isinstance(obj, str) and obj.startswith(str(REPO_DIR) + os.sep):
+        return os.path.relpath(obj, REPO_DIR)          # no machine-specific paths in committed JSON
     if isinstance(obj, dict):
         return {str(k): _jsonable(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
@@ -146,7 +150,11 @@ def _jsonable(obj):
 
 
 def save_numbers(name: str, numbers: dict, figures_dir=None) -> Path:
-    """Write a notebook's key numbers to ``figures_dir/NAME.json`` (numpy values converted)."""
+    """Write a notebook's key numbers to ``figures_dir/NAME.json``.
+
+    numpy values become plain JSON, NaN/inf become null, and paths inside the
+    repository are written relative to it.
+    """
     path = figures_path(figures_dir) / f"{Path(name).stem}.json"
     path.write_text(json.dumps(_jsonable(numbers), indent=1, allow_nan=False) + "\n")
     return path
@@ -265,6 +273,174 @@ def route_map(raw, values, caption: str, colors=("blue", "green", "yellow", "ora
     cmap.add_to(fmap)
     fmap.fit_bounds([[float(lat.min()), float(lon.min())], [float(lat.max()), float(lon.max())]])
     return fmap
+
+
+def show_image(path) -> None:
+    """Display a PNG inside a notebook (no-op outside IPython)."""
+    try:
+        from IPython import get_ipython
+        from IPython.display import Image, display
+    except ImportError:  # pragma: no cover
+        return
+    if get_ipython() is not None:
+        display(Image(filename=str(path)))
+
+
+def rollout(env, actions, mass_kg: float | None = None) -> dict:
+    """Drive ``env`` (a :class:`trainlib.env.TrainPowerEnv`) through a fixed list of actions, one per segment.
+
+    Returns the reward split into the terms of thesis Eq. (33): ``base`` = sum of
+    c_frac r_base, ``punish`` = sum of c_frac r_punish, ``goal`` = r_goal, ``total``;
+    the counts of each punishment, arrival, energy and the per-segment infos.
+    Boundary noise is off and the mass nominal unless ``mass_kg`` is given.
+    """
+    acts = [int(a) for a in np.asarray(actions).ravel()]
+    if len(acts) != env.n_segments:
+        raise ValueError(f"rollout: {len(acts)} actions for {env.n_segments} segments")
+    env.reset(options={"mass_kg": mass_kg, "noise": False})
+    total, infos = 0.0, []
+    for a in acts:
+        _, r, done, _, info = env.step(a)
+        total += r
+        infos.append(info)
+    if not done:  # pragma: no cover - guaranteed by the action count
+        raise ValueError("rollout: episode did not end after the last segment")
+    base = float(sum(i["c_frac"] * i["r_base"] for i in infos))
+    punish = float(sum(i["c_frac"] * i["r_punish"] for i in infos))
+    goal = float(sum(i["r_goal"] for i in infos))
+    return {"total": float(total), "base": base, "punish": punish, "goal": goal,
+            "not_on_schedule": int(sum(i["not_on_schedule"] for i in infos)),
+            "already_late": int(sum(i["already_late"] for i in infos)),
+            "speed_violated": int(sum(i["speed_violated"] for i in infos)),
+            "arrival_s": float(infos[-1]["time_s"]), "energy_kwh": float(infos[-1]["energy_j"]) / 3.6e6,
+            "levels_kw": [float(i["power_kw"]) for i in infos], "infos": infos}
+
+
+def levels_to_actions(params, levels_kw) -> list[int]:
+    """Indices of power levels given in kW (each must be one of ``params.power_levels_kw``)."""
+    lv = np.asarray(params.power_levels_kw, float)
+    out = []
+    for i, p in enumerate(np.asarray(levels_kw, float).ravel()):
+        hit = np.flatnonzero(np.isclose(lv, p))
+        if not hit.size:
+            raise ValueError(f"levels_kw[{i}] = {p} kW is not a power level {tuple(lv)}")
+        out.append(int(hit[0]))
+    return out
+
+
+def rl_budget(fast: bool, episodes: int | None = None, eval_every: int | None = None) -> dict:
+    """Overrides of an experiment config: tiny in fast mode (60 episodes, evaluation every 5), else the config's."""
+    out = {"episodes": 60, "eval_every": 5} if fast else {}
+    if episodes is not None:
+        out["episodes"] = int(episodes)
+    if eval_every is not None:
+        out["eval_every"] = int(eval_every)
+    return out
+
+
+def runs_path(runs_dir=None, fast: bool = True) -> Path:
+    """Where the notebooks' training runs go: ``runs_dir`` or runs/notebooks[_fast] (ignored by git)."""
+    path = REPO_DIR / "runs" / ("notebooks_fast" if fast else "notebooks") if runs_dir in (None, "") \
+        else Path(runs_dir)
+    path.mkdir(parents=True, exist_ok=True)
+    return path
+
+
+def first_episode_at_least(history: dict, level: float) -> int | None:
+    """First episode whose greedy evaluation reward reaches ``level`` (None if never)."""
+    ev = np.asarray(history["eval_reward"], float)
+    hit = np.flatnonzero(np.isfinite(ev) & (ev >= level))
+    return int(np.asarray(history["episode"])[hit[0]]) if hit.size else None
+
+
+def run_experiment(config: str, runs_dir, *, overrides: dict | None = None, seed: int = 0,
+                   reference=None, figures_dir=None, prefix: str | None = None, reuse: bool = True,
+                   env_overrides: dict | None = None) -> dict:
+    """Train one experiment of ``configs/CONFIG.toml`` (thesis 3.6-3.10) and collect its key numbers.
+
+    ``overrides`` change TrainConfig fields (e.g. :func:`rl_budget`; ``route`` and
+    ``route_sigma_m`` train on another route), ``env_overrides`` EnvConfig fields
+    (e.g. ``t_max_s``); ``reference`` is a
+    previous :func:`run_experiment` result (or run folder) whose curves are overlaid.
+    The run's loss/reward and trip figures are copied into ``figures_dir`` as
+    ``PREFIX_loss_reward.png`` and ``PREFIX_trip.png``.  Returns the numbers (JSON-able),
+    with ``run_dir``, ``history`` (arrays) and ``figures`` besides.
+
+    With ``reuse`` a finished run folder written by the same configuration (its
+    config.json equal to this one) is read instead of trained again: training is
+    seeded, so the result would be identical (notebooks share the baseline runs).
+    """
+    import shutil
+
+    from .training import CONFIG_DIR, load_config, read_history, train
+
+    path = Path(config) if str(config).endswith(".toml") else CONFIG_DIR / f"{config}.toml"
+    cfg = load_config(path)
+    changes = dict(overrides or {})
+    changes["seed"] = int(seed)
+    if env_overrides:
+        changes["env"] = cfg.env.replace(**env_overrides)
+    changes.setdefault("checkpoint_every", max(int(changes.get("episodes", cfg.episodes)), 1))
+    cfg = cfg.replace(**changes)
+    tag = "" if cfg.route == "default" else "_" + Path(str(cfg.route)).stem
+    out = Path(runs_dir) / f"{cfg.name}{tag}_s{cfg.seed}_{cfg.episodes}ep"
+    ref_dir = reference["run_dir"] if isinstance(reference, dict) else reference
+    summary = None
+    if reuse and (out / "summary.json").exists() and (out / "config.json").exists() and \
+            (out / "figures" / "loss_reward.png").exists():
+        same = json.loads((out / "config.json").read_text()) == \
+            json.loads(json.dumps(cfg.to_dict(), default=float))
+        if same:
+            summary = json.loads((out / "summary.json").read_text())
+            if ref_dir is not None:      # redraw the curves against this reference
+                from .plots.training import plot_learning_curves
+
+                plot_learning_curves(read_history(out / "history.csv"), out / "figures" / "loss_reward.png",
+                                     reference=read_history(Path(ref_dir) / "history.csv"), title=cfg.name)
+    if summary is None:
+        summary = train(cfg, out, progress=False, reference_dir=ref_dir)
+    history = read_history(out / "history.csv")
+    ev = summary["eval"]
+    levels = [float(v) for v in ev["levels_kw"]]
+    valid = len(levels) == summary["n_segments"] and all(
+        any(math.isclose(v, p) for p in cfg.params.power_levels_kw) for v in levels)
+    t_max = cfg.env.t_max_s
+    numbers = {
+        "config": cfg.name, "episodes": cfg.episodes, "seed": cfg.seed, "n_segments": summary["n_segments"],
+        "obs_dim": summary["obs_dim"], "reward": cfg.env.reward, "state": cfg.env.state,
+        "lookahead": cfg.env.lookahead, "segmentation": cfg.env.segmentation,
+        "best_eval_reward": summary["best_eval_reward"], "selected_eval_reward": summary["selected_eval_reward"],
+        "selected_episode": summary["selected_episode"], "final_eval_reward": summary["final_eval_reward"],
+        "final_loss": float(np.nanmean(history["loss"][-max(1, len(history["loss"]) // 10):]))
+        if np.isfinite(history["loss"]).any() else None,
+        "first_on_time_episode": first_episode_at_least(history, 1.0),
+        "eval_reward": ev["reward"], "arrival_s": ev["arrival_s"], "energy_kwh": ev["energy_kwh"],
+        "in_window": bool(cfg.env.early_fraction * t_max <= ev["arrival_s"] <= t_max),
+        "punishments": int(ev["not_on_schedule"] + ev["already_late"] + ev["speed_violated"]),
+        "levels_kw": levels, "schedule_valid": bool(valid),
+        "training_rewards_finite": bool(np.all(np.isfinite(history["reward"]))),
+        "wall_s": summary["wall_s"],
+    }
+    figs = []
+    prefix = prefix or cfg.name
+    for name in ("loss_reward.png", "trip.png"):
+        src = out / "figures" / name
+        if src.exists():
+            dst = figures_path(figures_dir) / f"{prefix}_{name}"
+            shutil.copyfile(src, dst)
+            figs.append(str(dst.name))
+    return {**numbers, "figures": figs, "run_dir": str(out), "history": history}
+
+
+def load_numbers(name: str, figures_dir=None) -> dict | None:
+    """The JSON numbers an earlier notebook wrote into ``figures_dir`` (None if it has not run)."""
+    path = (FIGURES_DIR if figures_dir in (None, "") else Path(figures_dir)) / f"{Path(name).stem}.json"
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def experiment_numbers(result: dict) -> dict:
+    """The JSON-able part of a :func:`run_experiment` result (drops the history arrays)."""
+    return {k: v for k, v in result.items() if k != "history"}
 
 
 # ---------------------------------------------------------------------------
@@ -386,7 +562,8 @@ def run_notebook(name: str, out_dir, parameters: dict | None = None, *, figures_
     ``parameters`` override the notebook's ``parameters`` cell; ``fast`` and
     ``figures_dir`` (default ``out_dir/figures``) are always injected.  The
     kernel is the current interpreter (see :func:`_kernel`); the working
-    directory is ``notebooks/``.
+    directory is ``notebooks/``.  In fast mode a cell may take at most
+    ``FAST_CELL_TIMEOUT_S`` unless ``timeout_s`` says otherwise.
     """
     import papermill as pm
 
@@ -402,7 +579,11 @@ def run_notebook(name: str, out_dir, parameters: dict | None = None, *, figures_
     params = {"fast": bool(fast)}
     params.update(parameters or {})
     params["figures_dir"] = str(fig_dir)
+    if info.number >= "07":
+        params.setdefault("runs_dir", str(out / "runs"))
     output = out / info.ipynb_path.name
+    if timeout_s is None and fast:
+        timeout_s = FAST_CELL_TIMEOUT_S
     t0 = time.perf_counter()
     with _kernel(kernel_name) as kname:
         pm.execute_notebook(str(info.ipynb_path), str(output), parameters=params, kernel_name=kname,
@@ -414,6 +595,13 @@ def run_notebook(name: str, out_dir, parameters: dict | None = None, *, figures_
         raise ValueError(f"notebook {info.name}: ran but wrote no {json_path}")
     numbers = json.loads(json_path.read_text())
     return NotebookRun(info.name, output, json_path, numbers, seconds)
+
+
+def _fmt(x):
+    """A number as the README shows it: 1 decimal from 1000 up, 2 from 10, 3 below."""
+    if isinstance(x, float):
+        return f"{x:.1f}" if abs(x) >= 1000 else f"{x:.2f}" if abs(x) >= 10 else f"{x:.3f}"
+    return "" if x is None else x
 
 
 def readme_table(figures_dir=None) -> str:
@@ -431,12 +619,14 @@ def readme_table(figures_dir=None) -> str:
         if not heads:
             heads = [{"label": "(not run)", "thesis": "", "ours": "", "unit": ""}]
         for h in heads:
-            unit = f" {h.get('unit')}" if h.get("unit") else ""
-            ours = h.get("ours")
-            ours = f"{ours:.4g}" if isinstance(ours, float) else ours
+            unit = h.get("unit") or ""
+
+            def cell(x):
+                num = isinstance(x, (int, float)) and not isinstance(x, bool)
+                return f"{_fmt(x)} {unit}".strip() if num else _fmt(x)
+
             rows.append(f"| {info.name} | {info.section} | {info.figures} | {h.get('label')} | "
-                        f"{h.get('thesis')}{unit if h.get('thesis') not in ('', None) else ''} | "
-                        f"{ours}{unit if ours not in ('', None) else ''} |")
+                        f"{cell(h.get('thesis'))} | {cell(h.get('ours'))} |")
     return "\n".join(rows)
 
 

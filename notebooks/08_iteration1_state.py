@@ -1,0 +1,95 @@
+# ---
+# jupyter:
+#   jupytext:
+#     formats: ipynb,py:percent
+#   kernelspec:
+#     display_name: Python 3 (ipykernel)
+#     language: python
+#     name: python3
+# ---
+
+# %% [markdown]
+# # 08 Iteration 1: state and simulation adjustments (thesis 3.7, Figs. 22-27)
+#
+# Four changes to the baseline of notebook 07, each tried on its own (grey curves: the baseline):
+#
+# | experiment | config | thesis figure | thesis finding |
+# |---|---|---|---|
+# | no state regularisation | `iter1_no_regularisation` | Fig. 22 | loss explodes, best reward 1.352 by accident |
+# | boundary noise N(0, 5 m) | `iter1_boundary_noise` | Fig. 23 | no significant change, more realistic |
+# | equal segment lengths (31 x ~5821 m) | `iter1_equal_lengths` | Fig. 24 | faster convergence |
+# | simple slope lookahead (M = 4, l = 2000 m) | `iter1_simple_lookahead` | Fig. 25 | converges within 200 episodes, best 1.394 |
+#
+# Then the kept changes together (regularised state, equal lengths, boundary noise, fractional
+# lookahead; `iter2_combined`, Figs. 26-27, best 1.374), the baseline of notebook 09.
+
+# %% tags=["parameters"]
+fast = True          # True: 60 episodes per experiment; False: the configs' budgets (3000)
+figures_dir = None   # None: the repository's figures/
+runs_dir = None      # None: runs/notebooks[_fast]/ (ignored by git)
+episodes = None      # override the number of episodes of every experiment
+eval_every = None    # override the evaluation period
+seed = 0             # seed of every random draw of the runs
+
+# %%
+from trainlib import notebooks as nb
+
+runs = nb.runs_path(runs_dir, fast)
+budget = nb.rl_budget(fast, episodes, eval_every)
+base = nb.run_experiment("baseline", runs, overrides=budget, seed=seed, figures_dir=figures_dir,
+                         prefix="08_baseline")
+EXPERIMENTS = [("iter1_no_regularisation", "Fig. 22", 1.352), ("iter1_boundary_noise", "Fig. 23", None),
+               ("iter1_equal_lengths", "Fig. 24", None), ("iter1_simple_lookahead", "Fig. 25", 1.394),
+               ("iter2_combined", "Figs. 26-27", 1.374)]
+results = {}
+for name, fig, thesis in EXPERIMENTS:
+    results[name] = nb.run_experiment(name, runs, overrides=budget, seed=seed, reference=base,
+                                      figures_dir=figures_dir, prefix=f"08_{name}")
+print(f"{'experiment':26s} {'best R':>7s} {'thesis':>7s} {'first on time':>13s} {'arrival s':>9s} {'kWh':>7s}")
+for name, fig, thesis in [("baseline", "Fig. 20", 1.285)] + EXPERIMENTS:
+    r = base if name == "baseline" else results[name]
+    print(f"{name:26s} {r['best_eval_reward']:7.3f} {thesis if thesis else '-':>7} "
+          f"{str(r['first_on_time_episode']):>13s} {r['arrival_s']:9.0f} {r['energy_kwh']:7.1f}")
+
+# %% [markdown]
+# ## Fig. 22: no state regularisation
+
+# %%
+nb.show_image(nb.figures_path(figures_dir) / "08_iter1_no_regularisation_loss_reward.png")
+
+# %% [markdown]
+# ## Fig. 23: randomised segment boundaries
+
+# %%
+nb.show_image(nb.figures_path(figures_dir) / "08_iter1_boundary_noise_loss_reward.png")
+
+# %% [markdown]
+# ## Fig. 24: equal segment lengths
+
+# %%
+nb.show_image(nb.figures_path(figures_dir) / "08_iter1_equal_lengths_loss_reward.png")
+
+# %% [markdown]
+# ## Fig. 25: simple slope lookahead
+
+# %%
+nb.show_image(nb.figures_path(figures_dir) / "08_iter1_simple_lookahead_loss_reward.png")
+
+# %% [markdown]
+# ## Figs. 26-27: the kept changes combined, and its best trip
+
+# %%
+nb.show_image(nb.figures_path(figures_dir) / "08_iter2_combined_loss_reward.png")
+nb.show_image(nb.figures_path(figures_dir) / "08_iter2_combined_trip.png")
+
+# %%
+numbers = {
+    "baseline": nb.experiment_numbers(base),
+    "experiments": {k: nb.experiment_numbers(v) for k, v in results.items()},
+    "thesis": {name: thesis for name, _, thesis in EXPERIMENTS if thesis is not None},
+    "headline": [nb.headline("simple lookahead best reward", 1.394,
+                             results["iter1_simple_lookahead"]["best_eval_reward"]),
+                 nb.headline("combined best reward", 1.374, results["iter2_combined"]["best_eval_reward"])],
+}
+nb.save_numbers("08_iteration1_state", numbers, figures_dir)
+{k: round(v["best_eval_reward"], 3) for k, v in results.items()}

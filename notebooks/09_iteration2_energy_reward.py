@@ -1,0 +1,61 @@
+# ---
+# jupyter:
+#   jupytext:
+#     formats: ipynb,py:percent
+#   kernelspec:
+#     display_name: Python 3 (ipykernel)
+#     language: python
+#     name: python3
+# ---
+
+# %% [markdown]
+# # 09 Iteration 2: the energy-efficiency reward (thesis 3.8, Figs. 28-29)
+#
+# The combined set-up of notebook 08 (`iter2_combined`) is the reference; the only change is the
+# base reward: Eq. (37), ``1 - E_spent / E_max,segment`` with ``E_max = P_max t_max``, instead of
+# the punctual Eq. (36) (`iter2_energy_reward`).  The thesis sees almost immediate convergence and
+# a best reward of **1.451**; rewards of the two formulations are not comparable to each other.
+
+# %% tags=["parameters"]
+fast = True          # True: 60 episodes per experiment; False: the configs' budgets (3000)
+figures_dir = None   # None: the repository's figures/
+runs_dir = None      # None: runs/notebooks[_fast]/ (ignored by git)
+episodes = None      # override the number of episodes of every experiment
+eval_every = None    # override the evaluation period
+seed = 0             # seed of every random draw of the runs
+
+# %%
+from trainlib import notebooks as nb
+
+runs = nb.runs_path(runs_dir, fast)
+budget = nb.rl_budget(fast, episodes, eval_every)
+ref = nb.run_experiment("iter2_combined", runs, overrides=budget, seed=seed, figures_dir=figures_dir,
+                        prefix="09_iter2_combined")
+energy = nb.run_experiment("iter2_energy_reward", runs, overrides=budget, seed=seed, reference=ref,
+                           figures_dir=figures_dir, prefix="09_iter2_energy_reward")
+for name, r in (("punctual reward (reference)", ref), ("energy reward", energy)):
+    print(f"{name:28s}: best R {r['best_eval_reward']:.3f}, selected trip {r['arrival_s']:.0f} s, "
+          f"{r['energy_kwh']:.1f} kWh, {r['punishments']} punished segments")
+
+# %% [markdown]
+# ## Fig. 28: loss and reward with the energy reward (grey: the punctual reference)
+
+# %%
+nb.show_image(nb.figures_path(figures_dir) / "09_iter2_energy_reward_loss_reward.png")
+
+# %% [markdown]
+# ## Fig. 29: the best energy-efficient trip
+# Lower power downhill, higher uphill.
+
+# %%
+nb.show_image(nb.figures_path(figures_dir) / "09_iter2_energy_reward_trip.png")
+
+# %%
+numbers = {
+    "reference": nb.experiment_numbers(ref),
+    "energy_reward": nb.experiment_numbers(energy),
+    "thesis": {"iter2_energy_reward": 1.451},
+    "headline": nb.headline("energy reward best", 1.451, energy["best_eval_reward"]),
+}
+nb.save_numbers("09_iteration2_energy_reward", numbers, figures_dir)
+{k: numbers["energy_reward"][k] for k in ("best_eval_reward", "arrival_s", "energy_kwh")}

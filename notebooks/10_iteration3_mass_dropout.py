@@ -1,0 +1,84 @@
+# ---
+# jupyter:
+#   jupytext:
+#     formats: ipynb,py:percent
+#   kernelspec:
+#     display_name: Python 3 (ipykernel)
+#     language: python
+#     name: python3
+# ---
+
+# %% [markdown]
+# # 10 Iteration 3: mass randomisation, slope segments, dropout, soft updates (thesis 3.9, Figs. 30-34)
+#
+# Reference: the energy-reward set-up of notebook 09 (`iter2_energy_reward`).  Four changes, each alone:
+#
+# | experiment | config | thesis figure | thesis finding |
+# |---|---|---|---|
+# | train mass m N(1, sigma_m) per episode, m/m_nominal in the state | `iter3_mass_randomisation` | Fig. 30 | same convergence, best 1.474 |
+# | segments at slope changes only (21) | `iter3_slope_segmentation` | Fig. 31 | slower loss convergence, no gain |
+# | dropout p = 0.5 in the policy network | `iter3_dropout` | Figs. 32-33 | worse; one level everywhere |
+# | soft target updates tau = 0.0016 | `iter3_soft_update` | Fig. 34 | smoother loss, rejected |
+
+# %% tags=["parameters"]
+fast = True          # True: 60 episodes per experiment; False: the configs' budgets (3000)
+figures_dir = None   # None: the repository's figures/
+runs_dir = None      # None: runs/notebooks[_fast]/ (ignored by git)
+episodes = None      # override the number of episodes of every experiment
+eval_every = None    # override the evaluation period
+seed = 0             # seed of every random draw of the runs
+
+# %%
+from trainlib import notebooks as nb
+
+runs = nb.runs_path(runs_dir, fast)
+budget = nb.rl_budget(fast, episodes, eval_every)
+ref = nb.run_experiment("iter2_energy_reward", runs, overrides=budget, seed=seed, figures_dir=figures_dir,
+                        prefix="10_iter2_energy_reward")
+EXPERIMENTS = [("iter3_mass_randomisation", "Fig. 30", 1.474), ("iter3_slope_segmentation", "Fig. 31", None),
+               ("iter3_dropout", "Figs. 32-33", None), ("iter3_soft_update", "Fig. 34", None)]
+results = {name: nb.run_experiment(name, runs, overrides=budget, seed=seed, reference=ref,
+                                   figures_dir=figures_dir, prefix=f"10_{name}")
+           for name, _, _ in EXPERIMENTS}
+print(f"{'experiment':26s} {'segments':>8s} {'best R':>7s} {'thesis':>7s} {'arrival s':>9s} {'kWh':>7s}")
+for name, fig, thesis in [("iter2_energy_reward", "Fig. 28", 1.451)] + EXPERIMENTS:
+    r = ref if name == "iter2_energy_reward" else results[name]
+    print(f"{name:26s} {r['n_segments']:8d} {r['best_eval_reward']:7.3f} {thesis if thesis else '-':>7} "
+          f"{r['arrival_s']:9.0f} {r['energy_kwh']:7.1f}")
+
+# %% [markdown]
+# ## Fig. 30: randomised mass
+
+# %%
+nb.show_image(nb.figures_path(figures_dir) / "10_iter3_mass_randomisation_loss_reward.png")
+
+# %% [markdown]
+# ## Fig. 31: segmentation on slope changes
+
+# %%
+nb.show_image(nb.figures_path(figures_dir) / "10_iter3_slope_segmentation_loss_reward.png")
+
+# %% [markdown]
+# ## Figs. 32-33: dropout, and the selected trip
+
+# %%
+nb.show_image(nb.figures_path(figures_dir) / "10_iter3_dropout_loss_reward.png")
+nb.show_image(nb.figures_path(figures_dir) / "10_iter3_dropout_trip.png")
+
+# %% [markdown]
+# ## Fig. 34: soft target updates
+
+# %%
+nb.show_image(nb.figures_path(figures_dir) / "10_iter3_soft_update_loss_reward.png")
+
+# %%
+numbers = {
+    "reference": nb.experiment_numbers(ref),
+    "experiments": {k: nb.experiment_numbers(v) for k, v in results.items()},
+    "thesis": {"iter3_mass_randomisation": 1.474, "iter3_slope_segmentation_segments": 21},
+    "headline": [nb.headline("mass randomisation best reward", 1.474,
+                             results["iter3_mass_randomisation"]["best_eval_reward"]),
+                 nb.headline("slope segmentation segments", 21, results["iter3_slope_segmentation"]["n_segments"])],
+}
+nb.save_numbers("10_iteration3_mass_dropout", numbers, figures_dir)
+{k: round(v["best_eval_reward"], 3) for k, v in results.items()}

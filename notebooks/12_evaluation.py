@@ -1,0 +1,199 @@
+# ---
+# jupyter:
+#   jupytext:
+#     formats: ipynb,py:percent
+#   kernelspec:
+#     display_name: Python 3 (ipykernel)
+#     language: python
+#     name: python3
+# ---
+
+# %% [markdown]
+# # 12 Evaluation of the final model (thesis 3.11)
+#
+# The thesis's final model (5000 episodes, three-stage segmentation, energy reward) scores
+# **1.506**, arrives at **14 509 s** and uses **3290.2 kWh**: **4.7 %** less than the constant
+# 800 kW trip (15 540 s, 3453.4 kWh), which is also 540 s late.  We put the model beside:
+#
+# * the constant 800 kW trip (the thesis's comparison);
+# * the best **on-time** constant power (the fair constant baseline: 800 kW is late);
+# * a punctual driver heuristic (expected-speed rule of `trainlib.baselines`);
+# * the **exact optimum** of the same problem (one level per segment, arrival by t_max;
+#   `trainlib.optimal`), which the thesis did not have;
+#
+# then trace the least-energy / arrival-time curve and try the model on other train masses.
+
+# %% tags=["parameters"]
+fast = True          # True: 60 training episodes, 3 curve points, optimum at the nominal mass only
+figures_dir = None   # None: the repository's figures/
+runs_dir = None      # None: runs/notebooks[_fast]/ (ignored by git)
+episodes = None      # override the final model's episodes (config: 5000)
+eval_every = None    # override the evaluation period
+seed = 0             # seed of the training run
+curve_points = None  # energy-time curve points (None: 3 fast, 12 full)
+mass_factors = None  # masses to try, as multiples of 1750 t (None: 0.95, 1, 1.05 fast; 0.9..1.1 full)
+
+# %%
+import matplotlib.pyplot as plt
+import numpy as np
+
+from trainlib import baselines, optimal
+from trainlib import notebooks as nb
+from trainlib.main_job import compare, recommend_with_optimum
+from trainlib.physics import simulate_trip
+from trainlib.training import evaluate_run, load_run
+
+runs = nb.runs_path(runs_dir, fast)
+budget = nb.rl_budget(fast, episodes, eval_every)
+if "episodes" in budget and episodes is None:
+    budget["episodes"] = int(budget["episodes"] * 5 / 3)          # the same budget as notebook 11's final run
+final = nb.run_experiment("final", runs, overrides=budget, seed=seed, figures_dir=figures_dir,
+                          prefix="12_final")
+run = load_run(final["run_dir"])
+route, params, t_max = run.route, run.config.params, run.config.env.t_max_s
+rec = recommend_with_optimum(run)
+cmp = compare(run, rec)
+heur = baselines.punctual_heuristic(route, run.boundaries_m, params, t_max)
+cmp["heuristic"] = {"energy_kwh": heur["energy_kwh"], "arrival_s": heur["arrival_s"],
+                    "model_saving_pct": 100.0 * (1.0 - rec["energy_kwh"] / heur["energy_kwh"])}
+print(f"final model: {final['episodes']} episodes, {run.boundaries_m.size - 1} segments, "
+      f"best evaluation reward {final['best_eval_reward']:.3f} (thesis 1.506)")
+for key in ("model", "constant_800kw", "best_constant_on_time", "lowest_level_on_time", "heuristic", "optimum"):
+    d = cmp.get(key, {})
+    if "energy_kwh" in d:
+        saving = f", model saves {d['model_saving_pct']:+.1f} %" if "model_saving_pct" in d else ""
+        print(f"{key:22s}: {d['energy_kwh']:7.1f} kWh, arrival {d['arrival_s']:6.0f} s{saving}")
+
+# %% [markdown]
+# ## The model's trip beside the optimum's
+
+# %%
+trips = {"DQN model": simulate_trip(route, np.asarray(rec["rows"] and [r["power_kw"] for r in rec["rows"]]) * 1e3,
+                                    params, t_max_s=t_max, boundaries_m=run.boundaries_m)}
+if rec.get("optimum"):
+    trips["exact optimum"] = simulate_trip(route, np.array([r["optimal_power_kw"] for r in rec["rows"]]) * 1e3,
+                                           params, t_max_s=t_max, boundaries_m=run.boundaries_m)
+trips["constant 800 kW"] = simulate_trip(route, 800e3, params, t_max_s=t_max)
+fig, (ax_p, ax_v) = plt.subplots(2, 1, figsize=(12, 6), sharex=True)
+for (name, trip), color in zip(trips.items(), ("tab:blue", "tab:green", "0.5")):
+    ax_p.step(trip.x_m[:-1] / 1000, trip.power_w / 1000, where="post", color=color, lw=1.2,
+              label=f"{name}: {trip.energy_kwh:.0f} kWh, {trip.arrival_s:.0f} s")
+    ax_v.plot(trip.x_m / 1000, trip.v_mps * 3.6, color=color, lw=1.0)
+ax_v.fill_between(trips["constant 800 kW"].x_m[:-1] / 1000, 0, trips["constant 800 kW"].speed_limit_mps * 3.6,
+                  step="post", color="tab:orange", alpha=0.15)
+ax_p.set_ylabel("power, kW")
+ax_v.set_ylabel("speed, km/h")
+ax_v.set_xlabel("distance, km")
+ax_p.legend(fontsize=8)
+fig.tight_layout()
+nb.save_figure(fig, "12_model_vs_optimum.png", figures_dir)
+
+# %% [markdown]
+# ## Energy against arrival time
+# The least energy for each arrival target (exact optimum per target), the constant power levels,
+# and where the model and the baselines sit.
+
+# %%
+n_curve = curve_points or (3 if fast else 12)
+curve = optimal.tradeoff_curve(route, run.boundaries_m, params, t_max, n_points=n_curve, progress=False)
+levels = baselines.constant_levels(route, params, t_max)
+fig, ax = plt.subplots(figsize=(8, 5))
+ax.plot(curve["arrival_s"], curve["energy_kwh"], "o-", color="tab:green", label="least energy (optimum per target)")
+lv = [s for s in levels if s["arrival_s"] < 1.3 * t_max]
+ax.plot([s["arrival_s"] for s in lv], [s["energy_kwh"] for s in lv], "s--", color="0.5", label="constant levels")
+for key, marker, color in (("model", "*", "tab:blue"), ("heuristic", "^", "tab:purple"),
+                           ("best_constant_on_time", "v", "0.3"), ("optimum", "D", "tab:green")):
+    d = cmp.get(key, {})
+    if "energy_kwh" in d:
+        ax.plot(d["arrival_s"], d["energy_kwh"], marker, ms=11, color=color, label=key)
+ax.axvline(t_max, color="tab:red", lw=0.8, label="t_max")
+ax.set_xlabel("arrival, s")
+ax.set_ylabel("energy, kWh")
+ax.legend(fontsize=8)
+nb.save_figure(fig, "12_energy_time_curve.png", figures_dir)
+
+# %% [markdown]
+# ## Other train masses
+# The final model saw m ~ 1750 t x N(1, 0.05) in training; here it drives fixed masses.
+
+# %%
+factors = mass_factors or ([0.95, 1.0, 1.05] if fast else [0.9, 0.95, 1.0, 1.05, 1.1])
+masses = []
+for f in factors:
+    m = f * params.mass_kg
+    ev = evaluate_run(run, m)
+    row = {"mass_t": m / 1000, "model_kwh": ev["energy_kwh"], "model_arrival_s": ev["arrival_s"],
+           "model_in_window": ev["in_window"], "model_reward": ev["reward"],
+           "constant_800kw_kwh": baselines.constant_power(route, 800.0, params, t_max, mass_kg=m)["energy_kwh"]}
+    if not fast or f == 1.0:
+        try:
+            opt = optimal.solve(route, run.boundaries_m, params, t_max, mass_kg=m, progress=False)
+            row.update(optimum_kwh=opt.energy_kwh, optimum_arrival_s=opt.arrival_s)
+        except ValueError as exc:
+            row["optimum_error"] = str(exc)
+    masses.append(row)
+    print({k: (round(v, 1) if isinstance(v, float) else v) for k, v in row.items()})
+
+# %% [markdown]
+# ## The thesis's numbers next to ours
+# Rewards come from the notebooks 07-11 run with the same parameters (if run before this one).
+
+# %%
+earlier = {n: nb.load_numbers(n, figures_dir) for n in ("07_rl_baseline", "08_iteration1_state",
+                                                          "09_iteration2_energy_reward",
+                                                          "10_iteration3_mass_dropout",
+                                                          "11_iteration4_segmentation")}
+
+
+def _ours(nbname, *keys):
+    d = earlier.get(nbname)
+    for k in keys:
+        if not isinstance(d, dict) or k not in d:
+            return None
+        d = d[k]
+    return d
+
+
+c800 = cmp["constant_800kw"]
+table = [
+    ("baseline best reward (3.6)", 1.285, _ours("07_rl_baseline", "baseline", "best_eval_reward")),
+    ("no regularisation (3.7)", 1.352, _ours("08_iteration1_state", "experiments", "iter1_no_regularisation",
+                                            "best_eval_reward")),
+    ("simple lookahead (3.7)", 1.394, _ours("08_iteration1_state", "experiments", "iter1_simple_lookahead",
+                                           "best_eval_reward")),
+    ("iteration-1 combined (3.8)", 1.374, _ours("08_iteration1_state", "experiments", "iter2_combined",
+                                               "best_eval_reward")),
+    ("energy reward (3.8)", 1.451, _ours("09_iteration2_energy_reward", "energy_reward", "best_eval_reward")),
+    ("mass randomisation (3.9)", 1.474, _ours("10_iteration3_mass_dropout", "experiments",
+                                             "iter3_mass_randomisation", "best_eval_reward")),
+    ("three-stage segmentation (3.10)", 1.485, _ours("11_iteration4_segmentation", "iter4_three_stage",
+                                                    "best_eval_reward")),
+    ("final model reward (3.10)", 1.506, final["best_eval_reward"]),
+    ("final model arrival, s", 14509.0, rec["arrival_s"]),
+    ("final model energy, kWh", 3290.2, rec["energy_kwh"]),
+    ("saving vs constant 800 kW, %", 4.7, c800.get("model_saving_pct")),
+    ("constant 800 kW arrival, s", 15540.0, c800["arrival_s"]),
+    ("constant 800 kW energy, kWh", 3453.4, c800["energy_kwh"]),
+    ("exact optimum energy, kWh", None, (cmp.get("optimum") or {}).get("energy_kwh")),
+    ("model above the optimum, %", None, (rec.get("optimum") or {}).get("gap_pct")),
+]
+print(f"{'quantity':34s} {'thesis':>9s} {'ours':>9s}")
+for label, thesis, ours in table:
+    print(f"{label:34s} {thesis if thesis is not None else '-':>9} "
+          f"{(f'{ours:.3f}' if isinstance(ours, float) and abs(ours) < 100 else f'{ours:.1f}') if ours is not None else 'not run':>9}")
+
+# %%
+numbers = {
+    "final": nb.experiment_numbers(final),
+    "comparison": cmp,
+    "model_levels_kw": [r["power_kw"] for r in rec["rows"]],
+    "optimum_levels_kw": [r.get("optimal_power_kw") for r in rec["rows"]],
+    "curve": {k: curve[k] for k in ("target_s", "arrival_s", "energy_kwh", "lower_bound_kwh", "fastest_s")},
+    "masses": masses,
+    "table": [{"quantity": q, "thesis": t, "ours": o} for q, t, o in table],
+    "headline": [nb.headline("final model energy", 3290.2, rec["energy_kwh"], "kWh"),
+                 nb.headline("saving vs constant 800 kW", 4.7, c800.get("model_saving_pct"), "%"),
+                 nb.headline("exact optimum energy", "-", (cmp.get("optimum") or {}).get("energy_kwh"), "kWh")],
+}
+nb.save_numbers("12_evaluation", numbers, figures_dir)
+{k: cmp[k].get("energy_kwh") for k in cmp if isinstance(cmp[k], dict) and "energy_kwh" in cmp[k]}
