@@ -2,6 +2,11 @@
 # jupyter:
 #   jupytext:
 #     formats: ipynb,py:percent
+#     text_representation:
+#       extension: .py
+#       format_name: percent
+#       format_version: '1.3'
+#       jupytext_version: 1.19.7
 #   kernelspec:
 #     display_name: Python 3 (ipykernel)
 #     language: python
@@ -27,6 +32,7 @@ import numpy as np
 import trainlib
 from trainlib import notebooks as nb
 from trainlib.physics import KMH
+from trainlib.plots.route import route_map
 from trainlib.route import speed_limit_at
 
 route = trainlib.load_route(route_path)
@@ -41,7 +47,7 @@ print(f"{raw.name}: {raw.distance_m.size} points, {raw.length_m / 1000:.2f} km, 
 # (the thesis queried the Google Elevation API; our provenance is in `data/README.md`).
 
 # %%
-elevation_map = nb.route_map(raw, raw.elevation_m, "raw elevation, m", max_points=max_points)
+elevation_map = route_map(raw, raw.elevation_m, "raw elevation, m", max_points=max_points)
 elevation_html = nb.figures_path(figures_dir) / "01_route_elevation.html"
 elevation_map.save(str(elevation_html))
 elevation_map
@@ -52,7 +58,7 @@ elevation_map
 
 # %%
 limit_kmh = speed_limit_at(raw.distance_m, raw.zones, raw.default_limit_kmh) / KMH
-limit_map = nb.route_map(raw, limit_kmh, "speed limit, km/h", colors=("red", "orange", "yellow", "green"),
+limit_map = route_map(raw, limit_kmh, "speed limit, km/h", colors=("red", "orange", "yellow", "green"),
                          max_points=max_points)
 limit_html = nb.figures_path(figures_dir) / "01_route_speed_limits.html"
 limit_map.save(str(limit_html))

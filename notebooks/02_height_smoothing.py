@@ -2,6 +2,11 @@
 # jupyter:
 #   jupytext:
 #     formats: ipynb,py:percent
+#     text_representation:
+#       extension: .py
+#       format_name: percent
+#       format_version: '1.3'
+#       jupytext_version: 1.19.7
 #   kernelspec:
 #     display_name: Python 3 (ipykernel)
 #     language: python
@@ -32,11 +37,13 @@ import numpy as np
 
 import trainlib
 from trainlib import notebooks as nb
+from trainlib.plots.route import plot_smoothing
+from trainlib.route import profile_roughness_m, smoothing_study
 
 if sigmas_m is None:
     sigmas_m = [200, 500, 1000, 1500] if fast else list(range(200, 1501, 100))
 raw = trainlib.load_route(route_path).raw
-study = nb.smoothing_study(raw, sigmas_m)
+study = smoothing_study(raw, sigmas_m)
 for s, r, d in zip(study["sigma_m"], study["roughness_m"], study["deviation_m"]):
     print(f"sigma {s:6.0f} m: roughness {r:.4f} m, deviation from the points {d:.2f} m")
 
@@ -45,7 +52,7 @@ for s, r, d in zip(study["sigma_m"], study["roughness_m"], study["deviation_m"])
 
 # %%
 shown = [r for r in study["routes"] if r.sigma_m in (200, 500, 1000, 1500)] or study["routes"]
-fig = nb.plot_smoothing(raw, shown)
+fig = plot_smoothing(raw, shown)
 nb.save_figure(fig, "02_height_smoothing.png", figures_dir)
 
 # %% [markdown]
@@ -72,8 +79,8 @@ import ipywidgets as widgets
 
 
 def _redraw(sigma_m=1000):
-    one = nb.smoothing_study(raw, [sigma_m])
-    f = nb.plot_smoothing(raw, one["routes"])
+    one = smoothing_study(raw, [sigma_m])
+    f = plot_smoothing(raw, one["routes"])
     f.axes[0].set_title(f"sigma = {sigma_m} m: roughness {one['roughness_m'][0]:.4f} m, "
                         f"deviation {one['deviation_m'][0]:.2f} m")
     plt.show()
@@ -89,7 +96,7 @@ numbers = {
     "roughness_m": study["roughness_m"],
     "deviation_m": study["deviation_m"],
     "n_points": int(raw.distance_m.size),
-    "roughness_raw_points_m": nb.profile_roughness_m(np.interp(study["routes"][0].x_m, raw.distance_m,
+    "roughness_raw_points_m": profile_roughness_m(np.interp(study["routes"][0].x_m, raw.distance_m,
                                                                raw.elevation_m)),
     "headline": nb.headline("RMS deviation from the points at the chosen sigma = 1000 m", "-",
                             study["deviation_m"][i1000] if i1000 is not None else None, "m"),

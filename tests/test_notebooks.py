@@ -16,6 +16,8 @@ import numpy as np
 import pytest
 
 from trainlib import notebooks as nbs
+import trainlib.plots.route
+import trainlib.route
 from trainlib.route import RawRoute, SpeedZone, build_route
 
 # ---------------------------------------------------------------------------
@@ -108,41 +110,41 @@ def _synthetic_raw(n=600, seed=0, with_latlon=True):
 
 def test_roughness_of_a_line_is_zero_and_of_a_parabola_is_its_second_difference():
     x = np.arange(0, 1000, 50.0)
-    assert nbs.profile_roughness_m(3.0 + 0.01 * x) == pytest.approx(0.0, abs=1e-12)
+    assert trainlib.route.profile_roughness_m(3.0 + 0.01 * x) == pytest.approx(0.0, abs=1e-12)
     a = 1e-4
     # h = a x^2 -> second difference 2 a dx^2 everywhere
-    assert nbs.profile_roughness_m(a * x ** 2) == pytest.approx(2 * a * 50.0 ** 2, rel=1e-9)
+    assert trainlib.route.profile_roughness_m(a * x ** 2) == pytest.approx(2 * a * 50.0 ** 2, rel=1e-9)
     with pytest.raises(ValueError, match="elevation_m"):
-        nbs.profile_roughness_m([1.0, 2.0])
+        trainlib.route.profile_roughness_m([1.0, 2.0])
 
 
 def test_smoothing_study_roughness_falls_and_deviation_rises_with_sigma():
     raw = _synthetic_raw()
-    study = nbs.smoothing_study(raw, [100, 300, 1000, 2000])
+    study = trainlib.route.smoothing_study(raw, [100, 300, 1000, 2000])
     r, d = np.array(study["roughness_m"]), np.array(study["deviation_m"])
     assert np.all(np.diff(r) < 0)
     assert np.all(np.diff(d) > 0)
     # a very narrow kernel nearly interpolates the points: deviation well under the noise (3 m)
-    assert nbs.fit_deviation_m(build_route(raw, sigma_m=2.0, ds_m=1.0)) < 1.0
+    assert trainlib.route.fit_deviation_m(build_route(raw, sigma_m=2.0, ds_m=1.0)) < 1.0
     with pytest.raises(ValueError, match="sigmas_m"):
-        nbs.smoothing_study(raw, [0.0])
+        trainlib.route.smoothing_study(raw, [0.0])
 
 
 def test_route_map_has_one_marker_per_point_and_a_legend(tmp_path):
     raw = _synthetic_raw(n=50)
-    fmap = nbs.route_map(raw, raw.elevation_m, "raw elevation, m")
+    fmap = trainlib.plots.route.route_map(raw, raw.elevation_m, "raw elevation, m")
     out = tmp_path / "m.html"
     fmap.save(str(out))
     html = out.read_text()
     assert html.count("L.circleMarker(") == 50
     assert "raw elevation, m" in html
-    fmap = nbs.route_map(raw, raw.elevation_m, "x", max_points=10)
+    fmap = trainlib.plots.route.route_map(raw, raw.elevation_m, "x", max_points=10)
     fmap.save(str(out))
     assert out.read_text().count("L.circleMarker(") == 10
     with pytest.raises(ValueError, match="lat/lon"):
-        nbs.route_map(_synthetic_raw(with_latlon=False), np.zeros(600), "x")
+        trainlib.plots.route.route_map(_synthetic_raw(with_latlon=False), np.zeros(600), "x")
     with pytest.raises(ValueError, match="one entry per point"):
-        nbs.route_map(raw, np.zeros(3), "x")
+        trainlib.plots.route.route_map(raw, np.zeros(3), "x")
 
 
 def test_save_numbers_converts_numpy_nan_and_repository_paths(tmp_path):

@@ -16,6 +16,7 @@ Readers for CSV, GPX, TTOBench JSON, route folders and SRTM tiles live in
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -342,6 +343,39 @@ def build_route(raw: RawRoute, sigma_m: float | None = DEFAULT_SIGMA_M, ds_m: fl
     return Route(name=raw.name, x_m=x, elevation_m=h, zones=tuple(raw.zones),
                  default_limit_kmh=float(raw.default_limit_kmh), raw=raw, sigma_m=sigma,
                  ds_m=float(ds_m), stops_m=tuple(raw.stops_m))
+
+
+def profile_roughness_m(elevation_m) -> float:
+    """Roughness of a height profile on a uniform grid: RMS of its second difference, in m.
+
+    ``sqrt(mean((h[k+1] - 2 h[k] + h[k-1])^2))``: zero for a straight line, and it
+    falls as the Gaussian smoothing (thesis Eqs. 8-9) widens.
+    """
+    h = np.asarray(elevation_m, float)
+    if h.ndim != 1 or h.size < 3:
+        raise ValueError(f"elevation_m: need a 1-D profile of at least 3 points, got shape {h.shape}")
+    return float(np.sqrt(np.mean(np.square(np.diff(h, 2)))))
+
+
+def fit_deviation_m(route) -> float:
+    """RMS difference between the raw elevation points and the smoothed profile at them, in m."""
+    raw = route.raw
+    return float(np.sqrt(np.mean(np.square(route.height_at(raw.distance_m) - raw.elevation_m))))
+
+
+def smoothing_study(raw, sigmas_m, ds_m: float = 50.0) -> dict:
+    """Build the route at each sigma (thesis 3.1, Fig. 12): roughness and fit deviation per sigma.
+
+    Returns ``{"sigma_m": [...], "roughness_m": [...], "deviation_m": [...], "routes": [Route, ...]}``.
+    """
+    sigmas = [float(s) for s in sigmas_m]
+    if not sigmas or any(not (math.isfinite(s) and s > 0) for s in sigmas):
+        raise ValueError(f"sigmas_m: need positive finite values, got {sigmas_m!r}")
+    routes = [build_route(raw, sigma_m=s, ds_m=ds_m) for s in sigmas]
+    return {"sigma_m": sigmas,
+            "roughness_m": [profile_roughness_m(r.elevation_m) for r in routes],
+            "deviation_m": [fit_deviation_m(r) for r in routes],
+            "routes": routes}
 
 
 DATA_DIR = Path(__file__).resolve().parent.parent / "data"
