@@ -9,7 +9,10 @@ m (1 - 10 %), m (1 + 10 %):
 * arrival inside [0.9 t_max, t_max] and no punishment (thesis 3.11);
 * energy saving vs the constant-800 kW trip (target >= 4.7 %, the thesis's result);
 * gap to the exact optimum (trainlib.optimal) for the same segmentation and mass
-  (target <= 2 % at m, <= 3 % at m (1 +- 10 %)).
+  (target <= 2 % at m, <= 3 % at m (1 +- 10 %));
+* the exact optimum's levels replayed through the same environment (``optimum_reward``,
+  ``optimum_punishments``): the reward the learner could reach, and whether the
+  energy-optimal trip itself is punished.
 
 The last line is JSON.  Full budget: 3 x 5000 episodes, about 15 min each on this machine.
 """
@@ -29,6 +32,19 @@ from trainlib.training import evaluate_run, load_config, load_run, train  # noqa
 MASS_FACTORS = (0.9, 1.0, 1.1)
 
 
+def optimum_replay(run, levels_kw, mass_kg: float) -> dict:
+    """The exact optimum's levels driven through the run's environment: its reward and punishments."""
+    env = run.env()
+    env.reset(options={"mass_kg": mass_kg, "noise": False})
+    levels = [float(x) for x in run.config.params.power_levels_kw]
+    total, pun = 0.0, 0
+    for p in levels_kw:
+        _, r, _, _, info = env.step(levels.index(float(p)))
+        total += r
+        pun += int(info["not_on_schedule"] + info["already_late"] + info["speed_violated"])
+    return {"optimum_reward": total, "optimum_punishments": pun}
+
+
 def assess(run_dir) -> dict:
     run = load_run(run_dir)
     cfg = run.config
@@ -45,6 +61,7 @@ def assess(run_dir) -> dict:
             opt = optimal.solve(run.route, run.boundaries_m, cfg.params, t_max_s=t_max, mass_kg=m0 * f, progress=False)
             row["optimum_kwh"] = float(opt.energy_kwh)
             row["gap_to_optimum_pct"] = 100.0 * (ev["energy_kwh"] / opt.energy_kwh - 1.0)
+            row.update(optimum_replay(run, opt.levels_kw, m0 * f))
         except ValueError as exc:
             row["optimum_error"] = str(exc)
         if f == 1.0:
@@ -83,6 +100,10 @@ def main() -> int:
         "nominal_energy_kwh": [round(m["energy_kwh"], 2) for m in nominal],
         "saving_vs_800kw_pct": [round(m["saving_vs_800kw_pct"], 2) for m in nominal],
         "gap_to_optimum_pct": [None if g is None else round(g, 2) for g in gaps],
+        "nominal_reward": [round(m["reward"], 4) for m in nominal],
+        "nominal_punishments": [m["punishments"] for m in nominal],
+        "optimum_reward": [None if "optimum_reward" not in m else round(m["optimum_reward"], 4) for m in nominal],
+        "optimum_punishments": [m.get("optimum_punishments") for m in nominal],
         "mass_pm10_on_time": [bool(m["in_window"]) for m in others],
         "mass_pm10_gap_pct": [None if m.get("gap_to_optimum_pct") is None else round(m["gap_to_optimum_pct"], 2)
                               for m in others],

@@ -104,3 +104,136 @@ def test_sb3_dqn_trains_on_the_env():
     action, _ = model.predict(obs, deterministic=True)
     assert env.action_space.contains(int(action))
     assert model.num_timesteps == 200
+
+
+# ---------------------------------------------------------------------------
+# learner options beyond the thesis (off by default)
+# ---------------------------------------------------------------------------
+
+def test_nstep_returns_of_a_hand_made_episode():
+    from trainlib.dqn import NStepAccumulator
+
+    gamma, n = 0.9, 3
+    r = np.array([1.0, -2.0, 3.0, 0.5, 4.0])
+    T = r.size
+    acc = NStepAccumulator(n, gamma)
+    got = []
+    for t in range(T):
+        got += acc.push([t], t, r[t], [t + 1], t == T - 1)
+    assert len(got) == T and not acc.pending
+    for t, (s0, a0, ret, s_next, done, disc) in enumerate(got):
+        k = min(n, T - t)                                  # steps summed before bootstrapping / the end
+        assert a0 == t and s0[0] == t
+        assert ret == pytest.approx(sum(gamma ** i * r[t + i] for i in range(k)))
+        assert s_next[0] == t + k
+        assert disc == pytest.approx(gamma ** k)
+        assert done == (t + k == T)
+    # the first one by hand: 1 + 0.9 (-2) + 0.81 * 3 = 1.63, bootstrapped from s_3 with 0.729
+    assert got[0][2] == pytest.approx(1.63) and got[0][5] == pytest.approx(0.729)
+    # n = 1 is the plain one-step transition
+    one = NStepAccumulator(1, gamma).push([0], 4, 2.5, [1], False)
+    assert len(one) == 1 and one[0][1:] == (4, 2.5, [1], False, gamma)
+    with pytest.raises(ValueError, match="n must be"):
+        NStepAccumulator(0, gamma)
+
+
+def _linear_net(q_rows):
+    """A 'network' whose Q-values on the one-hot state e_i are the row q_rows[i]."""
+    q = torch.tensor(q_rows, dtype=torch.float32)
+    net = torch.nn.Linear(q.shape[0], q.shape[1], bias=False)
+    with torch.no_grad():
+        net.weight.copy_(q.T)
+    return net
+
+
+def test_double_dqn_target_by_hand():
+    from trainlib.dqn import td_targets
+
+    q_target = [[1.0, 5.0, 2.0], [0.0, -1.0, 3.0]]
+    q_policy = [[9.0, 0.0, 1.0], [0.0, 2.0, 1.0]]     # argmax 0 in s'_0, 1 in s'_1
+    tgt, pol = _linear_net(q_target), _linear_net(q_policy)
+    nxt = torch.eye(2)
+    batch = (nxt, torch.tensor([0, 0]), torch.tensor([0.5, -1.0]), nxt, torch.tensor([0.0, 0.0]))
+    g = 0.9
+    vanilla = td_targets(tgt, batch, g)
+    double = td_targets(tgt, batch, g, policy=pol)
+    assert vanilla.tolist() == pytest.approx([0.5 + g * 5.0, -1.0 + g * 3.0])     # max of the target rows
+    assert double.tolist() == pytest.approx([0.5 + g * 1.0, -1.0 + g * -1.0])     # target at the policy's argmax
+    # terminal transitions do not bootstrap; a sixth tensor replaces gamma by gamma^k per transition
+    done = batch[:4] + (torch.tensor([1.0, 0.0]), torch.tensor([0.5, 0.25]))
+    assert td_targets(tgt, done, g).tolist() == pytest.approx([0.5, -1.0 + 0.25 * 3.0])
+
+
+def test_learn_step_double_uses_the_double_target():
+    """With a zero-output policy network at s the loss is the Huber loss of the hand-made target."""
+    tgt = _linear_net([[1.0, 5.0, 2.0], [0.0, -1.0, 3.0]])
+    pol = _linear_net([[0.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    with torch.no_grad():
+        pol.weight[:, 1] = torch.tensor([0.0, 0.1, 0.0])   # Q_pol(s'_1) argmax = action 1
+    obs = torch.zeros(1, 2)                                 # Q_pol(s) = 0 for every action
+    nxt = torch.tensor([[0.0, 1.0]])
+    batch = (obs, torch.tensor([2]), torch.tensor([0.3]), nxt, torch.tensor([0.0]))
+    opt = torch.optim.SGD(pol.parameters(), lr=0.0)
+    want_double = 0.3 + 0.9 * -1.0                          # target net's value of the policy's action 1
+    want_vanilla = 0.3 + 0.9 * 3.0
+    loss_d = learn_step(pol, tgt, opt, batch, 0.9, double=True)
+    loss_v = learn_step(pol, tgt, opt, batch, 0.9)
+    assert loss_d == pytest.approx(0.5 * want_double ** 2)            # |delta| = 0.6 <= 1: quadratic
+    assert loss_v == pytest.approx(abs(want_vanilla) - 0.5)           # |delta| = 3 > 1: linear
+
+
+def test_grad_clip_limits_the_sgd_step_to_the_clip_norm():
+    torch.manual_seed(2)
+    obs = torch.randn(8, 3)
+    batch = (obs, torch.randint(0, 9, (8,)), 50.0 * torch.ones(8), obs, torch.ones(8))   # big TD errors
+    grads, steps = {}, {}
+    for clip in (None, 0.01):
+        torch.manual_seed(5)
+        pol, tgt = QNetwork(3), QNetwork(3)
+        p0 = [p.detach().clone() for p in pol.parameters()]
+        # the unclipped gradient, computed independently with autograd
+        q = pol(obs).gather(1, batch[1][:, None]).squeeze(1)
+        loss = torch.nn.functional.huber_loss(q, batch[2], delta=1.0)
+        g = torch.autograd.grad(loss, list(pol.parameters()))
+        grads[clip] = torch.sqrt(sum((gi ** 2).sum() for gi in g)).item()
+        learn_step(pol, tgt, torch.optim.SGD(pol.parameters(), lr=1.0), batch, 0.99, grad_clip=clip)
+        d = [p.detach() - q0 for p, q0 in zip(pol.parameters(), p0)]
+        steps[clip] = torch.sqrt(sum((di ** 2).sum() for di in d)).item()
+        if clip is not None:
+            for di, gi in zip(d, g):                          # the step is the rescaled gradient
+                assert torch.allclose(di, -gi * (clip / grads[clip]), atol=1e-6)
+    assert grads[None] > 0.01
+    assert steps[None] == pytest.approx(grads[None], rel=1e-5)        # SGD lr 1: step = gradient
+    assert steps[0.01] == pytest.approx(0.01, rel=1e-4)
+
+
+def test_replay_buffer_with_discounts_samples_and_round_trips():
+    buf = ReplayBuffer(4, 1, discounts=True)
+    for i in range(6):
+        buf.add([i], 0, float(i), [i + 1], False, discount=0.5 ** (i % 3 + 1))
+    obs, _, rew, _, _, disc = buf.sample(np.random.default_rng(1), 4)
+    for o, rr, dd in zip(obs[:, 0].tolist(), rew.tolist(), disc.tolist()):
+        assert rr == o and dd == pytest.approx(0.5 ** (int(o) % 3 + 1))
+    clone = ReplayBuffer(4, 1, discounts=True)
+    clone.load_state_dict(buf.state_dict())
+    assert np.array_equal(clone.discounts, buf.discounts)
+    with pytest.raises(ValueError, match="discount"):
+        buf.add([0], 0, 0.0, [1], False)
+    assert len(ReplayBuffer(4, 1).sample(np.random.default_rng(0), 0)) == 5     # thesis buffer: 5 tensors
+
+
+def test_dueling_head_is_value_plus_centred_advantage():
+    torch.manual_seed(3)
+    net = QNetwork(5, 9, 16, dueling=True)
+    x = torch.randn(7, 5)
+    q = net(x)
+    # independent forward pass through the layers with numpy
+    w = {k: v.detach().numpy().astype(float) for k, v in net.state_dict().items()}
+    h = np.maximum(0.0, x.numpy() @ w["net.0.weight"].T + w["net.0.bias"])
+    h = np.maximum(0.0, h @ w["net.3.weight"].T + w["net.3.bias"])
+    v = h @ w["value.weight"].T + w["value.bias"]
+    a = h @ w["advantage.weight"].T + w["advantage.bias"]
+    assert q.shape == (7, 9)
+    assert np.allclose(q.detach().numpy(), v + a - a.mean(axis=1, keepdims=True), atol=1e-5)
+    assert np.allclose(q.detach().numpy().mean(axis=1), v[:, 0], atol=1e-5)     # mean_a Q = V
+    assert not hasattr(QNetwork(5), "value")                                        # thesis network unchanged

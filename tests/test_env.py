@@ -220,3 +220,43 @@ def test_segment_stepping_equals_one_whole_trip():
     assert last["speed_mps"] == pytest.approx(trip.v_mps[-1], rel=1e-12)
     ends = np.searchsorted(trip.x_m, b[1:])
     assert [s[4]["time_s"] for s in steps] == pytest.approx(trip.t_s[ends].tolist(), rel=1e-12)
+
+
+def test_time_slack_feature_by_hand():
+    """Beyond the thesis: (t - t_max S / L) / t_max appended; off by default (the thesis's state)."""
+    cfg = EnvConfig(t_max_s=660.0, lookahead="metadata")
+    plain = TrainPowerEnv(flat_route(), cfg, PINNED, boundaries_m=B3)
+    env = TrainPowerEnv(flat_route(), cfg.replace(time_slack=True), PINNED, boundaries_m=B3)
+    assert env.obs_dim == plain.obs_dim + 1 == 11
+    obs, _ = env.reset(seed=0)
+    assert obs.shape == (11,) and obs[-1] == 0.0                       # t = 0 at S = 0
+    o1, *_ = env.step(4)
+    o2, *_ = env.step(4)
+    # speed pinned: 200 s per 1000 m segment; the schedule is 660 s * S / 3000 m = 220 s per segment
+    assert o1[-1] == pytest.approx((200.0 - 220.0) / 660.0, rel=1e-6)
+    assert o2[-1] == pytest.approx((400.0 - 440.0) / 660.0, rel=1e-6)
+    p0, _ = plain.reset(seed=0)
+    assert np.array_equal(obs[:-1], p0)                                 # the thesis's features unchanged
+    check_env(TrainPowerEnv(hilly_route(), EnvConfig(t_max_s=1500.0, lookahead="metadata", time_slack=True,
+                                                      boundary_noise_m=5.0, mass_sigma=0.05),
+                            boundaries_m=np.arange(0.0, 20001.0, 4000.0)), skip_render_check=True)
+    with pytest.raises(ValueError, match="time_slack"):
+        EnvConfig(time_slack=1)
+
+
+def test_check_env_passes_without_boundary_noise():
+    """With noise off every reset yields the same boundaries; info must still hand out fresh arrays."""
+    from gymnasium.utils.env_checker import check_env
+
+    from trainlib.env import EnvConfig, TrainPowerEnv
+    from trainlib.route import RawRoute, build_route
+
+    x = np.linspace(0.0, 12_000.0, 25)
+    raw = RawRoute("flat-ish", "test", x, 50.0 + 5.0 * np.sin(x / 3000.0))
+    env = TrainPowerEnv(build_route(raw), EnvConfig(boundary_noise_m=0.0, mass_sigma=0.0, t_max_s=1500.0),
+                        boundaries_m=np.array([0.0, 4000.0, 8000.0, 12_000.0]))
+    check_env(env.unwrapped, skip_render_check=True)
+    _, info1 = env.reset(seed=1)
+    _, info2 = env.reset(seed=1)
+    assert info1["boundaries_m"] is not info2["boundaries_m"]
+    np.testing.assert_array_equal(info1["boundaries_m"], info2["boundaries_m"])

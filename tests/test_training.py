@@ -168,3 +168,64 @@ reward = "energy"
     assert csv_path.read_text().splitlines()[0].startswith("segment,start_km,end_km,power_kw")
     assert cli_main(["evaluate", str(tmp_path)]) == 2
     assert "missing config.json" in capsys.readouterr().err
+
+
+BEYOND = dict(double_dqn=True, dueling=True, n_step=3, grad_clip=5.0, reward_scale=2.0, eps_min=0.05, lr_min=5e-5)
+
+
+def test_thesis_defaults_keep_every_beyond_thesis_option_off():
+    cfg = TrainConfig()
+    assert (cfg.double_dqn, cfg.dueling, cfg.n_step, cfg.grad_clip, cfg.reward_scale, cfg.eps_min, cfg.lr_min) == \
+        (False, False, 1, None, 1.0, 0.0, 0.0)
+    assert cfg.env.time_slack is False
+    for name in ("final.toml", "baseline.toml"):
+        c = load_config(REPO / "configs" / name)
+        assert (c.double_dqn, c.n_step, c.grad_clip, c.reward_scale, c.eps_min, c.lr_min, c.env.time_slack) == \
+            (False, 1, None, 1.0, 0.0, 0.0, False)
+    for bad in (dict(n_step=0), dict(grad_clip=0.0), dict(reward_scale=-1.0), dict(eps_min=2.0),
+                dict(lr_min=1.0), dict(double_dqn=1), dict(dueling="yes")):
+        with pytest.raises(ValueError, match=list(bad)[0]):
+            tiny_config(**bad)
+
+
+def test_beyond_thesis_options_floors_and_resume(tmp_path):
+    cfg = tiny_config(episodes=20, eps_halflives=4.0, lr_halflives=2.0, dropout=0.0,
+                      env=tiny_config().env.replace(time_slack=True), **BEYOND)
+    full = train(cfg, tmp_path / "full", route=ROUTE, boundaries_m=B, progress=False, figures=False)
+    h = read_history(tmp_path / "full/history.csv")
+    k = h["episode"]
+    assert np.allclose(h["eps"], np.maximum(0.05, 2.0 ** (-k / 5.0)))          # Eq. (24) floored at eps_min
+    assert np.allclose(h["alpha"], np.maximum(5e-5, 1e-4 * 2.0 ** (-k / 10.0)))  # Eq. (30) floored at lr_min
+    assert np.isfinite(h["loss"][3:]).all()
+    assert full["obs_dim"] == 11
+    train(cfg, tmp_path / "part", route=ROUTE, boundaries_m=B, progress=False, figures=False, stop_after=7)
+    train(cfg, tmp_path / "part", route=ROUTE, boundaries_m=B, progress=False, figures=False, resume=True)
+    assert (tmp_path / "full/history.csv").read_text() == (tmp_path / "part/history.csv").read_text()
+    wf, wp = weights(tmp_path / "full/model.pt"), weights(tmp_path / "part/model.pt")
+    assert all(torch.equal(wf[kk], wp[kk]) for kk in wf)
+
+
+@pytest.mark.parametrize("n_step", [1, 3])
+def test_replay_buffer_holds_scaled_n_step_returns_of_the_episodes(tmp_path, n_step):
+    """The buffer's rewards, re-derived from the logged episode rewards: with n-step returns each
+    reward r_t enters the transitions t-n+1..t with weights gamma^(t - t0); the scale multiplies all."""
+    gamma, scale, eps = 0.9, 3.0, 6
+    cfg = tiny_config(episodes=eps, buffer_size=64, gamma=gamma, n_step=n_step, reward_scale=scale,
+                      checkpoint_every=eps, dropout=0.0)
+    train(cfg, tmp_path / "r", route=ROUTE, boundaries_m=B, progress=False, figures=False)
+    ck = torch.load(tmp_path / "r/checkpoint.pt", weights_only=True)
+    buf = ck["buffer"]
+    h = read_history(tmp_path / "r/history.csv")
+    n_seg = B.size - 1
+    assert int(buf["size"]) == eps * n_seg
+    rew = buf["rewards"].numpy()[: eps * n_seg].reshape(eps, n_seg).astype(float)
+    # recover the per-segment rewards r_t of each episode from the n-step sums (back-substitution)
+    w = np.array([[gamma ** (j - i) if 0 <= j - i < n_step else 0.0 for j in range(n_seg)] for i in range(n_seg)])
+    per_step = np.linalg.solve(w, rew.T).T / scale
+    assert per_step.sum(axis=1) == pytest.approx(h["reward"], rel=1e-5, abs=1e-6)
+    if n_step > 1:
+        disc = buf["discounts"].numpy()[: eps * n_seg].reshape(eps, n_seg)
+        k = np.minimum(n_step, n_seg - np.arange(n_seg))
+        assert np.allclose(disc, gamma ** k[None, :])
+        dones = buf["dones"].numpy()[: eps * n_seg].reshape(eps, n_seg)
+        assert np.array_equal(dones[0], (np.arange(n_seg) + k == n_seg).astype(np.float32))

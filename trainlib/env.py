@@ -23,6 +23,8 @@ followed by the selected lookahead (slopes divided by 0.004, thesis 3.7):
   dS_2 / dS_ref) of the upcoming segment (1) and the next (2); dS_ref is the longest
   nominal segment (thesis 3.10).  Values past the route end are 0.
 
+and, only with ``time_slack=True`` (beyond the thesis), ``(t - t_max S / L) / t_max``.
+
 Reward, thesis Eq. (33): ``r = c_frac r_base + c_frac r_punish + r_goal`` with
 ``c_frac = S_segment / S_total``.  The indicators are evaluated once per segment:
 
@@ -100,6 +102,8 @@ class EnvConfig:
     """Standard deviation sigma_seg of the Gaussian noise on interior boundaries per episode, m (Eq. 20)."""
     mass_sigma: float = 0.0
     """Relative standard deviation sigma_m of the train mass, m ~ m N(1, sigma_m) per episode (thesis 3.9)."""
+    time_slack: bool = False
+    """Beyond the thesis: append (t - t_max S / L) / t_max, the lag behind the on-time schedule, to the state."""
 
     def __post_init__(self) -> None:
         for name, allowed in (("state", STATES), ("lookahead", LOOKAHEADS), ("reward", REWARDS),
@@ -119,6 +123,8 @@ class EnvConfig:
         if self.mass_sigma >= 0.25:
             raise ValueError(f"EnvConfig.mass_sigma must be < 0.25 so that masses stay positive, "
                              f"got {self.mass_sigma!r}")
+        if not isinstance(self.time_slack, bool):
+            raise ValueError(f"EnvConfig.time_slack must be true or false, got {self.time_slack!r}")
         if not (isinstance(self.lookahead_points, int) and self.lookahead_points >= 1):
             raise ValueError(f"EnvConfig.lookahead_points must be a positive integer, got {self.lookahead_points!r}")
         if self.segment_count is not None and not (isinstance(self.segment_count, int) and self.segment_count >= 1):
@@ -195,11 +201,14 @@ class TrainPowerEnv(gym.Env):
         else:
             low += [-np.inf] * n_look
             high += [np.inf] * n_look
+        n_extra = 1 if config.time_slack else 0
+        low += [-np.inf] * n_extra
+        high += [np.inf] * n_extra
         big = float(np.finfo(np.float32).max)        # "unbounded" without infinities in the Box
         low = np.clip(np.array(low, float), -big, big).astype(np.float32)
         high = np.clip(np.array(high, float), -big, big).astype(np.float32)
         self.observation_space = spaces.Box(low, high, dtype=np.float32)
-        self.obs_dim = n_state + n_look
+        self.obs_dim = n_state + n_look + n_extra
         self._episode = None
 
     # -- per boundary set ---------------------------------------------------------------------------------
@@ -248,7 +257,7 @@ class TrainPowerEnv(gym.Env):
         self._v = float(self.params.v_floor_mps)
         self._t = 0.0
         self._e = 0.0
-        return self._obs(), {"mass_kg": mass, "n_segments": self.n_segments, "boundaries_m": b}
+        return self._obs(), {"mass_kg": mass, "n_segments": self.n_segments, "boundaries_m": b.copy()}
 
     def _obs(self) -> np.ndarray:
         ep, cfg = self._episode, self.config
@@ -278,6 +287,8 @@ class TrainPowerEnv(gym.Env):
                              ep["lengths"][j] / self.length_ref_m]
                 else:
                     tail += [0.0, 0.0, 0.0]
+        if cfg.time_slack:                         # beyond the thesis: lag behind the constant-speed schedule
+            tail.append((self._t - cfg.t_max_s * x / self.length_m) / cfg.t_max_s)
         return np.asarray(head + tail, dtype=np.float32)
 
     def _discrete_lookahead(self, x_m: float) -> np.ndarray:

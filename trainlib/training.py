@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .dqn import QNetwork, ReplayBuffer, greedy_action, halflife_decay, learn_step, soft_update
+from .dqn import NStepAccumulator, QNetwork, ReplayBuffer, greedy_action, halflife_decay, learn_step, soft_update
 from .env import EnvConfig, TrainPowerEnv
 from .physics import TrainParams, simulate_trip
 from .route import RawRoute, Route, SpeedZone, build_route
@@ -92,6 +92,21 @@ class TrainConfig:
     """Episodes between checkpoints (the last episode always checkpoints)."""
     torch_threads: int = 1
     """torch.set_num_threads during training (1 is fastest for a 128-wide MLP here)."""
+    # --- learner options beyond the thesis (all OFF by default: the defaults are the thesis's DQN) ---
+    double_dqn: bool = False
+    """Double-DQN target: the policy net picks argmax_a' Q(s', a'), the target net values it (van Hasselt 2016); thesis: False."""
+    n_step: int = 1
+    """n of n-step returns stored in the replay buffer, bootstrapped with gamma^n (Sutton & Barto 7.1); thesis: 1."""
+    grad_clip: float | None = None
+    """Clip the global L2 norm of the gradient to this value before each Adam step; thesis: None (no clipping)."""
+    reward_scale: float = 1.0
+    """Factor applied to every reward stored in the replay buffer (history and evaluation stay unscaled); thesis: 1."""
+    eps_min: float = 0.0
+    """Floor of the exploration rate: eps_k = max(eps_min, Eq. 24); thesis: 0 (no floor)."""
+    dueling: bool = False
+    """Dueling network head Q = V + A - mean A (Wang et al. 2016) on policy and target; thesis: False."""
+    lr_min: float = 0.0
+    """Floor of the learning rate: alpha_k = max(lr_min, Eq. 30); thesis: 0 (no floor)."""
     env: EnvConfig = field(default_factory=EnvConfig)
     """Environment settings: state, lookahead, reward, segmentation, noise, mass randomisation."""
     params: TrainParams = field(default_factory=TrainParams)
@@ -99,7 +114,7 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         ints = ("episodes", "buffer_size", "batch_size", "target_every", "hidden", "eval_every",
-                "selection_window", "checkpoint_every", "torch_threads")
+                "selection_window", "checkpoint_every", "torch_threads", "n_step")
         for name in ints:
             v = getattr(self, name)
             if not (isinstance(v, int) and not isinstance(v, bool) and v >= 1):
@@ -121,6 +136,18 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.tau must lie in (0, 1], got {self.tau!r}")
         if not (0 <= self.dropout < 1):
             raise ValueError(f"TrainConfig.dropout must lie in [0, 1), got {self.dropout!r}")
+        if not isinstance(self.dueling, bool):
+            raise ValueError(f"TrainConfig.dueling must be true or false, got {self.dueling!r}")
+        if not isinstance(self.double_dqn, bool):
+            raise ValueError(f"TrainConfig.double_dqn must be true or false, got {self.double_dqn!r}")
+        if self.grad_clip is not None and not (isinstance(self.grad_clip, (int, float)) and self.grad_clip > 0):
+            raise ValueError(f"TrainConfig.grad_clip must be a positive number or None, got {self.grad_clip!r}")
+        if not (isinstance(self.reward_scale, (int, float)) and math.isfinite(self.reward_scale) and self.reward_scale > 0):
+            raise ValueError(f"TrainConfig.reward_scale must be a positive number, got {self.reward_scale!r}")
+        if not (0 <= self.eps_min <= self.eps_max):
+            raise ValueError(f"TrainConfig.eps_min must lie in [0, eps_max], got {self.eps_min!r}")
+        if not (0 <= self.lr_min <= self.lr_max):
+            raise ValueError(f"TrainConfig.lr_min must lie in [0, lr_max], got {self.lr_min!r}")
         if not isinstance(self.seed, int):
             raise ValueError(f"TrainConfig.seed must be an integer, got {self.seed!r}")
 
@@ -284,12 +311,13 @@ def train(config: TrainConfig, out_dir=None, *, route: Route | None = None, boun
     eval_env = TrainPowerEnv(route, cfg.env, cfg.params, boundaries_m=env.nominal_boundaries_m)
 
     n_obs, n_act = env.obs_dim, env.action_space.n
-    policy = QNetwork(n_obs, n_act, cfg.hidden, cfg.dropout)
-    target = QNetwork(n_obs, n_act, cfg.hidden, 0.0)
+    policy = QNetwork(n_obs, n_act, cfg.hidden, cfg.dropout, dueling=cfg.dueling)
+    target = QNetwork(n_obs, n_act, cfg.hidden, 0.0, dueling=cfg.dueling)
     target.load_state_dict(policy.state_dict())
     target.eval()
     optimizer = torch.optim.Adam(policy.parameters(), lr=cfg.lr_max, fused=True)   # fused: ~15 % faster on CPU
-    buffer = ReplayBuffer(cfg.buffer_size, n_obs)
+    buffer = ReplayBuffer(cfg.buffer_size, n_obs, discounts=cfg.n_step > 1)
+    nstep = NStepAccumulator(cfg.n_step, cfg.gamma) if cfg.n_step > 1 else None   # flushed at every episode end
     history: list[dict] = []
     snapshots: list[dict] = []          # policy weights at every evaluation
     start = 0
@@ -334,6 +362,7 @@ def train(config: TrainConfig, out_dir=None, *, route: Route | None = None, boun
     for k in bar:
         eps = float(halflife_decay(k, cfg.eps_max, n_ep, cfg.eps_halflives))          # Eqs. (24)-(25)
         alpha = float(halflife_decay(k, cfg.lr_max, n_ep, cfg.lr_halflives))          # Eqs. (30)-(31)
+        eps, alpha = max(eps, cfg.eps_min), max(alpha, cfg.lr_min)                    # optional floors (0: thesis)
         for group in optimizer.param_groups:
             group["lr"] = alpha
         obs, info0 = env.reset(seed=cfg.seed if k == 0 else None)
@@ -351,9 +380,15 @@ def train(config: TrainConfig, out_dir=None, *, route: Route | None = None, boun
             t1 = time.perf_counter()
             next_obs, reward, done, _, info = env.step(action)
             t2 = time.perf_counter()
-            buffer.add(obs, action, reward, next_obs, done)
+            r_stored = reward * cfg.reward_scale if cfg.reward_scale != 1.0 else reward
+            if nstep is None:
+                buffer.add(obs, action, r_stored, next_obs, done)
+            else:                                  # n-step return and its discount gamma^k (k <= n)
+                for tr in nstep.push(obs, action, r_stored, next_obs, done):
+                    buffer.add(tr[0], tr[1], tr[2], tr[3], tr[4], discount=tr[5])
             if buffer.size >= cfg.batch_size:
-                losses.append(learn_step(policy, target, optimizer, buffer.sample(rng, cfg.batch_size), cfg.gamma))
+                losses.append(learn_step(policy, target, optimizer, buffer.sample(rng, cfg.batch_size), cfg.gamma,
+                                         double=cfg.double_dqn, grad_clip=cfg.grad_clip))
                 if cfg.target_update == "soft":
                     soft_update(target, policy, cfg.tau)                              # Eq. (23)
             timing["act_s"] += t1 - t0
@@ -481,7 +516,7 @@ def load_run(run_dir, route: Route | None = None) -> TrainedRun:
     route = route if route is not None else build_config_route(cfg)
     b = np.loadtxt(run_dir / "boundaries.csv", skiprows=1, ndmin=1)
     env = TrainPowerEnv(route, cfg.env, cfg.params, boundaries_m=b)
-    policy = QNetwork(env.obs_dim, env.action_space.n, cfg.hidden, cfg.dropout)
+    policy = QNetwork(env.obs_dim, env.action_space.n, cfg.hidden, cfg.dropout, dueling=cfg.dueling)
     policy.load_state_dict(torch.load(run_dir / "model.pt", weights_only=True))
     policy.eval()
     return TrainedRun(run_dir, cfg, route, env.nominal_boundaries_m, policy)
