@@ -2,6 +2,11 @@
 # jupyter:
 #   jupytext:
 #     formats: ipynb,py:percent
+#     text_representation:
+#       extension: .py
+#       format_name: percent
+#       format_version: '1.3'
+#       jupytext_version: 1.19.7
 #   kernelspec:
 #     display_name: Python 3 (ipykernel)
 #     language: python
@@ -36,20 +41,11 @@ from trainlib import notebooks as nb
 
 runs = nb.runs_path(runs_dir, fast)
 budget = nb.rl_budget(fast, episodes, eval_every)
-base = nb.run_experiment("baseline", runs, overrides=budget, seed=seed, figures_dir=figures_dir,
-                         prefix="08_baseline")
 EXPERIMENTS = [("iter1_no_regularisation", "Fig. 22", 1.352), ("iter1_boundary_noise", "Fig. 23", None),
                ("iter1_equal_lengths", "Fig. 24", None), ("iter1_simple_lookahead", "Fig. 25", 1.394),
                ("iter2_combined", "Figs. 26-27", 1.374)]
-results = {}
-for name, fig, thesis in EXPERIMENTS:
-    results[name] = nb.run_experiment(name, runs, overrides=budget, seed=seed, reference=base,
-                                      figures_dir=figures_dir, prefix=f"08_{name}")
-print(f"{'experiment':26s} {'best R':>7s} {'thesis':>7s} {'first on time':>13s} {'arrival s':>9s} {'kWh':>7s}")
-for name, fig, thesis in [("baseline", "Fig. 20", 1.285)] + EXPERIMENTS:
-    r = base if name == "baseline" else results[name]
-    print(f"{name:26s} {r['best_eval_reward']:7.3f} {thesis if thesis else '-':>7} "
-          f"{str(r['first_on_time_episode']):>13s} {r['arrival_s']:9.0f} {r['energy_kwh']:7.1f}")
+base, results = nb.run_comparison(("baseline", "Fig. 20", 1.285), EXPERIMENTS, runs, overrides=budget,
+                                  seed=seed, figures_dir=figures_dir, prefix="08")
 
 # %% [markdown]
 # ## Fig. 22: no state regularisation

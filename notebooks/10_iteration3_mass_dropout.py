@@ -2,6 +2,11 @@
 # jupyter:
 #   jupytext:
 #     formats: ipynb,py:percent
+#     text_representation:
+#       extension: .py
+#       format_name: percent
+#       format_version: '1.3'
+#       jupytext_version: 1.19.7
 #   kernelspec:
 #     display_name: Python 3 (ipykernel)
 #     language: python
@@ -33,18 +38,10 @@ from trainlib import notebooks as nb
 
 runs = nb.runs_path(runs_dir, fast)
 budget = nb.rl_budget(fast, episodes, eval_every)
-ref = nb.run_experiment("iter2_energy_reward", runs, overrides=budget, seed=seed, figures_dir=figures_dir,
-                        prefix="10_iter2_energy_reward")
 EXPERIMENTS = [("iter3_mass_randomisation", "Fig. 30", 1.474), ("iter3_slope_segmentation", "Fig. 31", None),
                ("iter3_dropout", "Figs. 32-33", None), ("iter3_soft_update", "Fig. 34", None)]
-results = {name: nb.run_experiment(name, runs, overrides=budget, seed=seed, reference=ref,
-                                   figures_dir=figures_dir, prefix=f"10_{name}")
-           for name, _, _ in EXPERIMENTS}
-print(f"{'experiment':26s} {'segments':>8s} {'best R':>7s} {'thesis':>7s} {'arrival s':>9s} {'kWh':>7s}")
-for name, fig, thesis in [("iter2_energy_reward", "Fig. 28", 1.451)] + EXPERIMENTS:
-    r = ref if name == "iter2_energy_reward" else results[name]
-    print(f"{name:26s} {r['n_segments']:8d} {r['best_eval_reward']:7.3f} {thesis if thesis else '-':>7} "
-          f"{r['arrival_s']:9.0f} {r['energy_kwh']:7.1f}")
+ref, results = nb.run_comparison(("iter2_energy_reward", "Fig. 28", 1.451), EXPERIMENTS, runs, overrides=budget,
+                                 seed=seed, figures_dir=figures_dir, prefix="10")
 
 # %% [markdown]
 # ## Fig. 30: randomised mass

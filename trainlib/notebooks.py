@@ -340,6 +340,29 @@ def run_experiment(config: str, runs_dir, *, overrides: dict | None = None, seed
     return {**numbers, "figures": figs, "run_dir": str(out), "history": history}
 
 
+def run_comparison(reference, experiments, runs_dir, *, overrides: dict | None = None, seed: int = 0,
+                   figures_dir=None, prefix: str = "") -> tuple[dict, dict]:
+    """Train a reference experiment and each experiment against it; print one table row each.
+
+    ``reference`` and every entry of ``experiments`` are ``(config name, thesis figure, thesis best
+    reward or None)``; figures are written as ``{prefix}_{config name}_*``.  Returns the reference
+    result and a dict of results by config name (see :func:`run_experiment`).
+    """
+    def run(name, ref=None):
+        return run_experiment(name, runs_dir, overrides=overrides, seed=seed, reference=ref,
+                              figures_dir=figures_dir, prefix=f"{prefix}_{name}")
+
+    ref = run(reference[0])
+    results = {name: run(name, ref) for name, _, _ in experiments}
+    print(f"{'experiment':26s} {'segments':>8s} {'best R':>7s} {'thesis':>7s} {'first on time':>13s} "
+          f"{'arrival s':>9s} {'kWh':>7s}")
+    for name, _, thesis in [reference] + list(experiments):
+        r = ref if name == reference[0] else results[name]
+        print(f"{name:26s} {r['n_segments']:8d} {r['best_eval_reward']:7.3f} {thesis if thesis else '-':>7} "
+              f"{str(r['first_on_time_episode']):>13s} {r['arrival_s']:9.0f} {r['energy_kwh']:7.1f}")
+    return ref, results
+
+
 def load_numbers(name: str, figures_dir=None) -> dict | None:
     """The JSON numbers an earlier notebook wrote into ``figures_dir`` (None if it has not run)."""
     path = (FIGURES_DIR if figures_dir in (None, "") else Path(figures_dir)) / f"{Path(name).stem}.json"
