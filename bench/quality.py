@@ -10,6 +10,9 @@ m (1 - 10 %), m (1 + 10 %):
 * energy saving vs the constant-800 kW trip (target >= 4.7 %, the thesis's result);
 * gap to the exact optimum (trainlib.optimal) for the same segmentation and mass
   (target <= 2 % at m, <= 3 % at m (1 +- 10 %));
+* punishments no schedule can avoid (``trainlib.env.unavoidable_schedule_punishments``: where
+  even full power from the standing start misses the schedule band; on the default route the
+  first segment), so "no punishment" is read as "no avoidable punishment" and both are printed;
 * the exact optimum's levels replayed through the same environment (``optimum_reward``,
   ``optimum_punishments``): the reward the learner could reach, and whether the
   energy-optimal trip itself is punished.
@@ -27,6 +30,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from trainlib import baselines, optimal  # noqa: E402
+from trainlib.env import unavoidable_schedule_punishments  # noqa: E402
 from trainlib.training import evaluate_run, load_config, load_run, train  # noqa: E402
 
 MASS_FACTORS = (0.9, 1.0, 1.1)
@@ -55,8 +59,10 @@ def assess(run_dir) -> dict:
            "constant_800kw_kwh": float(c800["energy_kwh"]), "masses": []}
     for f in MASS_FACTORS:
         ev = evaluate_run(run, m0 * f)
+        must = len(unavoidable_schedule_punishments(run.env(), m0 * f))
         row = {"mass_factor": f, "arrival_s": ev["arrival_s"], "energy_kwh": ev["energy_kwh"],
-               "in_window": ev["in_window"], "punishments": ev["punishments"], "reward": ev["reward"]}
+               "in_window": ev["in_window"], "punishments": ev["punishments"], "unavoidable_punishments": must,
+               "avoidable_punishments": ev["punishments"] - must, "reward": ev["reward"]}
         try:
             opt = optimal.solve(run.route, run.boundaries_m, cfg.params, t_max_s=t_max, mass_kg=m0 * f, progress=False)
             row["optimum_kwh"] = float(opt.energy_kwh)
@@ -96,12 +102,15 @@ def main() -> int:
     summary = {
         "runs": len(results), "episodes": [r["episodes"] for r in results], "seeds": [r["seed"] for r in results],
         "nominal_in_window_no_punishment": [bool(m["in_window"] and m["punishments"] == 0) for m in nominal],
+        "nominal_in_window_no_avoidable_punishment": [bool(m["in_window"] and m["avoidable_punishments"] == 0)
+                                                      for m in nominal],
         "nominal_arrival_s": [round(m["arrival_s"], 1) for m in nominal],
         "nominal_energy_kwh": [round(m["energy_kwh"], 2) for m in nominal],
         "saving_vs_800kw_pct": [round(m["saving_vs_800kw_pct"], 2) for m in nominal],
         "gap_to_optimum_pct": [None if g is None else round(g, 2) for g in gaps],
         "nominal_reward": [round(m["reward"], 4) for m in nominal],
         "nominal_punishments": [m["punishments"] for m in nominal],
+        "unavoidable_punishments": [m["unavoidable_punishments"] for m in nominal],
         "optimum_reward": [None if "optimum_reward" not in m else round(m["optimum_reward"], 4) for m in nominal],
         "optimum_punishments": [m.get("optimum_punishments") for m in nominal],
         "mass_pm10_on_time": [bool(m["in_window"]) for m in others],
@@ -110,7 +119,7 @@ def main() -> int:
         "targets": {"saving_vs_800kw_pct": ">= 4.7", "gap_to_optimum_pct": "<= 2", "mass_pm10_gap_pct": "<= 3"},
         "details": results,
     }
-    ok = (all(summary["nominal_in_window_no_punishment"])
+    ok = (all(summary["nominal_in_window_no_avoidable_punishment"])
           and all(s >= 4.7 for s in summary["saving_vs_800kw_pct"])
           and all(g is not None and g <= 2.0 for g in summary["gap_to_optimum_pct"])
           and all(summary["mass_pm10_on_time"])

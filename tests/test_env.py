@@ -260,3 +260,113 @@ def test_check_env_passes_without_boundary_noise():
     _, info2 = env.reset(seed=1)
     assert info1["boundaries_m"] is not info2["boundaries_m"]
     np.testing.assert_array_equal(info1["boundaries_m"], info2["boundaries_m"])
+
+
+def test_energy_scale_weighs_the_energy_base_by_hand():
+    """Beyond the thesis: r_base = 1 - k E / E_max,segment; k = 1 is Eq. (37)."""
+    env = TrainPowerEnv(flat_route(), EnvConfig(t_max_s=660.0, reward="energy", energy_scale=5.0), PINNED,
+                        boundaries_m=B3)
+    steps = run(env, [4, 0, 8])
+    e_max_seg = 1.6e6 * 660.0 / 3
+    for (obs, r, term, trunc, info), p_w in zip(steps, [8e5, 0.0, 1.6e6]):
+        assert info["r_base"] == pytest.approx(1 - 5.0 * p_w * 200.0 / e_max_seg, rel=1e-12)
+    with pytest.raises(ValueError, match="energy_scale"):
+        EnvConfig(energy_scale=0.0)
+
+
+def test_unavoidable_schedule_punishments():
+    """Pinned speed: every schedule is the same trip, so every band miss is unavoidable (hand case);
+    on a hilly route the listed segments are punished under every random schedule."""
+    from trainlib.env import unavoidable_schedule_punishments
+
+    env = TrainPowerEnv(flat_route(), EnvConfig(t_max_s=500.0), PINNED, boundaries_m=B3)
+    assert unavoidable_schedule_punishments(env) == [0, 1, 2]          # ends 200/400/600 s > 183/367/550 s
+    assert unavoidable_schedule_punishments(TrainPowerEnv(flat_route(), EnvConfig(t_max_s=660.0), PINNED,
+                                                          boundaries_m=B3)) == []
+    # a standing start on a short first segment with a tight t_max: segment 0 is late whatever the power
+    b = np.array([0.0, 500.0, 4000.0, 8000.0, 12000.0, 16000.0, 20000.0])
+    env = TrainPowerEnv(hilly_route(), EnvConfig(t_max_s=1500.0), boundaries_m=b)
+    must = unavoidable_schedule_punishments(env)
+    assert 0 in must
+    rng = np.random.default_rng(3)
+    hit = np.zeros(env.n_segments, int)
+    for _ in range(20):
+        env.reset(seed=0)
+        for a in rng.integers(0, 9, env.n_segments):
+            _, _, _, _, info = env.step(int(a))
+            hit[info["segment"]] += info["not_on_schedule"]
+    assert all(hit[i] == 20 for i in must)
+    env.reset(seed=0)
+    flags = [env.step(8)[4]["not_on_schedule"] for _ in range(env.n_segments)]
+    assert all(flags[i] for i in must)                              # full power itself is punished there
+
+
+def test_action_preview_matches_stepping_each_level():
+    """Beyond the thesis: the preview of level a equals what step(a) then reports."""
+    cfg = EnvConfig(t_max_s=1500.0, lookahead="metadata", reward="energy", action_preview=True,
+                    boundary_noise_m=5.0, mass_sigma=0.05)
+    b = np.arange(0.0, 20001.0, 4000.0)
+    env = TrainPowerEnv(hilly_route(), cfg, boundaries_m=b)
+    plain = TrainPowerEnv(hilly_route(), cfg.replace(action_preview=False), boundaries_m=b)
+    assert env.obs_dim == plain.obs_dim + 36
+    check_env(env, skip_render_check=True)
+    prefix = [3, 5]
+    obs, _ = env.reset(seed=4)
+    for a in prefix:
+        obs, *_ = env.step(a)
+    pv = obs[plain.obs_dim:].reshape(4, 9)
+    for a in range(9):
+        env.reset(seed=4)
+        for a0 in prefix:
+            env.step(a0)
+        _, _, _, _, info = env.step(a)
+        assert pv[0, a] == pytest.approx(info["speed_mps"] / env.v_cap_mps, rel=1e-5)
+        assert pv[1, a] == pytest.approx(info["time_s"] / 1500.0, rel=1e-5)
+        assert pv[2, a] == pytest.approx(info["segment_energy_j"] / (env.e_max_j * info["c_frac"]), rel=1e-5, abs=1e-7)
+        assert pv[3, a] * env.v_cap_mps <= info["min_speed_mps"] + 1e-5
+    plain_obs, _ = plain.reset(seed=4)
+    env_obs, _ = env.reset(seed=4)
+    assert np.array_equal(env_obs[:plain.obs_dim], plain_obs)
+
+
+def test_shield_keeps_every_schedule_on_time_and_drives_the_lowest_safe_level():
+    """Beyond the thesis: with the shield no schedule arrives after t_max; each substituted level is the
+    lowest one from which full power on the rest of the route still arrives in time (re-simulated)."""
+    from trainlib.physics import simulate_trip
+
+    b = np.arange(0.0, 20001.0, 4000.0)
+    route = hilly_route()
+    p = TrainParams()
+    fast = simulate_trip(route, np.full(b.size - 1, 1.6e6), p, boundaries_m=b).arrival_s
+    t_max = fast * 1.08                                              # tight: the shield has to act
+    env = TrainPowerEnv(route, EnvConfig(t_max_s=t_max, shield=True, mass_sigma=0.05), boundaries_m=b)
+    plain = TrainPowerEnv(route, EnvConfig(t_max_s=t_max, mass_sigma=0.05), boundaries_m=b)
+    rng = np.random.default_rng(0)
+    n_shielded = 0
+    for ep in range(15):
+        actions = rng.integers(0, 9, env.n_segments)
+        _, info0 = env.reset(seed=ep)
+        driven = []
+        for a in actions:
+            _, _, done, _, info = env.step(int(a))
+            driven.append(info["action_driven"])
+            n_shielded += info["shielded"]
+        assert info["time_s"] <= t_max + 1e-9
+        m = info0["mass_kg"]
+        for i, (a, d) in enumerate(zip(actions, driven)):
+            def arrival(level):
+                lv = np.array(driven[:i] + [level] + [8] * (env.n_segments - i - 1), float) * 200e3
+                return simulate_trip(route, lv, p, boundaries_m=b, mass_kg=m).arrival_s
+            if d == a:
+                continue
+            assert d > a and arrival(d) <= t_max + 1e-6 and arrival(d - 1) > t_max
+    assert n_shielded > 0
+    # the unshielded env, same seeds and actions, is late at least once
+    late = 0
+    for ep in range(15):
+        plain.reset(seed=ep)
+        for a in np.random.default_rng(ep).integers(0, 9, env.n_segments):
+            _, _, _, _, info = plain.step(int(a))
+        late += info["time_s"] > t_max
+    assert late > 0
+    check_env(env, skip_render_check=True)

@@ -229,3 +229,25 @@ def test_replay_buffer_holds_scaled_n_step_returns_of_the_episodes(tmp_path, n_s
         assert np.allclose(disc, gamma ** k[None, :])
         dones = buf["dones"].numpy()[: eps * n_seg].reshape(eps, n_seg)
         assert np.array_equal(dones[0], (np.arange(n_seg) + k == n_seg).astype(np.float32))
+
+
+def test_selection_over_several_masses(tmp_path):
+    """Beyond the thesis: Eq. (32) over the mean reward at m and m (1 +- 10 %); the logged mean is
+    re-derived by evaluating the saved model at each mass, and the selected episode maximises R*."""
+    from trainlib.training import selection_scores
+
+    cfg = tiny_config(episodes=24, selection_masses=(0.9, 1.1), dropout=0.0)
+    s = train(cfg, tmp_path / "r", route=ROUTE, boundaries_m=B, progress=False, figures=False)
+    h = read_history(tmp_path / "r/history.csv")
+    ev = np.isfinite(h["eval_reward"])
+    assert np.isfinite(h["eval_reward_masses"][ev]).all() and np.isnan(h["eval_reward_masses"][~ev]).all()
+    scores = selection_scores(h["eval_reward_masses"][ev], cfg.selection_window)
+    i = int(np.argmax(scores))
+    assert s["selected_episode"] == int(h["episode"][ev][i])
+    run = load_run(tmp_path / "r", route=ROUTE)
+    m0 = cfg.params.mass_kg
+    mean = np.mean([evaluate_run(run, m0 * f)["reward"] for f in (1.0, 0.9, 1.1)])
+    assert mean == pytest.approx(h["eval_reward_masses"][ev][i], rel=1e-12)
+    assert load_run(tmp_path / "r", route=ROUTE).config.selection_masses == (0.9, 1.1)   # JSON round trip
+    with pytest.raises(ValueError, match="selection_masses"):
+        tiny_config(selection_masses=(0.1,))

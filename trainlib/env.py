@@ -23,7 +23,11 @@ followed by the selected lookahead (slopes divided by 0.004, thesis 3.7):
   dS_2 / dS_ref) of the upcoming segment (1) and the next (2); dS_ref is the longest
   nominal segment (thesis 3.10).  Values past the route end are 0.
 
-and, only with ``time_slack=True`` (beyond the thesis), ``(t - t_max S / L) / t_max``.
+and, only with ``time_slack=True`` (beyond the thesis), ``(t - t_max S / L) / t_max``; only with
+``action_preview=True`` (beyond the thesis), for each of the L levels the outcome of driving the
+upcoming segment at it, simulated with the episode's mass and boundaries: exit speeds / v_max,
+(t + segment time) / t_max, segment energy / E_max,segment (the energy term of Eq. 37) and the
+lowest speed / v_max (4 L values, grouped by quantity).
 
 Reward, thesis Eq. (33): ``r = c_frac r_base + c_frac r_punish + r_goal`` with
 ``c_frac = S_segment / S_total``.  The indicators are evaluated once per segment:
@@ -104,13 +108,22 @@ class EnvConfig:
     """Relative standard deviation sigma_m of the train mass, m ~ m N(1, sigma_m) per episode (thesis 3.9)."""
     time_slack: bool = False
     """Beyond the thesis: append (t - t_max S / L) / t_max, the lag behind the on-time schedule, to the state."""
+    action_preview: bool = False
+    """Beyond the thesis: append, for each power level, the simulated outcome of driving the upcoming
+    segment at it: (v_exit / v_max, (t + t_segment) / t_max, E_segment / E_max,segment, v_lowest / v_max)."""
+    shield: bool = False
+    """Beyond the thesis (constraints in the dynamics, as Shang et al., thesis 1.6): a level from which even full
+    power on every later segment cannot arrive by t_max is replaced by the lowest level that still can."""
+    energy_scale: float = 1.0
+    """Beyond the thesis: k in r_base = 1 - k E_spent / E_max,segment (Eq. 37 has k = 1); weighs energy against goal and punishments."""
 
     def __post_init__(self) -> None:
         for name, allowed in (("state", STATES), ("lookahead", LOOKAHEADS), ("reward", REWARDS),
                               ("segmentation", SEGMENTATIONS)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"EnvConfig.{name} must be one of {allowed}, got {getattr(self, name)!r}")
-        for name in ("t_max_s", "lookahead_spacing_m", "v_min_mps", "segment_length_m", "max_segment_length_m"):
+        for name in ("t_max_s", "lookahead_spacing_m", "v_min_mps", "segment_length_m", "max_segment_length_m",
+                     "energy_scale"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"EnvConfig.{name} must be a positive number, got {v!r}")
@@ -123,8 +136,9 @@ class EnvConfig:
         if self.mass_sigma >= 0.25:
             raise ValueError(f"EnvConfig.mass_sigma must be < 0.25 so that masses stay positive, "
                              f"got {self.mass_sigma!r}")
-        if not isinstance(self.time_slack, bool):
-            raise ValueError(f"EnvConfig.time_slack must be true or false, got {self.time_slack!r}")
+        for name in ("time_slack", "action_preview", "shield"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"EnvConfig.{name} must be true or false, got {getattr(self, name)!r}")
         if not (isinstance(self.lookahead_points, int) and self.lookahead_points >= 1):
             raise ValueError(f"EnvConfig.lookahead_points must be a positive integer, got {self.lookahead_points!r}")
         if self.segment_count is not None and not (isinstance(self.segment_count, int) and self.segment_count >= 1):
@@ -201,7 +215,7 @@ class TrainPowerEnv(gym.Env):
         else:
             low += [-np.inf] * n_look
             high += [np.inf] * n_look
-        n_extra = 1 if config.time_slack else 0
+        n_extra = (1 if config.time_slack else 0) + (4 * params.n_levels if config.action_preview else 0)
         low += [-np.inf] * n_extra
         high += [np.inf] * n_extra
         big = float(np.finfo(np.float32).max)        # "unbounded" without infinities in the Box
@@ -253,11 +267,59 @@ class TrainPowerEnv(gym.Env):
         steps, vmax, lengths, seg_vmax, seg_slope, thirds = self._segments(seg)
         self._episode = dict(boundaries_m=b, steps=steps, vmax=vmax, lengths=lengths, seg_vmax=seg_vmax,
                              seg_slope=seg_slope, thirds=thirds, mass_kg=mass)
+        if self.config.shield:
+            self._episode["t_fast_floor_s"] = self._full_power_times_from_floor()
         self._i = 0
         self._v = float(self.params.v_floor_mps)
         self._t = 0.0
         self._e = 0.0
         return self._obs(), {"mass_kg": mass, "n_segments": self.n_segments, "boundaries_m": b.copy()}
+
+    # -- the shield (beyond the thesis) -------------------------------------------------------------------
+    def _full_power_times_from_floor(self) -> np.ndarray:
+        """(n+1,) full-power time from each boundary to the end, entering at the floor speed.
+
+        An upper bound on the full-power time from any faster entry (a faster entry is a faster
+        trip); used only as a shortcut before the exact check in :meth:`_shielded_level`.
+        """
+        from .physics import simulate_steps_final
+
+        ep, p = self._episode, self.params
+        steps, n = ep["steps"], self.n_segments
+        out = np.zeros(n + 1)
+        for j in range(n):
+            sl = slice(steps.segment(j).start, None)
+            k = steps.ds_m.size - sl.start
+            f = simulate_steps_final(p.v_floor_mps, np.full((1, k), self.p_max_w), steps.ds_m[sl], steps.dh_m[sl],
+                                     ep["vmax"][sl], ep["mass_kg"], p.mu, p.cd, p.area_m2, p.v_floor_mps,
+                                     p.g_mps2, p.rho_kgm3)
+            out[j] = float(f.t_s[0])
+        return out
+
+    def _shielded_level(self, action: int) -> int:
+        """The level actually driven: ``action`` unless it makes arrival by t_max impossible (module doc)."""
+        from .physics import simulate_steps_final
+
+        ep, cfg, p = self._episode, self.config, self.params
+        i, steps = self._i, ep["steps"]
+        sl = steps.segment(i)
+        tail = slice(sl.start, None)
+        L = self.power_levels_w.size
+        # shortcut: the chosen level, then full power from the floor speed, is already in time
+        f = simulate_steps_final(self._v, np.full((1, sl.stop - sl.start), self.power_levels_w[action]),
+                                 steps.ds_m[sl], steps.dh_m[sl], ep["vmax"][sl], ep["mass_kg"], p.mu, p.cd,
+                                 p.area_m2, p.v_floor_mps, p.g_mps2, p.rho_kgm3)
+        if self._t + float(f.t_s[0]) + ep["t_fast_floor_s"][i + 1] <= cfg.t_max_s - 1.0:
+            return action
+        # exact: every level on this segment followed by full power to the end, one batch
+        k = steps.ds_m.size - sl.start
+        pw = np.full((L, k), self.p_max_w)
+        pw[:, : sl.stop - sl.start] = self.power_levels_w[:, None]
+        f = simulate_steps_final(np.full(L, self._v), pw, steps.ds_m[tail], steps.dh_m[tail], ep["vmax"][tail],
+                                 ep["mass_kg"], p.mu, p.cd, p.area_m2, p.v_floor_mps, p.g_mps2, p.rho_kgm3)
+        ok = np.flatnonzero(self._t + f.t_s <= cfg.t_max_s)
+        ok = ok[ok >= action]
+        return int(ok[0]) if ok.size else L - 1
 
     def _obs(self) -> np.ndarray:
         ep, cfg = self._episode, self.config
@@ -289,7 +351,26 @@ class TrainPowerEnv(gym.Env):
                     tail += [0.0, 0.0, 0.0]
         if cfg.time_slack:                         # beyond the thesis: lag behind the constant-speed schedule
             tail.append((self._t - cfg.t_max_s * x / self.length_m) / cfg.t_max_s)
+        if cfg.action_preview:                     # beyond the thesis: one-segment physics preview per level
+            tail += list(self._preview())
         return np.asarray(head + tail, dtype=np.float32)
+
+    def _preview(self) -> np.ndarray:
+        """(4 L,): per level, exit speed, time after, energy term and lowest speed of the upcoming segment."""
+        from .physics import simulate_steps_final
+
+        ep, cfg, p = self._episode, self.config, self.params
+        i, L = self._i, self.power_levels_w.size
+        if i >= self.n_segments:
+            return np.zeros(4 * L)
+        sl = ep["steps"].segment(i)
+        k = sl.stop - sl.start
+        f = simulate_steps_final(np.full(L, self._v), np.repeat(self.power_levels_w[:, None], k, axis=1),
+                                 ep["steps"].ds_m[sl], ep["steps"].dh_m[sl], ep["vmax"][sl], ep["mass_kg"],
+                                 p.mu, p.cd, p.area_m2, p.v_floor_mps, p.g_mps2, p.rho_kgm3)
+        c_frac = float(ep["lengths"][i]) / self.length_m
+        return np.concatenate([f.v_mps / self.v_cap_mps, (self._t + f.t_s) / cfg.t_max_s,
+                               f.energy_j / (self.e_max_j * c_frac), f.v_min_mps / self.v_cap_mps])
 
     def _discrete_lookahead(self, x_m: float) -> np.ndarray:
         from .segmentation import lookahead_slopes
@@ -315,7 +396,9 @@ class TrainPowerEnv(gym.Env):
         i = self._i
         steps = ep["steps"]
         sl = steps.segment(i)
-        power_w = float(self.power_levels_w[int(action)])
+        chosen = int(action)
+        driven = self._shielded_level(chosen) if cfg.shield else chosen
+        power_w = float(self.power_levels_w[driven])
         # a batch of one runs the serial kernel (physics._SERIAL_MAX_BATCH): no thread-pool wake-up
         res = simulate_steps(self._v, power_w, steps.ds_m[sl], steps.dh_m[sl], ep["vmax"][sl], ep["mass_kg"],
                              p.mu, p.cd, p.area_m2, p.v_floor_mps, p.g_mps2, p.rho_kgm3)
@@ -332,7 +415,7 @@ class TrainPowerEnv(gym.Env):
         if cfg.reward == "punctual":
             r_base = max(-1.0, 0.5 * (1.0 - abs(1.0 - seg_time_s / t_exp)))     # thesis Eq. (36)
         else:
-            r_base = 1.0 - seg_energy_j / (self.e_max_j * c_frac)              # thesis Eq. (37)
+            r_base = 1.0 - cfg.energy_scale * seg_energy_j / (self.e_max_j * c_frac)   # thesis Eq. (37) at k = 1
 
         t1 = self._t + seg_time_s
         t_sched = cfg.t_max_s * x1 / self.length_m
@@ -357,9 +440,37 @@ class TrainPowerEnv(gym.Env):
             "r_base": r_base, "r_punish": float(r_punish), "r_goal": r_goal,
             "not_on_schedule": bool(not_on_schedule), "already_late": bool(already_late),
             "speed_violated": speed_violated, "target_time_achieved": target_time_achieved,
-            "mass_kg": ep["mass_kg"],
+            "mass_kg": ep["mass_kg"], "action_driven": driven, "shielded": driven != chosen,
         }
         return self._obs(), float(reward), bool(terminated), False, info
+
+
+def unavoidable_schedule_punishments(env: TrainPowerEnv, mass_kg: float | None = None) -> list[int]:
+    """Segments whose ``not_on_schedule`` punishment no schedule can avoid (beyond the thesis).
+
+    Full power is the fastest schedule at every boundary (the step map rises with power and with
+    the entry speed), so where even full power from the start ends segment i after
+    (1 + tolerance) t_max x_{i+1} / L, every schedule does.  On the default route the standing
+    start makes the first segment (0-2.5 km) such a case.  Nominal boundaries; ``mass_kg``
+    defaults to the nominal mass.
+    """
+    from .physics import simulate_steps_final
+
+    p, cfg = env.params, env.config
+    b = env.nominal_boundaries_m
+    steps = env.route.steps(b)
+    vmax = np.minimum(steps.vmax_mps, p.max_speed_mps)
+    m = p.mass_kg if mass_kg is None else float(mass_kg)
+    out = []
+    v, t = float(p.v_floor_mps), 0.0
+    for i in range(env.n_segments):
+        sl = steps.segment(i)
+        f = simulate_steps_final(v, np.full((1, sl.stop - sl.start), env.p_max_w), steps.ds_m[sl], steps.dh_m[sl],
+                                 vmax[sl], m, p.mu, p.cd, p.area_m2, p.v_floor_mps, p.g_mps2, p.rho_kgm3)
+        v, t = float(f.v_mps[0]), t + float(f.t_s[0])
+        if t > (1.0 + cfg.schedule_tolerance) * cfg.t_max_s * b[i + 1] / env.length_m:
+            out.append(i)
+    return out
 
 
 def make_env(route: Route | None = None, config: EnvConfig | None = None, params: TrainParams | None = None,

@@ -107,6 +107,8 @@ class TrainConfig:
     """Dueling network head Q = V + A - mean A (Wang et al. 2016) on policy and target; thesis: False."""
     lr_min: float = 0.0
     """Floor of the learning rate: alpha_k = max(lr_min, Eq. 30); thesis: 0 (no floor)."""
+    selection_masses: tuple = ()
+    """Mass factors evaluated besides the nominal mass at every evaluation; Eq. (32) then ranks the mean reward over all; thesis: () (nominal only)."""
     env: EnvConfig = field(default_factory=EnvConfig)
     """Environment settings: state, lookahead, reward, segmentation, noise, mass randomisation."""
     params: TrainParams = field(default_factory=TrainParams)
@@ -148,6 +150,11 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.eps_min must lie in [0, eps_max], got {self.eps_min!r}")
         if not (0 <= self.lr_min <= self.lr_max):
             raise ValueError(f"TrainConfig.lr_min must lie in [0, lr_max], got {self.lr_min!r}")
+        if not (isinstance(self.selection_masses, tuple)
+                and all(isinstance(f, (int, float)) and not isinstance(f, bool) and 0.5 <= f <= 2.0
+                        for f in self.selection_masses)):
+            raise ValueError(f"TrainConfig.selection_masses must be a list of mass factors in [0.5, 2], "
+                             f"got {self.selection_masses!r}")
         if not isinstance(self.seed, int):
             raise ValueError(f"TrainConfig.seed must be an integer, got {self.seed!r}")
 
@@ -182,6 +189,8 @@ class TrainConfig:
         for key in params:
             if key not in p_known:
                 raise ValueError(f"{source}: unknown key 'params.{key}' (known: {sorted(p_known)})")
+        if isinstance(d.get("selection_masses"), list):
+            d["selection_masses"] = tuple(d["selection_masses"])
         try:
             return cls(env=EnvConfig(**env), params=TrainParams.from_dict(params), **d)
         except (TypeError, ValueError) as exc:
@@ -273,7 +282,7 @@ def selection_scores(eval_rewards, window: int = 10) -> np.ndarray:
 
 
 HISTORY_FIELDS = ("episode", "reward", "loss", "eps", "alpha", "steps", "energy_kwh", "arrival_s", "mass_kg",
-                  "eval_reward", "eval_energy_kwh", "eval_arrival_s", "selection_score")
+                  "eval_reward", "eval_energy_kwh", "eval_arrival_s", "eval_reward_masses", "selection_score")
 
 
 def _rng_state_json(rng: np.random.Generator) -> str:
@@ -403,12 +412,16 @@ def train(config: TrainConfig, out_dir=None, *, route: Route | None = None, boun
                "eps": eps, "alpha": alpha, "steps": n_steps, "energy_kwh": info["energy_j"] / 3.6e6,
                "arrival_s": info["time_s"], "mass_kg": info0["mass_kg"],
                "eval_reward": math.nan, "eval_energy_kwh": math.nan, "eval_arrival_s": math.nan,
-               "selection_score": math.nan}
+               "eval_reward_masses": math.nan, "selection_score": math.nan}
         if (k + 1) % cfg.eval_every == 0:
             t0 = time.perf_counter()
             ev = run_greedy(policy, eval_env)
             timing["eval_s"] += time.perf_counter() - t0
             row.update(eval_reward=ev["reward"], eval_energy_kwh=ev["energy_kwh"], eval_arrival_s=ev["arrival_s"])
+            if cfg.selection_masses:                # beyond the thesis: rank by the mean over several masses
+                m0 = cfg.params.mass_kg
+                rs = [ev["reward"]] + [run_greedy(policy, eval_env, m0 * f)["reward"] for f in cfg.selection_masses]
+                row["eval_reward_masses"] = float(np.mean(rs))
             snapshots.append({kk: v.detach().clone() for kk, v in policy.state_dict().items()})
             bar.set_postfix(eval_R=f"{ev['reward']:.3f}", E=f"{ev['energy_kwh']:.0f}kWh",
                             t=f"{ev['arrival_s']:.0f}s", refresh=False)
@@ -426,7 +439,8 @@ def train(config: TrainConfig, out_dir=None, *, route: Route | None = None, boun
     eval_rows = [r for r in history if not math.isnan(r["eval_reward"])]
     if not eval_rows:
         raise ValueError(f"run {cfg.name}: {n_ep} episodes give no evaluation (eval_every={cfg.eval_every})")
-    scores = selection_scores([r["eval_reward"] for r in eval_rows], cfg.selection_window)
+    ranked = "eval_reward_masses" if cfg.selection_masses else "eval_reward"
+    scores = selection_scores([r[ranked] for r in eval_rows], cfg.selection_window)
     for r, s in zip(eval_rows, scores):
         r["selection_score"] = float(s)
     best = int(np.argmax(scores))
@@ -465,10 +479,11 @@ def write_history(path: Path, history: list[dict]) -> None:
 
 
 def read_history(path) -> dict[str, np.ndarray]:
-    """history.csv as columns of floats (empty cells are NaN)."""
+    """history.csv as columns of floats (empty cells, and columns an older run lacks, are NaN)."""
     with open(path, newline="") as fh:
         rows = list(csv.DictReader(fh))
-    return {k: np.array([float(r[k]) if r[k] != "" else math.nan for r in rows]) for k in HISTORY_FIELDS}
+    return {k: np.array([float(r[k]) if r.get(k, "") not in ("", None) else math.nan for r in rows])
+            for k in HISTORY_FIELDS}
 
 
 def write_run_figures(out: Path, route: Route, cfg: TrainConfig, boundaries_m, ev: dict, reference_dir=None) -> list[Path]:
