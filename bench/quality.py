@@ -1,8 +1,9 @@
 """Quality of the final model over seeds: arrival window, punishments, energy vs 800 kW and vs the optimum.
 
-    python bench/quality.py [--seeds 0 1 2] [--episodes 5000] [--config configs/final.toml] [--runs DIR ...]
+    python bench/quality.py [--seeds 0 1 2] [--episodes 5000] [--config configs/final_shielded.toml] [--runs DIR ...]
 
-For each seed: train ``configs/final.toml`` on the default route (or reuse finished run
+For each seed: train ``configs/final_shielded.toml`` (the project's final model; ``--config
+configs/final.toml`` for the thesis's own final experiment) on the default route (or reuse finished run
 directories given with ``--runs``), then for the selected model at the nominal mass m and at
 m (1 - 10 %), m (1 + 10 %):
 
@@ -79,7 +80,7 @@ def assess(run_dir) -> dict:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, nargs="*", default=[0, 1, 2])
-    ap.add_argument("--config", default=str(ROOT / "configs" / "final.toml"), help="experiment to train")
+    ap.add_argument("--config", default=str(ROOT / "configs" / "final_shielded.toml"), help="experiment to train")
     ap.add_argument("--episodes", type=int, default=None, help="override the final config's 5000 episodes")
     ap.add_argument("--runs", nargs="*", default=None, help="assess finished run directories instead of training")
     ap.add_argument("--out", default=str(ROOT / "runs" / "quality"))

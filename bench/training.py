@@ -1,6 +1,6 @@
 """Training speed: episodes per second of the final experiment and the time split physics / learning.
 
-    python bench/training.py [--episodes 100] [--threads 1] [--config configs/final.toml]
+    python bench/training.py [--episodes 100] [--threads 1] [--config configs/final_shielded.toml]
 
 Trains a short budget of the final configuration on the default route (about 52 segments per
 episode, evaluation every 10 episodes, learning from the first full batch on), reports the
@@ -24,7 +24,7 @@ from trainlib.training import load_config, train  # noqa: E402
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--config", default=str(Path(__file__).resolve().parents[1] / "configs" / "final.toml"))
+    ap.add_argument("--config", default=str(Path(__file__).resolve().parents[1] / "configs" / "final_shielded.toml"))
     ap.add_argument("--episodes", type=int, default=100)
     ap.add_argument("--threads", type=int, default=1, help="torch threads")
     ap.add_argument("--full-episodes", type=int, default=5000, help="budget to extrapolate to")

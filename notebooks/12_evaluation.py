@@ -135,6 +135,32 @@ for f in factors:
     print({k: (round(v, 1) if isinstance(v, float) else v) for k, v in row.items()})
 
 # %% [markdown]
+# ## Beyond the thesis: the shielded final model
+# `configs/final_shielded.toml` is the same experiment with the time target put into the dynamics
+# (a level from which even full power could not arrive by t_max is replaced by the lowest level that
+# still can; Shang et al.'s way of handling constraints, thesis 1.6) and Eq. (32) ranking the mean
+# evaluation reward at m and m (1 -+ 10 %).  The reward is unchanged.  Same budget as above.
+
+# %%
+shielded = nb.run_experiment("final_shielded", runs, overrides=budget, seed=seed, figures_dir=figures_dir,
+                             prefix="12_final_shielded")
+srun = load_run(shielded["run_dir"])
+opt_kwh = (rec.get("optimum") or {}).get("energy_kwh")
+beyond = []
+for f in factors:
+    m = f * params.mass_kg
+    ev_t, ev_s = evaluate_run(run, m), evaluate_run(srun, m)
+    row = {"mass_t": m / 1000, "thesis_final_kwh": ev_t["energy_kwh"], "thesis_final_in_window": ev_t["in_window"],
+           "shielded_kwh": ev_s["energy_kwh"], "shielded_arrival_s": ev_s["arrival_s"],
+           "shielded_in_window": ev_s["in_window"], "shielded_punishments": ev_s["punishments"]}
+    opt = next((r for r in masses if r["mass_t"] == m / 1000 and "optimum_kwh" in r), None)
+    if opt is not None:
+        row["shielded_gap_pct"] = 100.0 * (ev_s["energy_kwh"] / opt["optimum_kwh"] - 1.0)
+        row["thesis_final_gap_pct"] = 100.0 * (ev_t["energy_kwh"] / opt["optimum_kwh"] - 1.0)
+    beyond.append(row)
+    print({k: (round(v, 1) if isinstance(v, float) else v) for k, v in row.items()})
+
+# %% [markdown]
 # ## The thesis's numbers next to ours
 # Rewards come from the notebooks 07-11 run with the same parameters (if run before this one).
 
@@ -190,10 +216,14 @@ numbers = {
     "optimum_levels_kw": [r.get("optimal_power_kw") for r in rec["rows"]],
     "curve": {k: curve[k] for k in ("target_s", "arrival_s", "energy_kwh", "lower_bound_kwh", "fastest_s")},
     "masses": masses,
+    "shielded": nb.experiment_numbers(shielded),
+    "shielded_masses": beyond,
     "table": [{"quantity": q, "thesis": t, "ours": o} for q, t, o in table],
     "headline": [nb.headline("final model energy", 3290.2, rec["energy_kwh"], "kWh"),
                  nb.headline("saving vs constant 800 kW", 4.7, c800.get("model_saving_pct"), "%"),
-                 nb.headline("exact optimum energy", "-", (cmp.get("optimum") or {}).get("energy_kwh"), "kWh")],
+                 nb.headline("exact optimum energy", "-", (cmp.get("optimum") or {}).get("energy_kwh"), "kWh"),
+                 nb.headline("shielded final model energy (beyond the thesis)", "-",
+                             next(r["shielded_kwh"] for r in beyond if r["mass_t"] == params.mass_kg / 1000), "kWh")],
 }
 nb.save_numbers("12_evaluation", numbers, figures_dir)
 {k: cmp[k].get("energy_kwh") for k in cmp if isinstance(cmp[k], dict) and "energy_kwh" in cmp[k]}

@@ -251,3 +251,26 @@ def test_selection_over_several_masses(tmp_path):
     assert load_run(tmp_path / "r", route=ROUTE).config.selection_masses == (0.9, 1.1)   # JSON round trip
     with pytest.raises(ValueError, match="selection_masses"):
         tiny_config(selection_masses=(0.1,))
+
+
+def test_main_job_smoke_runs_the_real_command(tmp_path):
+    """CleanRL-style smoke test: ``python -m trainlib main`` with a tiny budget, end to end."""
+    import csv
+
+    out, figs = tmp_path / "main", tmp_path / "figs"
+    res = subprocess.run([sys.executable, "-m", "trainlib", "main", "--episodes", "20", "--out", str(out),
+                          "--figures", str(figs), "--json"], cwd=REPO, capture_output=True, text=True, timeout=900)
+    assert res.returncode == 0, res.stderr[-2000:]
+    cmp = json.loads((out / "comparison.json").read_text())
+    assert json.loads((out / "config.json").read_text())["env"]["shield"] is True     # final_shielded.toml
+    assert cmp["training"]["episodes"] == 20
+    # the model's figures equal an independent trip of the recommended levels
+    with open(out / "recommendation.csv", newline="") as fh:
+        rows = [r for r in csv.DictReader(fh)]
+    run = load_run(out)
+    levels = np.array([float(r["power_kw"]) for r in rows]) * 1000.0
+    trip = simulate_trip(run.route, levels, run.config.params, boundaries_m=run.boundaries_m)
+    assert cmp["model"]["energy_kwh"] == pytest.approx(trip.energy_kwh, rel=1e-9)
+    assert cmp["model"]["arrival_s"] <= 15000.0 + 1e-6                    # the shield: never late
+    assert cmp["optimum"]["energy_kwh"] <= cmp["model"]["energy_kwh"] + 1e-9
+    assert (figs / "main_comparison.png").exists() and (figs / "main_trip.png").exists()

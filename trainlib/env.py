@@ -45,6 +45,15 @@ Reward, thesis Eq. (33): ``r = c_frac r_base + c_frac r_punish + r_goal`` with
 * ``speed_violated`` (-0.4): some exit speed of a 50 m step inside the segment is below
   v_min = 1 m/s (the entry speed is not counted, so a standing start is no violation);
 * goal (Eq. 35, +1, not weighted): on the last segment, arrival in [0.9 t_max, t_max].
+
+Beyond the thesis, off by default: ``energy_scale`` k weighs the energy base,
+``1 - k E_spent / E_max,segment``; ``shield=True`` puts the time target into the dynamics, as
+Shang et al. do for their constraints (thesis 1.6): if the chosen level could not arrive by t_max
+even with full power on every later segment (checked by simulating it, in one batch for all
+levels), the lowest level that still can is driven instead (``info["action_driven"]``,
+``info["shielded"]``).  The agent keeps its own choice in its replay memory; to it the shield is
+part of the environment.  :func:`unavoidable_schedule_punishments` lists the segments whose
+schedule-band punishment no schedule avoids.
 """
 from __future__ import annotations
 

@@ -1,7 +1,9 @@
 """The main job (``make run``): train the final model on the default route and compare it (thesis 3.10-3.11).
 
-``python -m trainlib main [--episodes N]`` trains ``configs/final.toml`` (5000 episodes; N for a
-short demonstration) into ``runs/main/`` and writes
+``python -m trainlib main [--episodes N] [--config FILE]`` trains ``configs/final_shielded.toml``
+(the project's final model: the thesis's final experiment with the time target in the dynamics and
+model selection over three masses; 5000 episodes, N for a short demonstration; ``--config
+configs/final.toml`` trains the thesis's own final experiment) into ``runs/main/`` and writes
 
 * ``runs/main/recommendation.csv``: the driver's advice per segment beside the exact optimum;
 * ``runs/main/comparison.json`` and ``figures/main_comparison.png``: the selected model against the
@@ -20,7 +22,7 @@ from pathlib import Path
 from .training import CONFIG_DIR, RUNS_DIR, format_recommendation, load_config, load_run, recommend, train, \
     write_recommendation_csv, write_run_figures
 
-FINAL_CONFIG = CONFIG_DIR / "final.toml"
+FINAL_CONFIG = CONFIG_DIR / "final_shielded.toml"
 
 
 def compare(run, rec: dict) -> dict:
@@ -98,11 +100,12 @@ def recommend_with_optimum(run, mass_kg=None) -> dict:
 
 
 def main_job(episodes: int | None = None, out_dir=None, figures_dir=None, seed: int | None = None,
-             from_run=None) -> dict:
+             from_run=None, config=None) -> dict:
     """Train (or, with ``from_run``, reuse a finished run directory of the final config) and compare."""
     from .plots import FIGURES_DIR
 
-    cfg = load_config(FINAL_CONFIG)
+    config_path = Path(config) if config is not None else FINAL_CONFIG
+    cfg = load_config(config_path)
     changes = {k: v for k, v in (("episodes", episodes), ("seed", seed)) if v is not None}
     cfg = cfg.replace(name="main", **changes)
     out = Path(out_dir) if out_dir else RUNS_DIR / "main"
@@ -115,7 +118,7 @@ def main_job(episodes: int | None = None, out_dir=None, figures_dir=None, seed: 
             raise ValueError(f"{out}: missing summary.json (not a finished run directory)")
         print(f"main: reusing the finished run {out}", file=sys.stderr)
     else:
-        print(f"main: training {cfg.episodes} episodes of {FINAL_CONFIG.name} into {out}", file=sys.stderr)
+        print(f"main: training {cfg.episodes} episodes of {config_path.name} into {out}", file=sys.stderr)
         summary = train(cfg, out)
     run = load_run(out)
     print("main: exact optimum and baselines ...", file=sys.stderr)
@@ -138,7 +141,8 @@ def main_job(episodes: int | None = None, out_dir=None, figures_dir=None, seed: 
 def _cmd_main(args) -> int:
     from .cli import print_json
 
-    cmp = main_job(args.episodes, args.out, figures_dir=args.figures, seed=args.seed, from_run=args.from_run)
+    cmp = main_job(args.episodes, args.out, figures_dir=args.figures, seed=args.seed, from_run=args.from_run,
+                   config=args.config)
     if args.json:
         print_json(cmp)
     else:
@@ -162,6 +166,7 @@ def register_cli(subparsers) -> None:
     p = subparsers.add_parser("main", help="train the final model on the default route and compare it (make run)")
     p.add_argument("--episodes", type=int, default=None, help="episodes (default 5000; e.g. 300 for a demo)")
     p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--config", default=None, help="experiment file (default configs/final_shielded.toml)")
     p.add_argument("--out", default=None, help="run directory (default runs/main)")
     p.add_argument("--figures", default=None, help="figure folder (default figures/)")
     p.add_argument("--from-run", default=None, help="skip training: compare this finished run directory")
