@@ -274,3 +274,16 @@ def test_main_job_smoke_runs_the_real_command(tmp_path):
     assert cmp["model"]["arrival_s"] <= 15000.0 + 1e-6                    # the shield: never late
     assert cmp["optimum"]["energy_kwh"] <= cmp["model"]["energy_kwh"] + 1e-9
     assert (figs / "main_comparison.png").exists() and (figs / "main_trip.png").exists()
+
+
+def test_final_shielded_differs_from_the_thesis_final_only_where_documented():
+    """configs/final_shielded.toml = configs/final.toml + the listed beyond-thesis changes; the reward is the thesis's."""
+    a = load_config(REPO / "configs/final.toml").to_dict()
+    b = load_config(REPO / "configs/final_shielded.toml").to_dict()
+    top = {k for k in a if k not in ("env", "params") and a[k] != b[k]}
+    env = {k for k in a["env"] if a["env"][k] != b["env"][k]}
+    assert top == {"name", "description", "gamma", "eps_halflives", "lr_max", "selection_masses"}
+    assert env == {"shield", "action_preview", "time_slack"}
+    assert a["params"] == b["params"]
+    assert (b["gamma"], tuple(b["selection_masses"]), b["env"]["reward"], b["env"]["energy_scale"]) == \
+        (1.0, (0.9, 1.1), "energy", 1.0)
