@@ -284,49 +284,45 @@ class TrainPowerEnv(gym.Env):
         self._e = 0.0
         return self._obs(), {"mass_kg": mass, "n_segments": self.n_segments, "boundaries_m": b.copy()}
 
-    # -- the shield (beyond the thesis) -------------------------------------------------------------------
+    # -- the shield and the preview (beyond the thesis) -----------------------------------------------------
+    def _final(self, v0_mps, power_w, sl: slice):
+        """End states (:class:`trainlib.physics.FinalState`) of a batch over the episode's steps ``sl``."""
+        from .physics import simulate_steps_final
+
+        ep, p = self._episode, self.params
+        steps = ep["steps"]
+        return simulate_steps_final(v0_mps, power_w, steps.ds_m[sl], steps.dh_m[sl], ep["vmax"][sl], ep["mass_kg"],
+                                    p.mu, p.cd, p.area_m2, p.v_floor_mps, p.g_mps2, p.rho_kgm3)
+
     def _full_power_times_from_floor(self) -> np.ndarray:
         """(n+1,) full-power time from each boundary to the end, entering at the floor speed.
 
         An upper bound on the full-power time from any faster entry (a faster entry is a faster
         trip); used only as a shortcut before the exact check in :meth:`_shielded_level`.
         """
-        from .physics import simulate_steps_final
-
-        ep, p = self._episode, self.params
-        steps, n = ep["steps"], self.n_segments
+        steps, n = self._episode["steps"], self.n_segments
         out = np.zeros(n + 1)
         for j in range(n):
-            sl = slice(steps.segment(j).start, None)
-            k = steps.ds_m.size - sl.start
-            f = simulate_steps_final(p.v_floor_mps, np.full((1, k), self.p_max_w), steps.ds_m[sl], steps.dh_m[sl],
-                                     ep["vmax"][sl], ep["mass_kg"], p.mu, p.cd, p.area_m2, p.v_floor_mps,
-                                     p.g_mps2, p.rho_kgm3)
-            out[j] = float(f.t_s[0])
+            start = steps.segment(j).start
+            out[j] = float(self._final(self.params.v_floor_mps, np.full((1, steps.ds_m.size - start), self.p_max_w),
+                                       slice(start, None)).t_s[0])
         return out
 
     def _shielded_level(self, action: int) -> int:
         """The level actually driven: ``action`` unless it makes arrival by t_max impossible (module doc)."""
-        from .physics import simulate_steps_final
-
-        ep, cfg, p = self._episode, self.config, self.params
+        ep, t_max = self._episode, self.config.t_max_s
         i, steps = self._i, ep["steps"]
         sl = steps.segment(i)
-        tail = slice(sl.start, None)
         L = self.power_levels_w.size
         # shortcut: the chosen level, then full power from the floor speed, is already in time
-        f = simulate_steps_final(self._v, np.full((1, sl.stop - sl.start), self.power_levels_w[action]),
-                                 steps.ds_m[sl], steps.dh_m[sl], ep["vmax"][sl], ep["mass_kg"], p.mu, p.cd,
-                                 p.area_m2, p.v_floor_mps, p.g_mps2, p.rho_kgm3)
-        if self._t + float(f.t_s[0]) + ep["t_fast_floor_s"][i + 1] <= cfg.t_max_s - 1.0:
+        f = self._final(self._v, np.full((1, sl.stop - sl.start), self.power_levels_w[action]), sl)
+        if self._t + float(f.t_s[0]) + ep["t_fast_floor_s"][i + 1] <= t_max - 1.0:
             return action
         # exact: every level on this segment followed by full power to the end, one batch
-        k = steps.ds_m.size - sl.start
-        pw = np.full((L, k), self.p_max_w)
+        pw = np.full((L, steps.ds_m.size - sl.start), self.p_max_w)
         pw[:, : sl.stop - sl.start] = self.power_levels_w[:, None]
-        f = simulate_steps_final(np.full(L, self._v), pw, steps.ds_m[tail], steps.dh_m[tail], ep["vmax"][tail],
-                                 ep["mass_kg"], p.mu, p.cd, p.area_m2, p.v_floor_mps, p.g_mps2, p.rho_kgm3)
-        ok = np.flatnonzero(self._t + f.t_s <= cfg.t_max_s)
+        f = self._final(np.full(L, self._v), pw, slice(sl.start, None))
+        ok = np.flatnonzero(self._t + f.t_s <= t_max)
         ok = ok[ok >= action]
         return int(ok[0]) if ok.size else L - 1
 
@@ -366,17 +362,12 @@ class TrainPowerEnv(gym.Env):
 
     def _preview(self) -> np.ndarray:
         """(4 L,): per level, exit speed, time after, energy term and lowest speed of the upcoming segment."""
-        from .physics import simulate_steps_final
-
-        ep, cfg, p = self._episode, self.config, self.params
+        ep, cfg = self._episode, self.config
         i, L = self._i, self.power_levels_w.size
         if i >= self.n_segments:
             return np.zeros(4 * L)
         sl = ep["steps"].segment(i)
-        k = sl.stop - sl.start
-        f = simulate_steps_final(np.full(L, self._v), np.repeat(self.power_levels_w[:, None], k, axis=1),
-                                 ep["steps"].ds_m[sl], ep["steps"].dh_m[sl], ep["vmax"][sl], ep["mass_kg"],
-                                 p.mu, p.cd, p.area_m2, p.v_floor_mps, p.g_mps2, p.rho_kgm3)
+        f = self._final(np.full(L, self._v), np.repeat(self.power_levels_w[:, None], sl.stop - sl.start, axis=1), sl)
         c_frac = float(ep["lengths"][i]) / self.length_m
         return np.concatenate([f.v_mps / self.v_cap_mps, (self._t + f.t_s) / cfg.t_max_s,
                                f.energy_j / (self.e_max_j * c_frac), f.v_min_mps / self.v_cap_mps])
@@ -463,23 +454,16 @@ def unavoidable_schedule_punishments(env: TrainPowerEnv, mass_kg: float | None =
     start makes the first segment (0-2.5 km) such a case.  Nominal boundaries; ``mass_kg``
     defaults to the nominal mass.
     """
-    from .physics import simulate_steps_final
-
     p, cfg = env.params, env.config
     b = env.nominal_boundaries_m
     steps = env.route.steps(b)
     vmax = np.minimum(steps.vmax_mps, p.max_speed_mps)
     m = p.mass_kg if mass_kg is None else float(mass_kg)
-    out = []
-    v, t = float(p.v_floor_mps), 0.0
-    for i in range(env.n_segments):
-        sl = steps.segment(i)
-        f = simulate_steps_final(v, np.full((1, sl.stop - sl.start), env.p_max_w), steps.ds_m[sl], steps.dh_m[sl],
-                                 vmax[sl], m, p.mu, p.cd, p.area_m2, p.v_floor_mps, p.g_mps2, p.rho_kgm3)
-        v, t = float(f.v_mps[0]), t + float(f.t_s[0])
-        if t > (1.0 + cfg.schedule_tolerance) * cfg.t_max_s * b[i + 1] / env.length_m:
-            out.append(i)
-    return out
+    full = simulate_steps(p.v_floor_mps, np.full((1, steps.ds_m.size), env.p_max_w), steps.ds_m, steps.dh_m, vmax,
+                          m, p.mu, p.cd, p.area_m2, p.v_floor_mps, p.g_mps2, p.rho_kgm3)
+    t_end = full.t_s[0, steps.segment_edges[1:]]                        # elapsed time at each segment end
+    late = t_end > (1.0 + cfg.schedule_tolerance) * cfg.t_max_s * b[1:] / env.length_m
+    return [int(i) for i in np.flatnonzero(late)]
 
 
 def make_env(route: Route | None = None, config: EnvConfig | None = None, params: TrainParams | None = None,
