@@ -282,7 +282,7 @@ def test_final_shielded_differs_from_the_thesis_final_only_where_documented():
     b = load_config(REPO / "configs/final_shielded.toml").to_dict()
     top = {k for k in a if k not in ("env", "params") and a[k] != b[k]}
     env = {k for k in a["env"] if a["env"][k] != b["env"][k]}
-    assert top == {"name", "description", "gamma", "eps_halflives", "lr_max", "selection_masses"}
+    assert top == {"name", "description", "gamma", "eps_halflives", "lr_max", "selection_masses", "double_dqn", "n_step"}
     assert env == {"shield", "action_preview", "time_slack"}
     assert a["params"] == b["params"]
     assert (b["gamma"], tuple(b["selection_masses"]), b["env"]["reward"], b["env"]["energy_scale"]) == \
