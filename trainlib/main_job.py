@@ -61,7 +61,7 @@ def compare(run, rec: dict) -> dict:
 
 
 def plot_comparison(cmp: dict, path) -> Path:
-    from .plots import use_agg_if_headless
+    from .plots import save_and_close, use_agg_if_headless
 
     use_agg_if_headless()
     import matplotlib.pyplot as plt
@@ -82,11 +82,7 @@ def plot_comparison(cmp: dict, path) -> Path:
     ax.set_ylim(0, max(energy) * 1.2)
     ax.set_title("default route, nominal mass")
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save_and_close(fig, path)
 
 
 def recommend_with_optimum(run, mass_kg=None) -> dict:

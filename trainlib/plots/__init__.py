@@ -9,6 +9,17 @@ from pathlib import Path
 FIGURES_DIR = Path(__file__).resolve().parents[2] / "figures"
 
 
+def save_and_close(fig, path) -> Path:
+    """Write ``fig`` as a PNG at 120 dpi to ``path`` (parent folders created), close it, return the path."""
+    import matplotlib.pyplot as plt
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
 def use_agg_if_headless() -> None:
     import os
 

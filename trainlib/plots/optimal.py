@@ -5,7 +5,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import FIGURES_DIR, use_agg_if_headless
+from . import FIGURES_DIR, save_and_close, use_agg_if_headless
 
 
 def plot_optimal_trip(result, route=None, path=None, title: str | None = None):
@@ -67,8 +67,4 @@ def plot_energy_time(curve: dict, constant: list[dict] | None = None, heuristic:
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    path = Path(path) if path else FIGURES_DIR / "energy_time_curve.png"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save_and_close(fig, path if path else FIGURES_DIR / "energy_time_curve.png")

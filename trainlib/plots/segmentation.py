@@ -5,7 +5,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import FIGURES_DIR, use_agg_if_headless
+from . import FIGURES_DIR, save_and_close, use_agg_if_headless
 
 STAGE_COLOURS = {"speed": "tab:blue", "slope": "tab:green", "split": "tab:red",
                  "fixed": "tab:purple", "equal": "tab:orange"}
@@ -43,11 +43,7 @@ def plot_segmentation(seg, path=None, title: str | None = None, show_limits: boo
     ax.legend(loc="upper left", fontsize=8)
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    path = Path(path) if path else FIGURES_DIR / f"segmentation_{seg.strategy.replace('+', '_')}.png"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save_and_close(fig, path if path else FIGURES_DIR / f"segmentation_{seg.strategy.replace('+', '_')}.png")
 
 
 def plot_all(route, path_dir=None) -> list[Path]:

@@ -5,6 +5,8 @@ from pathlib import Path
 
 import numpy as np
 
+from . import save_and_close
+
 
 def _smooth(y: np.ndarray, window: int) -> np.ndarray:
     """Trailing moving average ignoring NaN (for readable curves)."""
@@ -52,11 +54,7 @@ def plot_learning_curves(history: dict, path, reference: dict | None = None, tit
     ax_r.legend(fontsize=7, loc="lower right")
     fig.suptitle(title or "training")
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save_and_close(fig, path)
 
 
 def plot_trip_profile(trip, path, boundaries_m=None, t_max_s: float = 15000.0, title: str = "",
@@ -71,8 +69,6 @@ def plot_trip_profile(trip, path, boundaries_m=None, t_max_s: float = 15000.0, t
     except ImportError:
         plot_trip = None
     if plot_trip is not None:
-        import matplotlib.pyplot as plt
-
         fig = plot_trip(trip, route=route, path=None, title=title, t_max_s=t_max_s)
         ax = fig.axes[0]                                    # the time panel: add the schedule band
         xk = np.asarray(trip.x_m, float)
@@ -80,11 +76,7 @@ def plot_trip_profile(trip, path, boundaries_m=None, t_max_s: float = 15000.0, t
         ax.fill_between(xk / 1000.0, (1 - tolerance) * sched, (1 + tolerance) * sched, color="C0", alpha=0.12,
                         label=f"schedule band +-{100 * tolerance:.0f} %")
         ax.legend(fontsize=8, loc="upper left")
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fig.savefig(path, dpi=120)
-        plt.close(fig)
-        return path
+        return save_and_close(fig, path)
     from . import use_agg_if_headless
 
     use_agg_if_headless()
@@ -116,8 +108,4 @@ def plot_trip_profile(trip, path, boundaries_m=None, t_max_s: float = 15000.0, t
     ax_t.legend(lines[0] + lines2[0], lines[1] + lines2[1], fontsize=8, loc="upper left")
     ax_t.set_title(title or f"arrival {trip.arrival_s:.0f} s, energy {trip.energy_kwh:.1f} kWh")
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save_and_close(fig, path)
