@@ -145,18 +145,17 @@ for f in factors:
 shielded = nb.run_experiment("final_shielded", runs, overrides=budget, seed=seed, figures_dir=figures_dir,
                              prefix="12_final_shielded")
 srun = load_run(shielded["run_dir"])
-opt_kwh = (rec.get("optimum") or {}).get("energy_kwh")
 beyond = []
-for f in factors:
-    m = f * params.mass_kg
-    ev_t, ev_s = evaluate_run(run, m), evaluate_run(srun, m)
-    row = {"mass_t": m / 1000, "thesis_final_kwh": ev_t["energy_kwh"], "thesis_final_in_window": ev_t["in_window"],
+for thesis_row in masses:                       # the thesis's final model at each mass, from the section above
+    m = thesis_row["mass_t"] * 1000
+    ev_s = evaluate_run(srun, m)
+    row = {"mass_t": thesis_row["mass_t"], "thesis_final_kwh": thesis_row["model_kwh"],
+           "thesis_final_in_window": thesis_row["model_in_window"],
            "shielded_kwh": ev_s["energy_kwh"], "shielded_arrival_s": ev_s["arrival_s"],
            "shielded_in_window": ev_s["in_window"], "shielded_punishments": ev_s["punishments"]}
-    opt = next((r for r in masses if r["mass_t"] == m / 1000 and "optimum_kwh" in r), None)
-    if opt is not None:
-        row["shielded_gap_pct"] = 100.0 * (ev_s["energy_kwh"] / opt["optimum_kwh"] - 1.0)
-        row["thesis_final_gap_pct"] = 100.0 * (ev_t["energy_kwh"] / opt["optimum_kwh"] - 1.0)
+    if "optimum_kwh" in thesis_row:
+        row["shielded_gap_pct"] = 100.0 * (ev_s["energy_kwh"] / thesis_row["optimum_kwh"] - 1.0)
+        row["thesis_final_gap_pct"] = 100.0 * (thesis_row["model_kwh"] / thesis_row["optimum_kwh"] - 1.0)
     beyond.append(row)
     print({k: (round(v, 1) if isinstance(v, float) else v) for k, v in row.items()})
 

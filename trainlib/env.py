@@ -456,8 +456,7 @@ def unavoidable_schedule_punishments(env: TrainPowerEnv, mass_kg: float | None =
     """
     p, cfg = env.params, env.config
     b = env.nominal_boundaries_m
-    steps = env.route.steps(b)
-    vmax = np.minimum(steps.vmax_mps, p.max_speed_mps)
+    steps, vmax = env._segments(env.segmentation)[:2]                  # the env's cached nominal steps
     m = p.mass_kg if mass_kg is None else float(mass_kg)
     full = simulate_steps(p.v_floor_mps, np.full((1, steps.ds_m.size), env.p_max_w), steps.ds_m, steps.dh_m, vmax,
                           m, p.mu, p.cd, p.area_m2, p.v_floor_mps, p.g_mps2, p.rho_kgm3)
