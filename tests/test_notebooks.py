@@ -28,7 +28,7 @@ from trainlib.route import RawRoute, SpeedZone, build_route
 def test_list_is_ordered_and_matches_the_folder():
     numbers = [int(n.number) for n in nbs.NOTEBOOKS]
     assert numbers == list(range(1, len(numbers) + 1))
-    assert len(nbs.NOTEBOOKS) == 13
+    assert len(nbs.NOTEBOOKS) == 15
     listed = {n.name for n in nbs.NOTEBOOKS}
     on_disk = {p.stem for p in nbs.NOTEBOOKS_DIR.glob("[0-9][0-9]_*.py")}
     assert on_disk <= listed, f"notebooks not in trainlib.notebooks.NOTEBOOKS: {on_disk - listed}"

@@ -12,7 +12,7 @@ import sys
 
 # modules that may contribute subcommands, in the order they appear in --help
 _MODULES = ("route", "physics_cli", "calibration", "segmentation", "baselines", "optimal",
-            "training", "main_job", "notebooks")
+            "training", "main_job", "general", "study", "notebooks")
 
 
 def build_parser() -> argparse.ArgumentParser:

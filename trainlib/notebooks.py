@@ -105,6 +105,10 @@ NOTEBOOKS: tuple[NotebookInfo, ...] = (
     NotebookInfo("13", "real_tracks", "Real tracks (TTOBench)", "beyond", "tracks",
                  ("trainlib.readers", "trainlib.baselines", "trainlib.optimal", "trainlib.segmentation")
                  + _RL),
+    NotebookInfo("14", "general_policy", "One policy for every route", "beyond (limitation 3)",
+                 "generated routes, gap histogram", ("trainlib.generator", "trainlib.general", "trainlib.optimal")),
+    NotebookInfo("15", "hyperparameter_study", "Hyper-parameter study", "beyond (limitation 4)",
+                 "optimisation history, importances", ("trainlib.study",) + _RL),
 )
 
 
