@@ -299,13 +299,15 @@ def _set_rng_state(rng: np.random.Generator, s: str) -> None:
 
 def train(config: TrainConfig, out_dir=None, *, route: Route | None = None, boundaries_m=None,
           resume: bool = False, stop_after: int | None = None, progress: bool | None = None,
-          reference_dir=None, figures: bool = True) -> dict:
+          reference_dir=None, figures: bool = True, on_eval=None) -> dict:
     """Train a DQN agent (thesis 2.4-2.5) and write the run directory; returns the summary dict.
 
     ``route``/``boundaries_m`` override the config's route and segmentation (tests).
     ``resume=True`` continues from ``out_dir/checkpoint.pt``.  ``stop_after=k`` stops after
     episode k (a checkpoint is written), as if interrupted.  ``reference_dir``: a run whose
-    loss/reward curves are overlaid on the figure.
+    loss/reward curves are overlaid on the figure.  ``on_eval(episode, row, policy, eval_env)`` is
+    called after every greedy evaluation (a callback beside the loop, e.g. an Optuna pruner, which
+    may raise to stop the run).
     """
     cfg = config
     out = Path(out_dir) if out_dir is not None else RUNS_DIR / cfg.name
@@ -425,6 +427,8 @@ def train(config: TrainConfig, out_dir=None, *, route: Route | None = None, boun
             snapshots.append({kk: v.detach().clone() for kk, v in policy.state_dict().items()})
             bar.set_postfix(eval_R=f"{ev['reward']:.3f}", E=f"{ev['energy_kwh']:.0f}kWh",
                             t=f"{ev['arrival_s']:.0f}s", refresh=False)
+            if on_eval is not None:
+                on_eval(k, row, policy, eval_env)
         history.append(row)
         if (k + 1) % cfg.checkpoint_every == 0 or k + 1 == end:
             checkpoint(k + 1)
