@@ -7,10 +7,13 @@ without outputs.  Every notebook has a cell tagged ``parameters`` (``fast``,
 figures into ``figures_dir`` (the repository's ``figures/`` by default) and its
 key numbers into ``figures_dir/NN_name.json``.
 
-``python -m trainlib notebooks`` executes them with papermill into the ignored
-folder ``notebooks/_executed/`` (fast mode, figures kept beside the executed
-notebooks); ``--full`` runs the thesis-sized experiments and refreshes
-``figures/``.
+Only a full run (``make notebooks``, ``python -m trainlib notebooks --full``)
+writes the tracked ``figures/``.  Every other run writes into ignored folders:
+``python -m trainlib notebooks`` (fast mode) into ``notebooks/_executed/``, and a
+notebook run by hand in JupyterLab or by papermill with ``figures_dir=None`` into
+``notebooks/_executed/figures/`` (:data:`DEFAULT_OUT_DIR`), so trying a notebook
+never overwrites the committed results.  The runner has a kernel start timeout
+and a per-cell timeout and names the notebook and cell that exceeded it.
 
 This module also holds the few helpers the notebooks share (saving numbers and
 figures, running an experiment, a rollout split into reward terms) (the route maps
@@ -37,9 +40,15 @@ NOTEBOOKS_DIR = REPO_DIR / "notebooks"
 EXECUTED_DIR = NOTEBOOKS_DIR / "_executed"
 """Ignored folder that receives executed notebooks (see .gitignore)."""
 FIGURES_DIR = REPO_DIR / "figures"
-"""Default destination of the notebooks' figures and JSON numbers."""
-FAST_CELL_TIMEOUT_S = 600.0
+"""The tracked figures and JSON numbers; only full runs (``make notebooks``) write here."""
+DEFAULT_OUT_DIR = EXECUTED_DIR / "figures"
+"""Where a notebook writes when ``figures_dir`` is None (JupyterLab, plain papermill): ignored by git."""
+FAST_CELL_TIMEOUT_S = 300.0
 """Per-cell execution timeout in fast mode (a stuck cell fails instead of hanging the suite)."""
+FULL_CELL_TIMEOUT_S = 4 * 3600.0
+"""Per-cell execution timeout in full mode (the longest cell trains 5000 episodes)."""
+START_TIMEOUT_S = 120.0
+"""How long the kernel may take to start and answer."""
 KERNEL_NAME = "python3"
 """Kernel spec the notebooks declare and papermill uses (ipykernel's default)."""
 
@@ -106,7 +115,7 @@ NOTEBOOKS: tuple[NotebookInfo, ...] = (
                  ("trainlib.readers", "trainlib.baselines", "trainlib.optimal", "trainlib.segmentation")
                  + _RL),
     NotebookInfo("14", "general_policy", "One policy for every route", "beyond (limitation 3)",
-                 "generated routes, gap histogram", ("trainlib.generator", "trainlib.general", "trainlib.optimal")),
+                 "generated routes, gap histogram", ("trainlib.generator", "trainlib.general", "trainlib.general_training", "trainlib.optimal")),
     NotebookInfo("15", "hyperparameter_study", "Hyper-parameter study", "beyond (limitation 4)",
                  "optimisation history, importances", ("trainlib.study",) + _RL),
 )
@@ -128,8 +137,11 @@ def get_notebook(key: str) -> NotebookInfo:
 # ---------------------------------------------------------------------------
 
 def figures_path(figures_dir=None) -> Path:
-    """The folder a notebook writes into (created): ``figures_dir`` or the repository's figures/."""
-    path = FIGURES_DIR if figures_dir in (None, "") else Path(figures_dir)
+    """The folder a notebook writes into (created): ``figures_dir``, or the ignored :data:`DEFAULT_OUT_DIR`.
+
+    The tracked ``figures/`` is written only when passed explicitly (``make notebooks`` does).
+    """
+    path = DEFAULT_OUT_DIR if figures_dir in (None, "") else Path(figures_dir)
     path.mkdir(parents=True, exist_ok=True)
     return path
 
@@ -185,6 +197,71 @@ def show(widget) -> None:
         return
     if get_ipython() is not None:
         display(widget)
+
+
+def figure_png(fig, dpi: int = 90) -> bytes:
+    """A matplotlib figure as PNG bytes; the figure is closed (so the inline backend shows it only once)."""
+    import io
+
+    import matplotlib.pyplot as plt
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight")
+    plt.close(fig)
+    return buf.getvalue()
+
+
+class SliderFigure:
+    """A figure drawn for a control's value, redrawn in place whenever the control moves.
+
+    Made by :func:`slider_figure`; ``png`` is the latest drawing, ``value`` the value it shows.
+    """
+
+    def __init__(self, draw, control, handle=None):
+        self.draw, self.control, self.handle = draw, control, handle
+        self.value = control.value
+        self.png = figure_png(draw(control.value))
+        self.error: str | None = None
+
+    def _changed(self, change) -> None:
+        import traceback
+
+        try:
+            png = figure_png(self.draw(change["new"]))
+        except Exception:  # shown instead of the figure: a callback's exception is otherwise lost
+            self.error = traceback.format_exc()
+            if self.handle is not None:
+                from IPython.display import Pretty
+
+                self.handle.update(Pretty(self.error))
+            return
+        self.value, self.png, self.error = change["new"], png, None
+        if self.handle is not None:
+            from IPython.display import Image
+
+            self.handle.update(Image(data=png))
+
+
+def slider_figure(draw, control) -> SliderFigure:
+    """Show ``draw(control.value)`` (a matplotlib Figure) as an ordinary image output, the control below it.
+
+    The image is a plain PNG output, so a papermill run or a saved and reopened
+    notebook shows the default figure even where no kernel drives the widget; in a
+    live kernel each move of the control replaces that image in place (a display id
+    updated from the control's callback).  Outside IPython nothing is displayed.
+    """
+    try:
+        from IPython import get_ipython
+        from IPython.display import Image, display
+    except ImportError:  # pragma: no cover - IPython ships with the notebooks extra
+        get_ipython = None
+    live = get_ipython is not None and get_ipython() is not None
+    sf = SliderFigure(draw, control)
+    if live:
+        sf.handle = display(Image(data=sf.png), display_id=True)
+        display(control)
+    control.observe(sf._changed, names="value")
+    return sf
 
 
 def show_image(path) -> None:
@@ -369,7 +446,7 @@ def run_comparison(reference, experiments, runs_dir, *, overrides: dict | None =
 
 def load_numbers(name: str, figures_dir=None) -> dict | None:
     """The JSON numbers an earlier notebook wrote into ``figures_dir`` (None if it has not run)."""
-    path = (FIGURES_DIR if figures_dir in (None, "") else Path(figures_dir)) / f"{Path(name).stem}.json"
+    path = (DEFAULT_OUT_DIR if figures_dir in (None, "") else Path(figures_dir)) / f"{Path(name).stem}.json"
     return json.loads(path.read_text()) if path.exists() else None
 
 
@@ -387,8 +464,67 @@ def _cells(nb) -> list[tuple[str, str, tuple[str, ...]]]:
             for c in nb.cells]
 
 
-def check_files(py_path, ipynb_path) -> list[str]:
-    """Problems with one .py/.ipynb pair: missing file, cells out of sync, outputs left in the .ipynb."""
+def stripped_on_commit(ipynb_path) -> bool:
+    """Whether git strips this notebook's outputs when it is added (the nbstripout filter is set up for it).
+
+    True when ``.gitattributes`` gives the path ``filter=nbstripout`` and the
+    repository's git config defines that filter's clean command (``make lab`` and
+    ``make notebooks`` set it up); then outputs saved by JupyterLab never reach a commit.
+    """
+    import subprocess
+
+    path = Path(ipynb_path).resolve()
+    try:
+        attr = subprocess.run(["git", "check-attr", "filter", "--", path.name], cwd=path.parent,
+                              capture_output=True, text=True, timeout=10)
+        clean = subprocess.run(["git", "config", "--get", "filter.nbstripout.clean"], cwd=path.parent,
+                               capture_output=True, text=True, timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return False
+    return attr.returncode == 0 and attr.stdout.strip().endswith(": nbstripout") and \
+        clean.returncode == 0 and bool(clean.stdout.strip())
+
+
+LAB_POST_SAVE_HOOK = "trainlib.notebooks.lab_post_save"
+"""JupyterLab's ``FileContentsManager.post_save_hook`` as ``make lab`` sets it (see :func:`lab_post_save`)."""
+
+
+def lab_post_save(model=None, os_path=None, contents_manager=None, **_) -> bool:
+    """After JupyterLab saves a tracked notebook, refresh git's index entry when only outputs changed.
+
+    With the nbstripout filter git stores a notebook without outputs, but ``git status``
+    still lists a saved notebook as modified when its size changed, until it is added
+    again.  When the stripped file is exactly the staged blob, adding it changes no
+    content and only refreshes the file's recorded size and time, so ``git status``
+    stays clean; an edit the user made on purpose is left alone (and still shows).
+    Returns whether the index entry was refreshed.
+    """
+    import subprocess
+
+    if not os_path or not str(os_path).endswith(".ipynb") or not stripped_on_commit(os_path):
+        return False
+    path = Path(os_path).resolve()
+    try:
+        def git(*args):
+            return subprocess.run(["git", *args], cwd=path.parent, capture_output=True, text=True, timeout=60)
+
+        staged = git("rev-parse", "--verify", "-q", f":./{path.name}")
+        if staged.returncode != 0:
+            return False                                  # not tracked: nothing to keep clean
+        stored = git("hash-object", f"--path={path.name}", path.name)   # through the clean filter
+        if stored.returncode != 0 or stored.stdout.strip() != staged.stdout.strip():
+            return False
+        return git("update-index", "--", path.name).returncode == 0
+    except (OSError, subprocess.SubprocessError):
+        return False
+
+
+def check_files(py_path, ipynb_path, outputs_stripped: bool = False) -> list[str]:
+    """Problems with one .py/.ipynb pair: missing file, cells out of sync, outputs left in the .ipynb.
+
+    With ``outputs_stripped`` (git strips them on commit, :func:`stripped_on_commit`)
+    outputs in the working file are not a problem: they never reach a commit.
+    """
     import jupytext
     import nbformat
 
@@ -408,8 +544,10 @@ def check_files(py_path, ipynb_path) -> list[str]:
                             f"(run jupytext --sync)")
             break
     for i, c in enumerate(ipynb.cells):
-        if c.cell_type == "code" and (c.get("outputs") or c.get("execution_count") is not None):
-            problems.append(f"{ipynb_path.name}: cell {i} has outputs; commit it without outputs")
+        if not outputs_stripped and c.cell_type == "code" and (c.get("outputs") or
+                                                                c.get("execution_count") is not None):
+            problems.append(f"{ipynb_path.name}: cell {i} has outputs; commit it without outputs "
+                            f"(`make lab` sets up git's nbstripout filter, which strips them on every commit)")
             break
     if not any("parameters" in t for _, _, t in b):
         problems.append(f"{ipynb_path.name}: no cell tagged 'parameters'")
@@ -420,8 +558,8 @@ def check_files(py_path, ipynb_path) -> list[str]:
 
 
 def check_pair(info: NotebookInfo) -> list[str]:
-    """Problems with one listed notebook's pair (see :func:`check_files`)."""
-    return check_files(info.py_path, info.ipynb_path)
+    """Problems with one listed notebook's pair (see :func:`check_files`); outputs count only if git keeps them."""
+    return check_files(info.py_path, info.ipynb_path, outputs_stripped=stripped_on_commit(info.ipynb_path))
 
 
 def sync_check(names=None) -> list[str]:
@@ -489,19 +627,80 @@ class NotebookRun:
     seconds: float
 
 
+class NotebookTimeout(RuntimeError):
+    """A notebook's kernel did not start in time, or one of its cells ran too long."""
+
+
+def _first_line(source: str) -> str:
+    line = next((ln for ln in source.splitlines() if ln.strip()), "")
+    return line if len(line) <= 70 else line[:67] + "..."
+
+
+def _timed_out_cell(output_path: Path) -> tuple[int, str] | None:
+    """(index in the source notebook, first line) of the last cell papermill started, from its output."""
+    import nbformat
+
+    try:
+        nb = nbformat.read(output_path, as_version=4)
+    except Exception:  # noqa: BLE001 - no output written: the cell stays unknown
+        return None
+    started = [(i, c) for i, c in enumerate(nb.cells)
+               if c.get("metadata", {}).get("papermill", {}).get("start_time")]
+    if not started:
+        return None
+    i, cell = started[-1]
+    injected = [j for j, c in enumerate(nb.cells) if "injected-parameters" in c.get("metadata", {}).get("tags", [])]
+    if injected and i > injected[0]:
+        i -= 1                                        # count cells as in the notebook the user reads
+    return i, _first_line(cell.source)
+
+
+def execute(ipynb_path, output_path, parameters: dict, *, name: str | None = None,
+            kernel_name: str | None = None, cell_timeout_s: float | None = None,
+            start_timeout_s: float = START_TIMEOUT_S, log_output: bool = False) -> float:
+    """Run one notebook file with papermill (cwd ``notebooks/``); return the wall time in seconds.
+
+    A kernel that does not answer within ``start_timeout_s`` or a cell running longer
+    than ``cell_timeout_s`` (None: no limit) raises :class:`NotebookTimeout` with a
+    message naming the notebook and the cell (its number and first line).
+    """
+    import papermill as pm
+    from nbclient.exceptions import CellTimeoutError
+
+    ipynb_path, output_path = Path(ipynb_path), Path(output_path)
+    name = name or ipynb_path.stem
+    t0 = time.perf_counter()
+    with _kernel(kernel_name) as kname:
+        try:
+            pm.execute_notebook(str(ipynb_path), str(output_path), parameters=parameters, kernel_name=kname,
+                                cwd=str(NOTEBOOKS_DIR), progress_bar=False, log_output=log_output,
+                                execution_timeout=cell_timeout_s, start_timeout=start_timeout_s)
+        except CellTimeoutError:
+            where = _timed_out_cell(output_path)
+            cell = f"cell {where[0]} ({where[1]!r})" if where else "a cell"
+            raise NotebookTimeout(f"notebook {name}: {cell} ran longer than the per-cell timeout of "
+                                  f"{cell_timeout_s:g} s; see {output_path}") from None
+        except RuntimeError as exc:
+            if "didn't respond" in str(exc) or "did not respond" in str(exc) or "died" in str(exc).lower():
+                raise NotebookTimeout(f"notebook {name}: the kernel {kname!r} did not start within "
+                                      f"{start_timeout_s:g} s ({exc})") from None
+            raise
+    return time.perf_counter() - t0
+
+
 def run_notebook(name: str, out_dir, parameters: dict | None = None, *, figures_dir=None,
                  fast: bool = True, kernel_name: str | None = None, timeout_s: float | None = None,
-                 log_output: bool = False) -> NotebookRun:
+                 start_timeout_s: float = START_TIMEOUT_S, log_output: bool = False) -> NotebookRun:
     """Execute one notebook with papermill into ``out_dir`` and return its JSON numbers.
 
     ``parameters`` override the notebook's ``parameters`` cell; ``fast`` and
     ``figures_dir`` (default ``out_dir/figures``) are always injected.  The
     kernel is the current interpreter (see :func:`_kernel`); the working
-    directory is ``notebooks/``.  In fast mode a cell may take at most
-    ``FAST_CELL_TIMEOUT_S`` unless ``timeout_s`` says otherwise.
+    directory is ``notebooks/``.  A cell may take at most ``timeout_s``
+    (default :data:`FAST_CELL_TIMEOUT_S` in fast mode, :data:`FULL_CELL_TIMEOUT_S`
+    otherwise) and the kernel ``start_timeout_s`` to start; else
+    :class:`NotebookTimeout` names the notebook and the cell.
     """
-    import papermill as pm
-
     info = get_notebook(name)
     missing = info.missing_modules()
     if missing:
@@ -517,14 +716,10 @@ def run_notebook(name: str, out_dir, parameters: dict | None = None, *, figures_
     if info.number >= "07":
         params.setdefault("runs_dir", str(out / "runs"))
     output = out / info.ipynb_path.name
-    if timeout_s is None and fast:
-        timeout_s = FAST_CELL_TIMEOUT_S
-    t0 = time.perf_counter()
-    with _kernel(kernel_name) as kname:
-        pm.execute_notebook(str(info.ipynb_path), str(output), parameters=params, kernel_name=kname,
-                            cwd=str(NOTEBOOKS_DIR), progress_bar=False, log_output=log_output,
-                            execution_timeout=timeout_s)
-    seconds = time.perf_counter() - t0
+    if timeout_s is None:
+        timeout_s = FAST_CELL_TIMEOUT_S if fast else FULL_CELL_TIMEOUT_S
+    seconds = execute(info.ipynb_path, output, params, name=info.name, kernel_name=kernel_name,
+                      cell_timeout_s=timeout_s, start_timeout_s=start_timeout_s, log_output=log_output)
     json_path = fig_dir / f"{info.name}.json"
     if not json_path.exists():
         raise ValueError(f"notebook {info.name}: ran but wrote no {json_path}")

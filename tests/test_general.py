@@ -1,0 +1,254 @@
+"""The route-general policy: environment, observation, shield, expert, drive, replanning, training.
+
+Truths: exact re-simulation (``simulate_trip``, ``simulate_steps_final``), the exact optimum solved
+independently, Gymnasium's ``check_env``, and observations of two routes that share what lies ahead.
+"""
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+from trainlib import general, general_training as gt, generator, optimal
+from trainlib.physics import TrainParams, simulate_steps_final, simulate_trip
+from trainlib.route import RawRoute, SpeedZone, build_route, load_route
+
+REPO = Path(__file__).resolve().parents[1]
+TRACK = REPO / "data" / "ttobench" / "tracks" / "CH_StGallen_Wil.json"
+P = TrainParams()
+
+
+@pytest.fixture(scope="module")
+def course():
+    r = generator.generate_route(4)                           # 84 km, 17 segments
+    return general.Course.from_instance(generator.make_instance(r, 0.3, 1.0, P), P)
+
+
+def test_env_passes_check_env_and_is_registered():
+    env = gym.make(general.ENV_ID).unwrapped
+    check_env(env, skip_render_check=True)
+    obs, info = env.reset(seed=3)
+    assert obs.shape == env.observation_space.shape
+    obs2, info2 = env.reset(seed=3)
+    np.testing.assert_array_equal(obs, obs2)                  # reset(seed) draws from self.np_random
+    assert info["route"] == info2["route"] and info["route"].startswith("generated-")
+    seed = int(info["route"].split("-")[1])
+    assert seed in generator.TRAIN_SEEDS
+
+
+def test_env_trip_is_on_time_and_rewards_add_up_to_the_energy():
+    env = general.GeneralPowerEnv()
+    rng = np.random.default_rng(0)
+    for ep in range(3):
+        obs, info = env.reset(seed=ep)
+        total, done = 0.0, False
+        while not done:
+            obs, r, done, _, step = env.step(int(rng.integers(9)))
+            total += r
+        c = env.course
+        assert step["time_s"] <= c.t_max_s                     # shielded: never late when full power is on time
+        assert total == pytest.approx(-step["energy_j"] / (c.p_max_w * c.t_max_s), rel=1e-12)
+
+
+def test_observation_never_reveals_the_route():
+    """Two routes that agree from the train's position on give the same observation."""
+    x = np.arange(0, 60_001, 50.0)
+    rng = np.random.default_rng(1)
+    tail = np.cumsum(rng.normal(0, 0.2, x.size))
+    h_a = 100 + tail
+    h_b = h_a.copy()
+    cut = 20_000.0
+    before = x < cut
+    h_b[before] = h_a[before] + 15.0 * np.sin(3 * np.pi * x[before] / cut)   # other hills behind the train
+    h_b += 250.0                                                     # and another absolute height
+    zones_a = (SpeedZone(5000.0, 9000.0, 50.0), SpeedZone(30_000.0, 34_000.0, 60.0))
+    zones_b = (SpeedZone(12_000.0, 15_000.0, 70.0), SpeedZone(30_000.0, 34_000.0, 60.0))
+    ra = build_route(RawRoute("route-a", "test", x, h_a, zones=zones_a, needs_smoothing=False), sigma_m=None)
+    rb = build_route(RawRoute("route-b", "test", x, h_b, zones=zones_b, needs_smoothing=False), sigma_m=None)
+    b = np.array([0, 4000, 12_000, 20_000, 26_000, 30_000, 34_000, 40_000, 46_000, 52_000, 60_000.0])
+    ca = general.Course(ra, 5000.0, P.mass_kg, P, boundaries_m=b)
+    cb = general.Course(rb, 5000.0, P.mass_kg, P, boundaries_m=b)
+    cfg = general.ObsConfig()
+    oa, _ = general.observe(ca, 3, 15.0, 1200.0, cfg)
+    ob, _ = general.observe(cb, 3, 15.0, 1200.0, cfg)
+    np.testing.assert_allclose(oa, ob, rtol=1e-6, atol=1e-6)
+    # ...while behind the cut they differ (the observation does describe the route ahead)
+    assert not np.allclose(general.observe(ca, 1, 15.0, 300.0, cfg)[0], general.observe(cb, 1, 15.0, 300.0, cfg)[0])
+
+
+def test_preview_fast_path_matches_the_plain_kernel_call(course):
+    for i, v in [(0, 0.1), (5, 12.0), (course.n - 1, 20.0)]:
+        pv = course.preview(i, v)
+        sl = course.steps.segment(i)
+        ref = simulate_steps_final(np.full(9, v), np.repeat(P.power_levels_w[:, None], sl.stop - sl.start, 1),
+                                   course.steps.ds_m[sl], course.steps.dh_m[sl], course.vmax[sl], course.mass_kg,
+                                   P.mu, P.cd, P.area_m2, P.v_floor_mps, P.g_mps2, P.rho_kgm3)
+        np.testing.assert_array_equal(pv["v_mps"], ref.v_mps)
+        np.testing.assert_array_equal(pv["energy_j"], ref.energy_j)
+        exact = course.exact_full_power_after_s(i, pv["v_mps"])
+        assert np.abs(exact - pv["t_full_after_s"]).max() < 5.0      # the table, well inside the shield margin
+
+
+def test_shield_picks_the_lowest_level_that_is_still_on_time(course):
+    c = course
+    checked = 0
+    for i in range(c.n):
+        for t in np.linspace(0, c.t_max_s, 40):
+            v = 12.0
+            pv = c.preview(i, v)
+            exact = t + pv["t_s"] + c.exact_full_power_after_s(i, pv["v_mps"])
+            safe = np.flatnonzero(exact <= c.t_max_s)
+            for a in (0, 4):
+                d = c.shield(a, t, pv)
+                want = [k for k in safe if k >= a]
+                assert d == (want[0] if want else 8)
+                checked += 1
+    assert checked > 0
+
+
+def test_random_policies_are_never_late_when_full_power_is_on_time():
+    rng = np.random.default_rng(5)
+    for k in range(6):
+        inst = generator.draw_instance(rng, generator.VALIDATION_SEEDS, params=P)
+        c = general.Course.from_instance(inst, P)
+        res = general.drive(lambda obs: int(rng.integers(9)), c)
+        assert res["on_time"], (inst.label, res["arrival_s"], inst.t_max_s)
+        unshielded = general.drive(lambda obs: 0, c, shield=False)
+        assert not unshielded["on_time"]                       # coasting alone would be late
+
+
+def test_expert_plan_from_a_mid_route_state_equals_solving_that_rest_alone(course):
+    c = course
+    ex = gt.Expert(c)
+    st = general.DriveState(6, 14.0, 0.35 * c.t_max_s, 0.0)
+    plan = ex.plan(st)
+    sub = c.subroute(6)
+    ref = optimal.solve(sub, c.boundaries_m[6:] - c.boundaries_m[6], P, c.t_max_s - st.t_s, st.v_mps,
+                        mass_kg=c.mass_kg, config=gt.EXPERT_SOLVER, search=False, progress=False)
+    np.testing.assert_array_equal(np.asarray(P.power_levels_kw)[plan], ref.levels_kw)
+    # the rest of the route is the same steps: re-simulating the plan on the whole route agrees
+    res = general.drive(lambda obs, it=iter(plan): int(next(it)), c, st, shield=False)
+    assert res["arrival_s"] - st.t_s == pytest.approx(ref.arrival_s, abs=1e-6)
+    assert res["energy_kwh"] == pytest.approx(ref.energy_kwh, rel=1e-9)
+    assert ex.plan(general.DriveState(c.n - 1, 0.1, c.t_max_s, 0.0)) is None   # no time left: infeasible
+
+
+def _policy_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("models") / "tiny"
+    cfg = gt.GeneralTrainConfig(name="tiny", rounds=1, first_instances=3, instances_per_round=2,
+                                validation_instances=2, epochs=3, workers=1,
+                                policy=general.PolicyConfig(hidden=32),
+                                distribution=generator.InstanceDistribution(
+                                    generator=generator.GeneratorConfig(length_km=(20.0, 40.0))))
+    res = gt.train_general(cfg, out, progress=False)
+    return out, res
+
+
+@pytest.fixture(scope="module")
+def tiny_policy(tmp_path_factory):
+    return _policy_dir(tmp_path_factory)
+
+
+def test_tiny_training_writes_a_loadable_policy(tiny_policy):
+    out, res = tiny_policy
+    assert (out / "policy.pt").stat().st_size < 1_000_000
+    info = json.loads((out / "training.json").read_text())
+    assert info["seed"] == 0 and info["rounds"] == 1 and info["labels"] > 0 and info["wall_s"] > 0
+    assert len(info["sha256_policy_pt"]) == 64
+    pol = gt.load_policy(out)
+    assert pol.config.hidden == 32
+    with pytest.raises(ValueError, match="already there"):
+        gt.save_policy(pol, out, gt.GeneralTrainConfig(), {})
+    (out / "policy.pt").write_bytes(b"garbage")
+    with pytest.raises(ValueError, match="sha256"):
+        gt.load_policy(out)
+
+
+def test_same_seed_same_policy(tmp_path_factory, tiny_policy):
+    out2, _ = _policy_dir(tmp_path_factory)
+    first = json.loads((tiny_policy[0] / "training.json").read_text())
+    second = json.loads((out2 / "training.json").read_text())
+    assert first["sha256_policy_pt"] == second["sha256_policy_pt"]
+
+
+def _drive(args, policy_dir):
+    cmd = [sys.executable, "-m", "trainlib", "drive", "--policy", str(policy_dir), "--json", *args]
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=REPO)
+    return p
+
+
+@pytest.fixture(scope="module")
+def good_policy(tiny_policy, tmp_path_factory):
+    """The tiny policy, re-saved intact (the other test damages its weights)."""
+    out = tmp_path_factory.mktemp("models") / "intact"
+    _, res = tiny_policy
+    gt.save_policy(res["policy"], out, gt.GeneralTrainConfig(), {k: v for k, v in res.items() if k != "policy"})
+    return out
+
+
+def test_drive_reproduces_simulate_for_the_advised_levels(good_policy):
+    p = _drive(["--route", str(TRACK), "--t-max", "1400"], good_policy)
+    assert p.returncode == 0, p.stderr
+    out = json.loads(p.stdout.strip().splitlines()[-1])
+    assert set(out) >= {"energy_kwh", "arrival_s", "on_time", "optimum_energy_kwh", "gap_pct", "levels_kw",
+                        "boundaries_m", "decision_ms"}
+    route = load_route(TRACK)
+    trip = simulate_trip(route, np.asarray(out["levels_kw"]) * 1000.0, P, boundaries_m=out["boundaries_m"])
+    assert trip.energy_kwh == pytest.approx(out["energy_kwh"], rel=1e-9)
+    assert trip.arrival_s == pytest.approx(out["arrival_s"], abs=1e-6)
+    assert out["on_time"] and out["arrival_s"] <= 1400
+    assert out["gap_pct"] == pytest.approx(100 * (out["energy_kwh"] / out["optimum_energy_kwh"] - 1), abs=1e-9)
+    assert out["gap_pct"] > -1e-6                              # nothing beats the exact optimum
+    assert "exact optimum" in p.stderr and "start_km" in p.stderr
+
+
+def test_replanning_on_time_when_feasible_and_says_infeasible_otherwise(good_policy):
+    route = load_route(TRACK)
+    # feasible: 12 km in at 60 km/h after 600 s with t_max 1400 s
+    p = _drive(["--route", str(TRACK), "--t-max", "1400", "--from-km", "12", "--speed-kmh", "60",
+                "--elapsed-s", "600"], good_policy)
+    assert p.returncode == 0, p.stderr
+    out = json.loads(p.stdout.strip().splitlines()[-1])
+    assert out["feasible"] and out["on_time"] and out["arrival_s"] <= 1400
+    assert out["boundaries_m"][0] == pytest.approx(12_000.0)
+    # the advice re-simulated from that state
+    sub_b = np.asarray(out["boundaries_m"])
+    c = general.Course(route, 1400.0, P.mass_kg, P, boundaries_m=np.concatenate([[0.0], sub_b]) if sub_b[0] > 0 else sub_b)
+    res = general.drive(lambda o, it=iter([P.power_levels_kw.index(k) for k in out["levels_kw"]]): next(it), c,
+                        general.DriveState(1, 60 / 3.6, 600.0, 0.0), shield=False)
+    assert res["arrival_s"] == pytest.approx(out["arrival_s"], abs=1e-6)
+    # infeasible: far too late already
+    p = _drive(["--route", str(TRACK), "--t-max", "1400", "--from-km", "12", "--speed-kmh", "30",
+                "--elapsed-s", "1350"], good_policy)
+    assert p.returncode == 0, p.stderr
+    out = json.loads(p.stdout.strip().splitlines()[-1])
+    assert not out["feasible"] and out["optimum_energy_kwh"] is None and not out["on_time"]
+    assert "infeasible" in p.stderr
+    assert set(out["levels_kw"]) == {1600.0}                    # the fastest trip is the advice
+
+
+@pytest.mark.parametrize("args, field", [
+    (["--t-max", "-5"], "--t-max"), (["--t-max", "nan"], "--t-max"), (["--t-max", "1400", "--mass-t", "1e9"], "--mass-t"),
+    (["--t-max", "1400", "--from-km", "99"], "--from-km"),
+    (["--t-max", "1400", "--from-km", "5", "--speed-kmh", "500"], "--speed-kmh"),
+])
+def test_drive_refuses_bad_numbers_in_one_line(good_policy, args, field):
+    p = _drive(["--route", str(TRACK), *args], good_policy)
+    assert p.returncode == 2
+    assert field in p.stderr and "Traceback" not in p.stderr and len(p.stderr.strip().splitlines()) == 1
+
+
+def test_drive_csv_is_not_overwritten_without_force(good_policy, tmp_path):
+    f = tmp_path / "advice.csv"
+    f.write_text("keep me\n")
+    p = _drive(["--route", str(TRACK), "--t-max", "1400", "--csv", str(f)], good_policy)
+    assert p.returncode == 2 and "--force" in p.stderr and f.read_text() == "keep me\n"
+    p = _drive(["--route", str(TRACK), "--t-max", "1400", "--csv", str(f), "--force"], good_policy)
+    assert p.returncode == 0 and f.read_text().startswith("start_km")

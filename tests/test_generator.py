@@ -1,0 +1,92 @@
+"""Generated routes and instances: deterministic per seed, inside their documented ranges."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from trainlib import baselines, generator, segmentation
+from trainlib.physics import TrainParams
+from trainlib.route import Route
+
+SEEDS = [0, 1, 2, 3, 7, 42, 123, 999, 2_000_000, 2_000_017]
+
+
+def test_same_seed_same_route_other_seed_other_route():
+    a, b, c = generator.generate_route(5), generator.generate_route(5), generator.generate_route(6)
+    assert isinstance(a, Route)
+    np.testing.assert_array_equal(a.x_m, b.x_m)
+    np.testing.assert_array_equal(a.elevation_m, b.elevation_m)
+    assert a.zones == b.zones
+    assert a.length_m != c.length_m or not np.array_equal(a.elevation_m, c.elevation_m)
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_documented_ranges(seed):
+    cfg = generator.GeneratorConfig()
+    r = generator.generate_route(seed)
+    assert cfg.length_km[0] * 1000 - 50 <= r.length_m <= cfg.length_km[1] * 1000 + 50
+    assert np.all(np.diff(r.x_m) > 0) and abs(np.diff(r.x_m).max() - 50.0) < 1e-9
+    assert np.abs(r.slope).max() <= cfg.max_slope + 1e-12
+    assert cfg.zones[0] <= len(r.zones) <= cfg.zones[1]
+    for z, nxt in zip(r.zones, r.zones[1:] + (None,)):
+        assert z.limit_kmh in cfg.zone_limits_kmh and z.limit_kmh < cfg.line_limit_kmh
+        assert cfg.zone_km[0] * 1000 - 1 <= z.end_m - z.start_m <= cfg.zone_km[1] * 1000 + 1
+        assert 0 < z.start_m < z.end_m < r.length_m
+        if nxt is not None:
+            assert z.end_m < nxt.start_m                      # zones never overlap
+    lim = r.step_speed_limit_mps * 3.6
+    assert set(np.round(np.unique(lim))) <= {40.0, 50.0, 60.0, 70.0, 80.0, 90.0}
+
+
+def test_routes_have_climbs_dips_and_level_stretches():
+    slopes = np.concatenate([generator.generate_route(s).slope for s in range(12)])
+    assert (slopes > 0.005).mean() > 0.02 and (slopes < -0.005).mean() > 0.02
+    assert (np.abs(slopes) < 0.001).mean() > 0.1
+    stats = [generator.route_statistics(generator.generate_route(s)) for s in range(30)]
+    lengths = [s["length_km"] for s in stats]
+    assert min(lengths) < 60 and max(lengths) > 150           # the whole length range is used
+    assert len({s["zones"] for s in stats}) >= 5
+
+
+def test_every_library_function_takes_a_generated_route():
+    r = generator.generate_route(3)
+    seg = segmentation.segment(r, "combined")
+    assert seg.boundaries_m[0] == 0 and seg.boundaries_m[-1] == r.length_m
+    best = baselines.best_constant_on_time(r, TrainParams(), 1e9)
+    assert best["lowest_level"] is not None
+
+
+def test_instance_time_target_is_the_slack_over_the_full_power_trip():
+    p = TrainParams()
+    r = generator.generate_route(11)
+    inst = generator.make_instance(r, 0.3, 1.1, p)
+    full = baselines.constant_power(r, p.power_levels_kw[-1], p, t_max_s=1e9, mass_kg=1.1 * p.mass_kg)
+    assert inst.mass_kg == pytest.approx(1.1 * p.mass_kg)
+    assert inst.t_max_s == pytest.approx(full["arrival_s"] * 1.3, abs=0.06)
+    with pytest.raises(ValueError, match="slack"):
+        generator.make_instance(r, -0.1)
+    with pytest.raises(ValueError, match="mass_factor"):
+        generator.make_instance(r, 0.2, 5.0)
+
+
+def test_seed_ranges_are_disjoint_and_draws_respect_them():
+    sets = [generator.TRAIN_SEEDS, generator.VALIDATION_SEEDS, generator.TEST_SEEDS]
+    for a in range(3):
+        for b in range(a + 1, 3):
+            assert sets[a].stop <= sets[b].start
+    rng = np.random.default_rng(0)
+    inst = generator.draw_instance(rng, generator.VALIDATION_SEEDS)
+    seed = inst.route.raw.meta["generator_seed"]
+    assert seed in generator.VALIDATION_SEEDS
+    d = generator.InstanceDistribution()
+    assert d.slack[0] <= inst.slack <= d.slack[1]
+    assert d.mass_factor[0] * 1.75e6 <= inst.mass_kg <= d.mass_factor[1] * 1.75e6
+
+
+def test_bad_seed_and_config_are_refused():
+    with pytest.raises(ValueError, match="seed"):
+        generator.generate_route(-1)
+    with pytest.raises(ValueError, match="max_slope"):
+        generator.GeneratorConfig(max_slope=0.5)
+    with pytest.raises(ValueError, match="line limit"):
+        generator.GeneratorConfig(zone_limits_kmh=(120.0,))

@@ -1,0 +1,428 @@
+"""One policy for every route (beyond the thesis: its limitation 3).
+
+The thesis's agent sees one route's absolute position and so can only drive that route.  Here the
+agent sees only what a driver could know at a segment boundary, so one network drives any route:
+
+* the state: speed, remaining distance, the slack of the remaining time against the fastest
+  (full-power) trip from here, the mean speed still needed, the train mass;
+* the route ahead: the next ``horizon`` segments' lengths, mean and third slopes (thesis Fig. 8)
+  and speed limits, and a summary of the rest (its share of the distance, mean slope, climb per km);
+* the preview of each power level (as ``EnvConfig.action_preview`` of the single-route model):
+  exit speed, segment energy, lowest speed, and the time slack that would remain after it.
+
+No route index, name or absolute position is in it: two routes that agree from the train's
+position on give the same observation (tested).  The shield of the per-route model is kept: a
+level from which even full power on every later segment would be late is replaced by the lowest
+level that is still on time, so every trip is on time whenever the fastest trip is.
+
+:class:`Course` prepares one instance (route segmented by the thesis's combined strategy, train,
+time target); :func:`observe` computes the observation and the preview at a state; the Gymnasium
+environment :class:`GeneralPowerEnv` (``trainlib/GeneralPower-v0``) draws a generated instance at
+every reset; :func:`drive` runs a policy over a course (from the start, or from a replanning state).
+
+How the shipped policy is trained is :mod:`trainlib.general_training` (imitation of the exact
+optimum, DAgger); this module holds no training.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from dataclasses import dataclass, field
+from functools import cached_property
+
+import gymnasium as gym
+import numpy as np
+import torch
+from gymnasium import spaces
+
+from . import generator, physics
+from .dqn import QNetwork
+from .physics import TrainParams, simulate_steps_final
+from .route import Route, SpeedZone
+from .segmentation import segment
+
+ENV_ID = "trainlib/GeneralPower-v0"
+V_REF_MPS = 25.0
+"""Speed scale of the observation (the 90 km/h line limit)."""
+SLOPE_REF = 0.01
+"""Slope scale of the observation (1 %)."""
+LENGTH_REF_M = 6000.0
+"""Segment-length scale of the observation (the combined segmentation's longest segment)."""
+DISTANCE_REF_M = 100_000.0
+"""Remaining-distance scale of the observation."""
+FULL_POWER_GRID = 64
+"""Speeds of the full-power time-to-go table (floor .. train maximum)."""
+SHIELD_MARGIN_S = 30.0
+"""The shield trusts the table only with this many seconds to spare (table errors are ~0.1 s)."""
+
+
+@dataclass(frozen=True)
+class ObsConfig:
+    """What the route-general observation contains (saved with every policy)."""
+
+    horizon: int = 6
+    """Number of upcoming segments described in the observation."""
+    slack_clip: float = 4.0
+    """Time slacks (remaining time / full-power time - 1) are clipped to [-1, slack_clip]."""
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def obs_dim(n_levels: int, config: ObsConfig) -> int:
+    """Length of the observation vector."""
+    return 5 + 7 * config.horizon + 3 + 4 * n_levels
+
+
+class Course:
+    """One instance prepared for driving: segmentation, steps, per-segment features (cached)."""
+
+    def __init__(self, route: Route, t_max_s: float, mass_kg: float | None = None,
+                 params: TrainParams | None = None, boundaries_m=None):
+        self.route = route
+        self.params = p = params or TrainParams()
+        self.mass_kg = p.mass_kg if mass_kg is None else float(mass_kg)
+        if not (math.isfinite(t_max_s) and t_max_s > 0):
+            raise ValueError(f"t_max must be a positive number of seconds, got {t_max_s!r}")
+        self.t_max_s = float(t_max_s)
+        seg = segment(route, "combined") if boundaries_m is None else None
+        b = seg.boundaries_m if seg is not None else route.check_boundaries(boundaries_m)
+        self.boundaries_m = b
+        self.n = int(b.size - 1)
+        self.steps = steps = route.steps(b)
+        self.vmax = np.minimum(steps.vmax_mps, p.max_speed_mps)
+        edges = steps.segment_edges
+        self.edges = edges
+        self.lengths_m = np.diff(b)
+        h = steps.elevation_m
+        self.mean_slope = (h[edges[1:]] - h[edges[:-1]]) / self.lengths_m
+        thirds = np.empty((self.n, 3))
+        for k in range(3):
+            a = b[:-1] + self.lengths_m * k / 3.0
+            c = b[:-1] + self.lengths_m * (k + 1) / 3.0
+            thirds[:, k] = (route.height_at(c) - route.height_at(a)) / (c - a)
+        self.third_slopes = thirds
+        self.seg_cap_mps = np.minimum.reduceat(self.vmax, edges[:-1])
+        # the rest of the route after each boundary: climb (sum of rises) from each step on
+        dh = steps.dh_m
+        self._climb_after_step = np.concatenate([np.cumsum(np.maximum(dh, 0)[::-1])[::-1], [0.0]])
+        self.levels_w = p.power_levels_w
+        self.n_levels = int(self.levels_w.size)
+        self.p_max_w = float(self.levels_w[-1])
+        self._segment_args: dict[int, tuple] = {}
+
+    @classmethod
+    def from_instance(cls, inst: "generator.Instance", params: TrainParams | None = None) -> "Course":
+        return cls(inst.route, inst.t_max_s, inst.mass_kg, params)
+
+    # --- exact physics over the course ------------------------------------------------------------
+    def final(self, v0_mps, power_w, sl: slice):
+        p = self.params
+        st = self.steps
+        return simulate_steps_final(v0_mps, power_w, st.ds_m[sl], st.dh_m[sl], self.vmax[sl], self.mass_kg,
+                                    p.mu, p.cd, p.area_m2, p.v_floor_mps, p.g_mps2, p.rho_kgm3)
+
+    def full_power_time_s(self, i: int, v_mps: float) -> float:
+        """Time of full power from boundary i at speed v to the end."""
+        if i >= self.n:
+            return 0.0
+        start = int(self.edges[i])
+        f = self.final(v_mps, np.full((1, self.steps.n_steps - start), self.p_max_w), slice(start, None))
+        return float(f.t_s[0])
+
+    @cached_property
+    def full_power_table(self) -> tuple[np.ndarray, np.ndarray]:
+        """(grid (G,), T (n+1, G)): full-power time from each boundary to the end, entering at grid speeds.
+
+        Backward over the segments, one kernel batch of G speeds each, the exit speed's time-to-go
+        interpolated linearly; used for the observation and as the shield's fast path (the shield
+        re-checks exactly whenever the table leaves less than ``SHIELD_MARGIN_S``).
+        """
+        p = self.params
+        grid = np.linspace(p.v_floor_mps, p.max_speed_mps, FULL_POWER_GRID)
+        T = np.zeros((self.n + 1, grid.size))
+        for j in range(self.n - 1, -1, -1):
+            sl = slice(int(self.edges[j]), int(self.edges[j + 1]))
+            f = self.final(grid, np.full((grid.size, sl.stop - sl.start), self.p_max_w), sl)
+            T[j] = f.t_s + np.interp(f.v_mps, grid, T[j + 1])
+        return grid, T
+
+    def full_power_after_s(self, j: int, v_mps) -> np.ndarray:
+        """Table estimate of the full-power time from boundary j at speeds ``v_mps`` to the end."""
+        grid, T = self.full_power_table
+        return np.interp(np.asarray(v_mps, float), grid, T[j])
+
+    def preview(self, i: int, v_mps: float) -> dict:
+        """Per level: segment i's exit speed, time, energy, lowest speed; the full-power time after it
+        (table estimate, exact at the last segment: 0)."""
+        L = self.n_levels
+        args = self._segment_args.get(i)
+        if args is None:                      # the kernel's inputs of segment i at every level, prepared once
+            sl = slice(int(self.edges[i]), int(self.edges[i + 1]))
+            p = self.params
+            args = physics._prepare(np.full(L, p.v_floor_mps), np.repeat(self.levels_w[:, None], sl.stop - sl.start, 1),
+                                    self.steps.ds_m[sl], self.steps.dh_m[sl], self.vmax[sl], self.mass_kg,
+                                    p.mu, p.cd, p.area_m2)
+            self._segment_args[i] = args
+        p = self.params
+        v0 = np.full(L, float(v_mps))
+        out = [np.empty(L) for _ in range(4)]
+        physics._simulate_final_kernel(v0, *args[1:], float(p.v_floor_mps), float(p.g_mps2), float(p.rho_kgm3), *out)
+        v, t, e, vmin = out
+        after = self.full_power_after_s(i + 1, v) if i + 1 < self.n else np.zeros(L)
+        return {"i": i, "v_mps": v, "t_s": t, "energy_j": e, "v_min_mps": vmin, "t_full_after_s": after}
+
+    def exact_full_power_after_s(self, i: int, v_exit_mps: np.ndarray) -> np.ndarray:
+        """Exact full-power time from boundary i + 1 to the end from each exit speed (one batch)."""
+        if i + 1 >= self.n:
+            return np.zeros(np.size(v_exit_mps))
+        start = int(self.edges[i + 1])
+        v = np.asarray(v_exit_mps, float)
+        return self.final(v, np.full((v.size, self.steps.n_steps - start), self.p_max_w), slice(start, None)).t_s
+
+    def shield(self, level: int, t_s: float, pv: dict) -> int:
+        """The level driven: ``level`` unless it makes arrival by t_max impossible (module doc).
+
+        Exact wherever it matters: the table estimate decides only when it leaves at least
+        ``SHIELD_MARGIN_S`` to spare; otherwise every level is re-simulated to the end.
+        """
+        est = t_s + pv["t_s"] + pv["t_full_after_s"]
+        if est[level] <= self.t_max_s - SHIELD_MARGIN_S:
+            return level
+        exact = t_s + pv["t_s"] + self.exact_full_power_after_s(pv["i"], pv["v_mps"])
+        ok = np.flatnonzero(exact <= self.t_max_s)
+        ok = ok[ok >= level]
+        return int(ok[0]) if ok.size else self.n_levels - 1
+
+    def subroute(self, i: int) -> Route:
+        """The route from boundary i to the end as a route of its own (positions from 0)."""
+        x0 = float(self.boundaries_m[i])
+        st = self.steps
+        j = int(self.edges[i])
+        x = st.x_m[j:] - x0
+        x[0] = 0.0
+        zones = tuple(SpeedZone(max(0.0, z.start_m - x0), z.end_m - x0, z.limit_kmh)
+                      for z in self.route.zones if z.end_m > x0)
+        r = self.route
+        return Route(name=f"{r.name}@{x0:.0f}m", x_m=x, elevation_m=st.elevation_m[j:].copy(), zones=zones,
+                     default_limit_kmh=r.default_limit_kmh, raw=r.raw, sigma_m=r.sigma_m, ds_m=r.ds_m)
+
+
+def route_ahead(course: Course, horizon: int) -> np.ndarray:
+    """(n+1, 7 horizon + 3): at each boundary the description of the next ``horizon`` segments
+    (present flag, length, mean slope, three third slopes, speed cap; zeros past the end) and of the
+    rest of the route after them (share of the remaining distance, mean slope, climb per km)."""
+    c = course
+    key = ("ahead", horizon)
+    hit = c._segment_args.get(key)
+    if hit is not None:
+        return hit
+    seg = np.zeros((c.n + horizon, 7))
+    seg[:c.n] = np.column_stack([np.ones(c.n), c.lengths_m / LENGTH_REF_M, c.mean_slope / SLOPE_REF,
+                                 c.third_slopes / SLOPE_REF, c.seg_cap_mps / V_REF_MPS])
+    out = np.zeros((c.n + 1, 7 * horizon + 3))
+    h = c.steps.elevation_m
+    L = c.route.length_m
+    for i in range(c.n + 1):
+        out[i, :7 * horizon] = seg[i:i + horizon].ravel()
+        j_end = min(i + horizon, c.n)
+        rest_m = L - float(c.boundaries_m[j_end])
+        if rest_m > 1.0:
+            e = int(c.edges[j_end])
+            rem_m = L - float(c.boundaries_m[min(i, c.n)])
+            out[i, 7 * horizon:] = [rest_m / max(rem_m, 1.0), (h[-1] - h[e]) / rest_m / SLOPE_REF,
+                                    c._climb_after_step[e] / (rest_m / 1000.0) / 10.0]
+    c._segment_args[key] = out
+    return out
+
+
+def observe(course: Course, i: int, v_mps: float, t_s: float, config: ObsConfig) -> tuple[np.ndarray, dict]:
+    """Route-agnostic observation at boundary i with speed v and elapsed time t; and the preview."""
+    c = course
+    pv = c.preview(i, v_mps)
+    rem_m = c.route.length_m - float(c.boundaries_m[i])
+    t_left = c.t_max_s - t_s
+    t_seg = pv["t_s"]
+    seg_t_full = float(t_seg[-1])
+    t_full = seg_t_full + float(pv["t_full_after_s"][-1])
+    lo, hi = -1.0, config.slack_clip
+    head = np.array([v_mps / V_REF_MPS, rem_m / DISTANCE_REF_M, min(max(t_left / t_full - 1.0, lo), hi),
+                     min(max(rem_m / max(t_left, 1.0) / V_REF_MPS, 0.0), 4.0), c.mass_kg / c.params.mass_kg])
+    if i + 1 < c.n:
+        slack_after = (t_left - t_seg) / np.maximum(pv["t_full_after_s"], 1.0) - 1.0
+    else:
+        slack_after = (t_left - t_seg) / max(seg_t_full, 1.0)
+    obs = np.concatenate([head, route_ahead(c, config.horizon)[i], pv["v_mps"] / V_REF_MPS,
+                          pv["energy_j"] / (c.p_max_w * seg_t_full), pv["v_min_mps"] / V_REF_MPS,
+                          np.clip(slack_after, lo, hi)]).astype(np.float32)
+    return obs, pv
+
+
+# --- the policy ----------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    """Network and observation of a route-general policy (saved beside its weights)."""
+
+    hidden: int = 256
+    """Width of both hidden layers."""
+    obs: ObsConfig = field(default_factory=ObsConfig)
+    """Observation contents."""
+    params: TrainParams = field(default_factory=TrainParams)
+    """Train parameters the policy drives (power levels)."""
+
+    def to_dict(self) -> dict:
+        return {"hidden": self.hidden, "obs": self.obs.to_dict(), "params": self.params.to_dict()}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "PolicyConfig":
+        return cls(hidden=int(d["hidden"]), obs=ObsConfig(**d["obs"]), params=TrainParams.from_dict(d["params"]))
+
+
+class Policy:
+    """A network that scores the power levels from the route-general observation, plus its config."""
+
+    def __init__(self, config: PolicyConfig, net: QNetwork | None = None):
+        self.config = config
+        n_obs = obs_dim(config.params.n_levels, config.obs)
+        self.net = net or QNetwork(n_obs, config.params.n_levels, config.hidden)
+        self.net.eval()
+
+    def act(self, obs: np.ndarray) -> int:
+        with torch.no_grad():
+            return int(self.net(torch.as_tensor(obs, dtype=torch.float32)[None]).argmax(dim=1)[0])
+
+    def act_batch(self, obs: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            return self.net(torch.as_tensor(np.asarray(obs), dtype=torch.float32)).argmax(dim=1).numpy()
+
+
+@dataclass
+class DriveState:
+    """Where a trip is: next segment to drive, speed, elapsed time and energy so far."""
+
+    i: int = 0
+    v_mps: float = 0.1
+    t_s: float = 0.0
+    energy_j: float = 0.0
+
+
+def drive(policy, course: Course, state: DriveState | None = None, shield: bool = True) -> dict:
+    """Drive ``course`` from ``state`` (default: the standing start) with ``policy`` (a :class:`Policy`
+    or a function obs -> level index); the one rollout loop of the route-general policy.
+
+    Returns per segment the level chosen and driven, and the state after it, plus totals and the
+    time per decision (observation + network) in milliseconds.
+    """
+    st = state or DriveState(0, course.params.v_floor_mps, 0.0, 0.0)
+    i, v, t, e = st.i, st.v_mps, st.t_s, st.energy_j
+    act = policy.act if hasattr(policy, "act") else policy
+    cfg = policy.config.obs if hasattr(policy, "config") else ObsConfig()
+    rows, dec = [], []
+    while i < course.n:
+        t0 = time.perf_counter()
+        obs, pv = observe(course, i, v, t, cfg)
+        t1 = time.perf_counter()
+        a = int(act(obs))
+        t2 = time.perf_counter()
+        d = course.shield(a, t, pv) if shield else a
+        dec.append(((t1 - t0) * 1e3, (t2 - t1) * 1e3))
+        v_new, dt, de = float(pv["v_mps"][d]), float(pv["t_s"][d]), float(pv["energy_j"][d])
+        rows.append({"segment": i, "start_m": float(course.boundaries_m[i]), "end_m": float(course.boundaries_m[i + 1]),
+                     "level_chosen": a, "level": d, "power_kw": float(course.levels_w[d] / 1000.0),
+                     "speed_mps": v_new, "time_s": t + dt, "energy_j": e + de, "shielded": d != a})
+        i, v, t, e = i + 1, v_new, t + dt, e + de
+    dec = np.asarray(dec) if dec else np.zeros((1, 2))
+    return {"segments": rows, "levels": np.array([r["level"] for r in rows], dtype=np.int64),
+            "energy_kwh": e / 3.6e6, "arrival_s": t, "on_time": t <= course.t_max_s + 1e-9,
+            "observe_ms": float(np.median(dec[:, 0])), "network_ms": float(np.median(dec[:, 1])),
+            "shielded": int(sum(r["shielded"] for r in rows))}
+
+
+# --- the Gymnasium environment ---------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class GeneralEnvConfig:
+    """The multi-route environment: where instances come from and what the agent sees."""
+
+    obs: ObsConfig = field(default_factory=ObsConfig)
+    """Observation contents."""
+    distribution: generator.InstanceDistribution = field(default_factory=generator.InstanceDistribution)
+    """Training distribution of generated instances (route, mass, slack)."""
+    seeds: tuple[int, int] = (generator.TRAIN_SEEDS.start, generator.TRAIN_SEEDS.stop)
+    """Route seeds drawn from (default: the training range; never the default route or TTOBench)."""
+    late_penalty: float = 1.0
+    """Reward on arrival after t_max (only possible when not even full power is on time)."""
+
+
+class GeneralPowerEnv(gym.Env):
+    """Each episode a new generated instance; one action (power level) per segment, shielded.
+
+    Reward: ``-E_segment / (P_max t_max)`` per segment (thesis Eq. 37's energy term, without its
+    constant), and ``-late_penalty`` on a late arrival.  ``reset(options={"instance": inst})``
+    drives a given :class:`trainlib.generator.Instance` instead of a drawn one; ``options={"state":
+    DriveState(...)}`` starts mid-route (replanning).  ``info["action_driven"]`` is the shielded level.
+    """
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, config: GeneralEnvConfig | None = None, params: TrainParams | None = None):
+        super().__init__()
+        self.config = config or GeneralEnvConfig()
+        self.params = params or TrainParams()
+        n = obs_dim(self.params.n_levels, self.config.obs)
+        self.action_space = spaces.Discrete(self.params.n_levels)
+        big = float(np.finfo(np.float32).max)
+        self.observation_space = spaces.Box(-big, big, (n,), dtype=np.float32)
+        self.course: Course | None = None
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        options = dict(options or {})
+        unknown = set(options) - {"instance", "state"}
+        if unknown:
+            raise ValueError(f"GeneralPowerEnv.reset: unknown option(s) {sorted(unknown)}")
+        inst = options.get("instance")
+        if inst is None:
+            lo, hi = self.config.seeds
+            inst = generator.draw_instance(self.np_random, range(lo, hi), self.config.distribution, self.params)
+        self.instance = inst
+        self.course = Course.from_instance(inst, self.params)
+        st = options.get("state") or DriveState(0, self.params.v_floor_mps, 0.0, 0.0)
+        self._s = DriveState(st.i, st.v_mps, st.t_s, st.energy_j)
+        obs, self._pv = observe(self.course, self._s.i, self._s.v_mps, self._s.t_s, self.config.obs)
+        return obs, {"route": inst.route.name, "t_max_s": inst.t_max_s, "mass_kg": inst.mass_kg,
+                     "n_segments": self.course.n}
+
+    def step(self, action):
+        if self.course is None:
+            raise RuntimeError("call reset() before step()")
+        if not self.action_space.contains(action):
+            raise ValueError(f"action {action!r} is not in {self.action_space}")
+        c, s, pv = self.course, self._s, self._pv
+        if s.i >= c.n:
+            raise RuntimeError("episode is over; call reset()")
+        d = c.shield(int(action), s.t_s, pv)
+        dt, de = float(pv["t_s"][d]), float(pv["energy_j"][d])
+        s.i, s.v_mps, s.t_s, s.energy_j = s.i + 1, float(pv["v_mps"][d]), s.t_s + dt, s.energy_j + de
+        terminated = s.i == c.n
+        reward = -de / (c.p_max_w * c.t_max_s)
+        if terminated and s.t_s > c.t_max_s:
+            reward -= self.config.late_penalty
+        if terminated:
+            obs = np.zeros(self.observation_space.shape, np.float32)
+        else:
+            obs, self._pv = observe(c, s.i, s.v_mps, s.t_s, self.config.obs)
+        info = {"action_driven": d, "shielded": d != int(action), "time_s": s.t_s, "energy_j": s.energy_j,
+                "speed_mps": s.v_mps, "segment": s.i - 1}
+        return obs, float(reward), terminated, False, info
+
+
+def make_env(config: GeneralEnvConfig | None = None, params: TrainParams | None = None) -> GeneralPowerEnv:
+    """Entry point of the registered id ``trainlib/GeneralPower-v0``."""
+    return GeneralPowerEnv(config, params)
+
+
+if ENV_ID not in gym.registry:
+    gym.register(id=ENV_ID, entry_point="trainlib.general:make_env")

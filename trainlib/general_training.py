@@ -1,0 +1,557 @@
+"""Training, saving and driving the route-general policy (beyond the thesis: limitation 3).
+
+The expert is the exact optimum the project already has (:func:`trainlib.optimal.solve`): for any
+instance and any state on it (segment, speed, elapsed time), it gives the least-energy levels for
+the rest of the trip.  The policy learns to imitate it by DAgger (Ross, Gordon and Bagnell 2011,
+"A reduction of imitation learning and structured prediction to no-regret online learning"):
+
+1. seeding block: ``numpy.random.default_rng(seed)`` draws every instance and every state,
+   ``torch.manual_seed(seed)`` the initial weights and the minibatches;
+2. round 0: the expert's own trips on ``first_instances`` generated instances, every state
+   labelled with the expert's level;
+3. rounds 1..R: the current policy drives (shielded) ``instances_per_round`` new instances; at
+   ``states_per_trip`` of the states *it* visits the expert replans the rest of the trip, and the
+   states along that replanned continuation are labelled with its levels (the learner's own state
+   distribution, which is what lets imitation recover from its own mistakes);
+4. after every round the network is fitted to all labels so far (cross-entropy, Adam) and
+   evaluated on a fixed validation set of generated instances (seeds from
+   :data:`trainlib.generator.VALIDATION_SEEDS`, never trained on, never the test suite); the
+   weights with the lowest mean gap to the validation optima are kept (model selection on
+   validation data).
+
+Instances are processed by ``workers`` processes; every instance's draws come from its own seed,
+so the result does not depend on the scheduling.  The policy is saved as a folder: ``policy.pt``
+(a torch ``state_dict``), ``config.json`` (:class:`trainlib.general.PolicyConfig`) and
+``training.json`` (command, commit, seed, rounds, instances, wall time, sha256 of the weights).
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import hashlib
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from . import generator, optimal
+from .general import Course, DriveState, ObsConfig, Policy, PolicyConfig, drive, observe
+from .physics import TrainParams
+
+REPO_DIR = Path(__file__).resolve().parents[1]
+SHIPPED_POLICY_DIR = REPO_DIR / "models" / "general"
+"""The policy shipped in the repository (``drive`` uses it when no ``--policy`` is given)."""
+
+EXPERT_SOLVER = optimal.SolverConfig(n_speed=241, bucket_speed_mps=0.1, bucket_time_s=2.0, label_budget=3000)
+"""Solver settings of the expert's labels (coarser than the benchmark's exact optimum, ~2x faster)."""
+
+
+@dataclass(frozen=True)
+class GeneralTrainConfig:
+    """One training of the route-general policy (saved beside it)."""
+
+    name: str = "general"
+    """Name of the training (run folder name)."""
+    seed: int = 0
+    """Seed of every random draw."""
+    rounds: int = 8
+    """DAgger rounds after the expert-only round 0."""
+    first_instances: int = 120
+    """Instances whose expert trips label round 0."""
+    instances_per_round: int = 80
+    """Instances the policy drives in each DAgger round."""
+    states_per_trip: int = 3
+    """States of each policy trip at which the expert replans (labels its continuation)."""
+    epochs: int = 30
+    """Passes over all labels after each round."""
+    batch_size: int = 256
+    """Minibatch size of the fit."""
+    lr: float = 1e-3
+    """Adam learning rate."""
+    validation_instances: int = 24
+    """Generated validation instances (VALIDATION_SEEDS) on which the rounds are compared."""
+    workers: int = 2
+    """Processes that drive instances and call the expert."""
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    """Network and observation."""
+    distribution: generator.InstanceDistribution = field(default_factory=generator.InstanceDistribution)
+    """Training (and validation) distribution of instances."""
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["policy"] = self.policy.to_dict()
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict, source: str = "config") -> "GeneralTrainConfig":
+        d = dict(d)
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"{source}: unknown key(s) {sorted(unknown)}; known: {sorted(known)}")
+        pol = d.pop("policy", {})
+        obs = ObsConfig(**pol.pop("obs", {})) if isinstance(pol, dict) else ObsConfig()
+        params = TrainParams.from_dict(pol.pop("params")) if isinstance(pol, dict) and "params" in pol else TrainParams()
+        policy = PolicyConfig(hidden=int(pol.get("hidden", 256)), obs=obs, params=params)
+        dist = d.pop("distribution", None)
+        if isinstance(dist, dict):
+            gen = generator.GeneratorConfig(**{k: tuple(v) if isinstance(v, list) else v
+                                               for k, v in dist.pop("generator", {}).items()})
+            dist = generator.InstanceDistribution(**{k: tuple(v) for k, v in dist.items()}, generator=gen)
+        cfg = cls(**d, policy=policy, **({"distribution": dist} if dist is not None else {}))
+        for name in ("rounds", "first_instances", "instances_per_round", "states_per_trip", "epochs",
+                     "batch_size", "validation_instances", "workers"):
+            v = getattr(cfg, name)
+            if not (isinstance(v, int) and v >= (0 if name == "rounds" else 1)):
+                raise ValueError(f"{source}: {name} must be a positive integer, got {v!r}")
+        if not (isinstance(cfg.lr, (int, float)) and math.isfinite(cfg.lr) and cfg.lr > 0):
+            raise ValueError(f"{source}: lr must be a positive number, got {cfg.lr!r}")
+        return cfg
+
+
+def load_config(path) -> GeneralTrainConfig:
+    path = Path(path)
+    try:
+        d = tomllib.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+        raise ValueError(f"{path}: cannot read the config: {exc}") from None
+    return GeneralTrainConfig.from_dict(d, str(path))
+
+
+# --- the expert ------------------------------------------------------------------------------------
+
+class Expert:
+    """The exact optimum as a teacher on one course; its speed tables are built once and shared."""
+
+    def __init__(self, course: Course, config: optimal.SolverConfig = EXPERT_SOLVER):
+        self.course = course
+        self.config = config
+        self.problem = optimal.Problem(course.route, course.boundaries_m, course.params, None, course.mass_kg, config)
+
+    def plan(self, state: DriveState) -> np.ndarray | None:
+        """Least-energy level indices for segments state.i .. n-1 from ``state``; None if not even full
+        power is on time from there."""
+        c = self.course
+        i = state.i
+        if i == 0 and abs(state.v_mps - c.params.v_floor_mps) < 1e-12 and state.t_s == 0.0:
+            prob = self.problem
+        else:
+            sub = c.subroute(i)
+            prob = optimal.Problem(sub, c.boundaries_m[i:] - c.boundaries_m[i], c.params, state.v_mps,
+                                   c.mass_kg, self.config)
+            prob._tables = tuple(a[i:] for a in self.problem.tables)       # same segments, same speed grid
+        try:
+            res = optimal.solve(prob.route, prob.boundaries_m, c.params, c.t_max_s - state.t_s, state.v_mps,
+                                mass_kg=c.mass_kg, config=self.config, problem=prob, search=False, progress=False)
+        except ValueError:
+            return None
+        lv = np.asarray(c.params.power_levels_kw)
+        return np.searchsorted(lv, res.levels_kw)
+
+
+def _label_continuation(course: Course, state: DriveState, levels: np.ndarray, obs_cfg: ObsConfig):
+    """Observations and expert levels along the expert's continuation from ``state``."""
+    X, y = [], []
+    i, v, t = state.i, state.v_mps, state.t_s
+    for a in levels:
+        obs, pv = observe(course, i, v, t, obs_cfg)
+        X.append(obs)
+        y.append(int(a))
+        v, t, i = float(pv["v_mps"][a]), t + float(pv["t_s"][a]), i + 1
+    return X, y
+
+
+def _instance(seed: int, dist: generator.InstanceDistribution, params: TrainParams, seeds: range):
+    rng = np.random.default_rng(seed)
+    return generator.draw_instance(rng, seeds, dist, params), rng
+
+
+def collect(task: tuple) -> dict:
+    """One instance's labels (a worker task): the expert's trip, or DAgger states of the policy's trip."""
+    seed, cfg_dict, state_dict, states_per_trip = task
+    torch.set_num_threads(1)
+    cfg = GeneralTrainConfig.from_dict(cfg_dict)
+    params = cfg.policy.params
+    inst, rng = _instance(seed, cfg.distribution, params, generator.TRAIN_SEEDS)
+    course = Course.from_instance(inst, params)
+    expert = Expert(course)
+    start = DriveState(0, params.v_floor_mps, 0.0, 0.0)
+    X, y, n_env_steps, n_expert = [], [], 0, 0
+    if state_dict is None:                                     # round 0: the expert's own trip
+        plan = expert.plan(start)
+        n_expert += 1
+        if plan is not None:
+            X, y = _label_continuation(course, start, plan, cfg.policy.obs)
+    else:
+        pol = Policy(cfg.policy)
+        pol.net.load_state_dict(state_dict)
+        trip = drive(pol, course)
+        n_env_steps += course.n
+        rows = trip["segments"]
+        picks = np.unique(rng.choice(course.n, size=min(states_per_trip, course.n), replace=False))
+        for i in picks:
+            prev = rows[i - 1] if i > 0 else None
+            st = start if prev is None else DriveState(int(i), prev["speed_mps"], prev["time_s"], prev["energy_j"])
+            plan = expert.plan(st)
+            n_expert += 1
+            if plan is not None:
+                xi, yi = _label_continuation(course, st, plan, cfg.policy.obs)
+                X += xi
+                y += yi
+    return {"X": np.asarray(X, np.float32).reshape(-1, _obs_len(cfg)), "y": np.asarray(y, np.int64),
+            "env_steps": n_env_steps + len(y), "expert_calls": n_expert}
+
+
+def _obs_len(cfg: GeneralTrainConfig) -> int:
+    from .general import obs_dim
+
+    return obs_dim(cfg.policy.params.n_levels, cfg.policy.obs)
+
+
+# --- validation --------------------------------------------------------------------------------------
+
+def validation_instance(cfg: GeneralTrainConfig, k: int):
+    """Validation instance k: a route seed from VALIDATION_SEEDS, drawn from the training distribution."""
+    rng = np.random.default_rng([cfg.seed, 1, k])
+    return generator.draw_instance(rng, generator.VALIDATION_SEEDS, cfg.distribution, cfg.policy.params)
+
+
+def validation_optimum(task: tuple) -> float:
+    """Exact optimum energy (kWh) of validation instance k (a worker task)."""
+    cfg_dict, k = task
+    cfg = GeneralTrainConfig.from_dict(cfg_dict)
+    return solve_instance(validation_instance(cfg, k), cfg.policy.params)[1].energy_kwh
+
+
+def solve_instance(inst, params: TrainParams | None = None, config: optimal.SolverConfig | None = None):
+    """(course, exact optimum) of an instance on its combined segmentation."""
+    course = Course.from_instance(inst, params)
+    opt = optimal.solve(inst.route, course.boundaries_m, course.params, inst.t_max_s, mass_kg=inst.mass_kg,
+                        config=config, progress=False)
+    return course, opt
+
+
+def gaps_pct(policy, courses, optima_kwh) -> np.ndarray:
+    """Gap in percent of the policy's (shielded) trips to the optima; +inf where late."""
+    out = []
+    for c, e in zip(courses, optima_kwh):
+        r = drive(policy, c)
+        out.append(100.0 * (r["energy_kwh"] / e - 1.0) if r["on_time"] else math.inf)
+    return np.asarray(out)
+
+
+# --- training ----------------------------------------------------------------------------------------
+
+def fit(net: nn.Module, X: np.ndarray, y: np.ndarray, epochs: int, batch_size: int, lr: float,
+        gen: torch.Generator) -> float:
+    """Cross-entropy fit of the level scores to the expert's levels; returns the last epoch's mean loss."""
+    net.train()
+    opt = torch.optim.Adam(net.parameters(), lr=lr)
+    Xt, yt = torch.as_tensor(X), torch.as_tensor(y)
+    loss_fn = nn.CrossEntropyLoss()
+    last = math.nan
+    for _ in range(epochs):
+        perm = torch.randperm(Xt.shape[0], generator=gen)
+        tot, cnt = 0.0, 0
+        for s in range(0, perm.numel(), batch_size):
+            idx = perm[s:s + batch_size]
+            loss = loss_fn(net(Xt[idx]), yt[idx])
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            tot += loss.item() * idx.numel()
+            cnt += idx.numel()
+        last = tot / max(cnt, 1)
+    net.eval()
+    return last
+
+
+def _map(pool, fn, tasks, desc: str, progress: bool):
+    from tqdm.auto import tqdm
+
+    it = map(fn, tasks) if pool is None else pool.imap(fn, tasks)
+    return list(tqdm(it, total=len(tasks), desc=desc, leave=False, disable=not progress))
+
+
+def train_general(cfg: GeneralTrainConfig, out_dir=None, progress: bool = True) -> dict:
+    """Train the route-general policy by DAgger against the exact optimum (module doc); write ``out_dir``."""
+    import multiprocessing as mp
+
+    from tqdm.auto import tqdm
+
+    t_wall = time.perf_counter()
+    torch.set_num_threads(1)
+    # --- seeding ---------------------------------------------------------------------------------
+    rng = np.random.default_rng(cfg.seed)
+    torch.manual_seed(cfg.seed)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    policy = Policy(cfg.policy)
+    cfg_dict = cfg.to_dict()
+    pool = mp.get_context("spawn").Pool(cfg.workers) if cfg.workers > 1 else None
+    try:
+        # validation instances and their exact optima (model selection only on these)
+        n_val = cfg.validation_instances
+        val_opt = _map(pool, validation_optimum, [(cfg_dict, k) for k in range(n_val)], "validation optima", progress)
+        val_courses = [Course.from_instance(validation_instance(cfg, k), cfg.policy.params) for k in range(n_val)]
+
+        X = np.zeros((0, _obs_len(cfg)), np.float32)
+        y = np.zeros(0, np.int64)
+        history, best = [], (math.inf, None, -1)
+        env_steps = expert_calls = 0
+        rounds = tqdm(range(cfg.rounds + 1), desc=cfg.name, disable=not progress)
+        for r in rounds:
+            n = cfg.first_instances if r == 0 else cfg.instances_per_round
+            seeds = rng.integers(0, 2**63 - 1, size=n)
+            sd = None if r == 0 else {k: v.clone() for k, v in policy.net.state_dict().items()}
+            tasks = [(int(s), cfg_dict, sd, cfg.states_per_trip) for s in seeds]
+            for res in _map(pool, collect, tasks, f"round {r}", progress):
+                X = np.concatenate([X, res["X"]])
+                y = np.concatenate([y, res["y"]])
+                env_steps += res["env_steps"]
+                expert_calls += res["expert_calls"]
+            loss = fit(policy.net, X, y, cfg.epochs, cfg.batch_size, cfg.lr, gen)
+            g = gaps_pct(policy, val_courses, val_opt)
+            mean_gap = float(np.mean(g)) if np.all(np.isfinite(g)) else math.inf
+            history.append({"round": r, "labels": int(y.size), "loss": loss, "val_mean_gap_pct": mean_gap,
+                            "val_median_gap_pct": float(np.median(g)), "val_p95_gap_pct": float(np.quantile(g, 0.95)),
+                            "val_max_gap_pct": float(np.max(g)), "env_steps": env_steps,
+                            "expert_calls": expert_calls, "wall_s": round(time.perf_counter() - t_wall, 1)})
+            rounds.set_postfix(labels=y.size, loss=f"{loss:.3f}", val_gap=f"{mean_gap:.2f}%", refresh=False)
+            if mean_gap < best[0]:
+                best = (mean_gap, {k: v.clone() for k, v in policy.net.state_dict().items()}, r)
+    finally:
+        if pool is not None:
+            pool.close()
+            pool.join()
+    wall = time.perf_counter() - t_wall
+    if best[1] is not None:
+        policy.net.load_state_dict(best[1])
+    summary = {"name": cfg.name, "seed": cfg.seed, "rounds": cfg.rounds, "selected_round": best[2],
+               "selected_val_mean_gap_pct": best[0], "labels": int(y.size), "env_steps": env_steps,
+               "expert_calls": expert_calls, "wall_s": round(wall, 1),
+               "validation": {"seeds": "trainlib.generator.VALIDATION_SEEDS", "instances": n_val},
+               "history": history}
+    if out_dir is not None:
+        save_policy(policy, out_dir, cfg, summary)
+    return {"policy": policy, **summary}
+
+
+# --- saving and loading ----------------------------------------------------------------------------
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _commit() -> str | None:
+    try:
+        out = subprocess.run(["git", "-C", str(REPO_DIR), "rev-parse", "HEAD"], capture_output=True, text=True,
+                             timeout=10)
+        return out.stdout.strip() or None
+    except (OSError, subprocess.SubprocessError):
+        return None
+
+
+def save_policy(policy: Policy, out_dir, cfg: GeneralTrainConfig, summary: dict, overwrite: bool = False) -> Path:
+    """Write ``policy.pt``, ``config.json``, ``training.json`` into ``out_dir`` (refuses to overwrite)."""
+    out = Path(out_dir)
+    if (out / "policy.pt").exists() and not overwrite:
+        raise ValueError(f"{out}: a policy is already there (pass --overwrite to replace it)")
+    out.mkdir(parents=True, exist_ok=True)
+    tmp = out / f".policy.{os.getpid()}.tmp"
+    torch.save(policy.net.state_dict(), tmp)
+    tmp.replace(out / "policy.pt")
+    (out / "config.json").write_text(json.dumps(policy.config.to_dict(), indent=2) + "\n")
+    info = {"command": " ".join(["python", "-m", "trainlib"] + sys.argv[1:]) if sys.argv[0].endswith("trainlib")
+            or "trainlib" in sys.argv[0] else " ".join(sys.argv), "commit": _commit(),
+            "train_config": cfg.to_dict(), "sha256_policy_pt": _sha256(out / "policy.pt"),
+            **{k: v for k, v in summary.items() if k != "policy"}}
+    (out / "training.json").write_text(json.dumps(info, indent=2, default=float) + "\n")
+    return out
+
+
+def load_policy(path=None) -> Policy:
+    """Load a policy folder (default: the shipped ``models/general``); checks the weights' sha256."""
+    d = Path(path) if path is not None else SHIPPED_POLICY_DIR
+    try:
+        cfg = PolicyConfig.from_dict(json.loads((d / "config.json").read_text()))
+        info = json.loads((d / "training.json").read_text())
+        if _sha256(d / "policy.pt") != info.get("sha256_policy_pt"):
+            raise ValueError(f"{d / 'policy.pt'}: sha256 does not match training.json (file changed or damaged)")
+        sd = torch.load(d / "policy.pt", weights_only=True)
+        pol = Policy(cfg)
+        pol.net.load_state_dict(sd)
+    except ValueError:
+        raise
+    except (OSError, KeyError, TypeError, json.JSONDecodeError, RuntimeError, EOFError) as exc:
+        raise ValueError(f"{d}: not a readable policy folder ({type(exc).__name__}: {exc})") from None
+    return pol
+
+
+# --- command line: train-general, drive ------------------------------------------------------------
+
+def replan_course(route, t_max_s: float, mass_kg: float, params: TrainParams, from_m: float) -> tuple[Course, int]:
+    """The course with a boundary added at ``from_m`` (if it is not one already) and that boundary's index."""
+    base = Course(route, t_max_s, mass_kg, params)
+    b = base.boundaries_m
+    if from_m <= 0:
+        return base, 0
+    near = np.flatnonzero(np.abs(b - from_m) < 1.0)
+    if near.size:
+        return base, int(near[0])
+    nb = np.sort(np.append(b, from_m))
+    return Course(route, t_max_s, mass_kg, params, boundaries_m=nb), int(np.searchsorted(nb, from_m))
+
+
+def optimum_from(course: Course, state: DriveState, config: optimal.SolverConfig | None = None):
+    """The exact optimum of the rest of the trip from ``state`` (None if not even full power is on time)."""
+    c = course
+    if state.i == 0 and state.t_s == 0.0 and abs(state.v_mps - c.params.v_floor_mps) < 1e-12:
+        route, b = c.route, c.boundaries_m
+    else:
+        route, b = c.subroute(state.i), c.boundaries_m[state.i:] - c.boundaries_m[state.i]
+    try:
+        return optimal.solve(route, b, c.params, c.t_max_s - state.t_s, state.v_mps, mass_kg=c.mass_kg,
+                             config=config, progress=False)
+    except ValueError:
+        return None
+
+
+def _finite(name: str, value, lo: float, hi: float, unit: str) -> float:
+    v = float(value)
+    if not (math.isfinite(v) and lo <= v <= hi):
+        raise ValueError(f"--{name}: must lie in [{lo:g}, {hi:g}] {unit}, got {value!r}")
+    return v
+
+
+def drive_command(args) -> dict:
+    """What ``python -m trainlib drive`` computes (a dict; printing is the caller's)."""
+    from .route import load_route
+
+    policy = load_policy(args.policy)
+    params = policy.config.params
+    route = load_route(args.route)
+    mass_t = _finite("mass-t", args.mass_t if args.mass_t is not None else params.mass_kg / 1000.0,
+                     0.5 * params.mass_kg / 1000.0, 2.0 * params.mass_kg / 1000.0, "t (0.5-2 x the nominal train)")
+    mass = mass_t * 1000.0
+    if args.t_max is None:
+        raise ValueError("--t-max: the time target in seconds is required")
+    t_max = _finite("t-max", args.t_max, 1.0, 1e7, "s")
+    from_m = _finite("from-km", args.from_km, 0.0, route.length_m / 1000.0, "km (the route's length)") * 1000.0
+    if from_m >= route.length_m - 1.0:
+        raise ValueError(f"--from-km: {args.from_km} is at or past the end of the route ({route.length_m / 1000:.3f} km)")
+    course, i = replan_course(route, t_max, mass, params, from_m)
+    if from_m > 0 or args.speed_kmh is not None or args.elapsed_s is not None:
+        cap_kmh = float(course.vmax[int(course.edges[i])]) * 3.6
+        v = _finite("speed-kmh", 0.0 if args.speed_kmh is None else args.speed_kmh, 0.0, cap_kmh,
+                    f"km/h (the limit at {from_m / 1000:.3f} km)") / 3.6
+        v = max(v, params.v_floor_mps)
+        t0 = _finite("elapsed-s", 0.0 if args.elapsed_s is None else args.elapsed_s, 0.0, 1e7, "s")
+        state = DriveState(i, v, t0, 0.0)
+    else:
+        state = DriveState(0, params.v_floor_mps, 0.0, 0.0)
+    res = drive(policy, course, state)
+    opt = optimum_from(course, state)
+    fastest = course.full_power_time_s(state.i, state.v_mps) + state.t_s
+    feasible = fastest <= t_max
+    rows = [{"start_km": r["start_m"] / 1000.0, "end_km": r["end_m"] / 1000.0, "power_kw": r["power_kw"],
+             "speed_kmh_at_end": r["speed_mps"] * 3.6, "time_s_at_end": r["time_s"], "shielded": r["shielded"]}
+            for r in res["segments"]]
+    out = {"route": route.name, "t_max_s": t_max, "mass_t": mass_t, "from_km": from_m / 1000.0,
+           "start_speed_kmh": state.v_mps * 3.6, "elapsed_s": state.t_s, "feasible": bool(feasible),
+           "fastest_arrival_s": fastest, "energy_kwh": res["energy_kwh"], "arrival_s": res["arrival_s"],
+           "on_time": bool(res["on_time"]),
+           "optimum_energy_kwh": None if opt is None else opt.energy_kwh,
+           "optimum_arrival_s": None if opt is None else opt.arrival_s + state.t_s,
+           "gap_pct": None if opt is None else 100.0 * (res["energy_kwh"] / opt.energy_kwh - 1.0),
+           "levels_kw": [r["power_kw"] for r in res["segments"]],
+           "optimum_levels_kw": None if opt is None else [float(x) for x in opt.levels_kw],
+           "boundaries_m": [float(x) for x in course.boundaries_m[state.i:]],
+           "decision_ms": res["observe_ms"] + res["network_ms"], "network_ms": res["network_ms"],
+           "segments": rows}
+    return out
+
+
+def format_drive(out: dict) -> str:
+    import pandas as pd
+
+    df = pd.DataFrame(out["segments"])
+    if out["optimum_levels_kw"] is not None:
+        df["optimum_kw"] = out["optimum_levels_kw"]
+    lines = [f"route {out['route']}, t_max {out['t_max_s']:.0f} s, mass {out['mass_t']:.0f} t, from km "
+             f"{out['from_km']:.3f} at {out['start_speed_kmh']:.1f} km/h, {out['elapsed_s']:.0f} s elapsed",
+             df.to_string(index=False, float_format=lambda x: f"{x:.1f}")]
+    if not out["feasible"]:
+        lines.append(f"infeasible: even full power from here arrives at {out['fastest_arrival_s']:.1f} s > t_max "
+                     f"{out['t_max_s']:.1f} s; the advice is the fastest trip")
+    lines.append(f"policy: {out['energy_kwh']:.1f} kWh, arrival {out['arrival_s']:.1f} s "
+                 f"({'on time' if out['on_time'] else 'LATE'})")
+    if out["optimum_energy_kwh"] is not None:
+        lines.append(f"exact optimum: {out['optimum_energy_kwh']:.1f} kWh, arrival {out['optimum_arrival_s']:.1f} s; "
+                     f"gap {out['gap_pct']:+.2f} %")
+    lines.append(f"one decision: {out['decision_ms']:.3f} ms (network {out['network_ms']:.3f} ms)")
+    return "\n".join(lines)
+
+
+def _cmd_drive(args) -> int:
+    out = drive_command(args)
+    if args.csv is not None:
+        import pandas as pd
+
+        p = Path(args.csv)
+        if p.exists() and not args.force:
+            raise ValueError(f"{p}: exists; pass --force to overwrite it")
+        if p.is_dir():
+            raise ValueError(f"{p}: is a folder, not a file")
+        pd.DataFrame(out["segments"]).to_csv(p, index=False)
+    if args.json:
+        print(format_drive(out), file=sys.stderr)
+        print(json.dumps({k: out[k] for k in ("energy_kwh", "arrival_s", "on_time", "optimum_energy_kwh", "gap_pct",
+                                              "levels_kw", "boundaries_m", "decision_ms", "feasible")},
+                         allow_nan=False))
+    else:
+        print(format_drive(out))
+    return 0
+
+
+def _cmd_train_general(args) -> int:
+    cfg = load_config(args.config)
+    if args.seed is not None:
+        cfg = dataclasses.replace(cfg, seed=int(args.seed))
+    out = Path(args.out) if args.out else REPO_DIR / "runs" / cfg.name
+    if (out / "policy.pt").exists() and not args.overwrite:
+        raise ValueError(f"{out}: a policy is already there (pass --overwrite to replace it)")
+    res = train_general(cfg, None, progress=True)
+    save_policy(res["policy"], out, cfg, {k: v for k, v in res.items() if k != "policy"}, overwrite=args.overwrite)
+    print(json.dumps({k: res[k] for k in ("selected_round", "selected_val_mean_gap_pct", "labels", "env_steps",
+                                          "expert_calls", "wall_s")} | {"out": str(out)}, allow_nan=False))
+    return 0
+
+
+def register_cli(subparsers) -> None:
+    p = subparsers.add_parser("drive", help="advice of the route-general policy for any route, beside the exact optimum")
+    p.add_argument("--policy", default=None, help="policy folder (default: the shipped models/general)")
+    p.add_argument("--route", default=None, help="route CSV, GPX, TTOBench JSON or folder (default: the default route)")
+    p.add_argument("--t-max", type=float, default=None, help="time target in seconds")
+    p.add_argument("--mass-t", type=float, default=None, help="train mass in tonnes (default 1750)")
+    p.add_argument("--from-km", type=float, default=0.0, help="replan from this position (km)")
+    p.add_argument("--speed-kmh", type=float, default=None, help="speed at --from-km (km/h)")
+    p.add_argument("--elapsed-s", type=float, default=None, help="time already elapsed at --from-km (s)")
+    p.add_argument("--json", action="store_true", help="last line JSON (the table goes to stderr)")
+    p.add_argument("--csv", default=None, help="write the per-segment advice to this CSV")
+    p.add_argument("--force", action="store_true", help="overwrite --csv")
+    p.set_defaults(func=_cmd_drive)
+    q = subparsers.add_parser("train-general", help="train the route-general policy (DAgger on the exact optimum)")
+    q.add_argument("config", help="TOML file, e.g. configs/general.toml")
+    q.add_argument("--out", default=None, help="policy folder to write (default runs/NAME)")
+    q.add_argument("--seed", type=int, default=None)
+    q.add_argument("--overwrite", action="store_true", help="replace a policy already in --out")
+    q.set_defaults(func=_cmd_train_general)
