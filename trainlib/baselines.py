@@ -13,9 +13,15 @@
   over the segment (from the current speed, with the same step physics, i.e. the driver's
   experience of the train) does not exceed ``segment length / v_exp``; if no level keeps that
   pace, the highest level.  Behind schedule it pushes, ahead of schedule it eases off.
+  A shield keeps it punctual (as ``EnvConfig.shield`` does for the agent): a level after which
+  even full power on every later segment would arrive after t_max is never picked; the lowest
+  level from which full power to the end is still on time is taken instead.  Full power is
+  always such a level while the trip can still be on time, so the heuristic arrives by t_max
+  whenever the fastest trip (full power throughout) does.
 """
 from __future__ import annotations
 
+import math
 import time
 
 import numpy as np
@@ -109,10 +115,12 @@ def best_constant_on_time(route, params: TrainParams | None = None, t_max_s: flo
 
 def punctual_heuristic(route, boundaries_m, params: TrainParams | None = None, t_max_s: float = 15000.0,
                        v0_mps: float | None = None, mass_kg: float | None = None,
-                       v_min_mps: float = 1.0) -> dict:
+                       v_min_mps: float = 1.0, shield: bool = True) -> dict:
     """The expected-speed driver rule of the module doc; one level per segment of ``boundaries_m``.
 
-    Returns the re-simulated trip summary with ``levels_kw`` and ``expected_speed_mps`` per segment.
+    Returns the re-simulated trip summary with ``levels_kw``, ``expected_speed_mps`` and
+    ``shielded`` (True where the shield raised the level) per segment.  ``shield=False`` is the
+    bare expected-speed rule, which can be late on hilly tracks.
     """
     params = params or TrainParams()
     steps = route.steps(boundaries_m)
@@ -122,7 +130,7 @@ def punctual_heuristic(route, boundaries_m, params: TrainParams | None = None, t
     L = route.length_m
     v = params.v_floor_mps if v0_mps is None else float(v0_mps)
     t = 0.0
-    chosen, v_exp_all = [], []
+    chosen, v_exp_all, shielded = [], [], []
     t0 = time.perf_counter()
     for i in range(steps.n_segments):
         sl = steps.segment(i)
@@ -135,7 +143,22 @@ def punctual_heuristic(route, boundaries_m, params: TrainParams | None = None, t
                                  params.area_m2, params.v_floor_mps, params.g_mps2, params.rho_kgm3)
         keep = np.flatnonzero(f.t_s <= seg_len / v_exp)
         k = int(keep[0]) if keep.size else levels_w.size - 1
+        raised = False
+        if shield and k < levels_w.size - 1:
+            rest = slice(sl.stop, steps.n_steps)
+            if rest.stop > rest.start:                # full power from each level's end state to the end
+                n_rest = rest.stop - rest.start
+                full = simulate_steps_final(np.asarray(f.v_mps, float), np.full((levels_w.size, n_rest), levels_w[-1]),
+                                            steps.ds_m[rest], steps.dh_m[rest], vmax[rest], m, params.mu, params.cd,
+                                            params.area_m2, params.v_floor_mps, params.g_mps2, params.rho_kgm3)
+                t_end = t + f.t_s + full.t_s
+            else:
+                t_end = t + f.t_s
+            if t_end[k] > t_max_s:
+                ok = np.flatnonzero(t_end[k:] <= t_max_s)
+                k, raised = (k + int(ok[0]) if ok.size else levels_w.size - 1), True
         chosen.append(k)
+        shielded.append(raised)
         v_exp_all.append(v_exp)
         v, t = float(f.v_mps[k]), t + float(f.t_s[k])
     levels_kw = np.asarray(params.power_levels_kw)[chosen]
@@ -145,6 +168,7 @@ def punctual_heuristic(route, boundaries_m, params: TrainParams | None = None, t
     out.pop("power_kw")
     out.update(levels_kw=levels_kw.tolist(), expected_speed_mps=v_exp_all,
                seconds=time.perf_counter() - t0, n_segments=steps.n_segments)
+    out["shielded"] = shielded
     return out
 
 
@@ -154,10 +178,18 @@ def punctual_heuristic(route, boundaries_m, params: TrainParams | None = None, t
 
 def _cli(args) -> int:
     from .cli import print_json
-    from .segmentation import route_or_synthetic, segment
+    from .physics_cli import check_t_max, load_args_route
+    from .segmentation import STRATEGIES, segment
 
-    route = route_or_synthetic()
     params = TrainParams()
+    if args.segmentation not in STRATEGIES:
+        raise ValueError(f"--segmentation must be one of {', '.join(STRATEGIES)}, got {args.segmentation!r}")
+    p_max = params.power_levels_kw[-1]
+    if not (math.isfinite(args.fine_kw) and 0.001 <= args.fine_kw <= p_max):
+        raise ValueError(f"--fine-kw must lie in [0.001, {p_max:g}] kW, got {args.fine_kw:g}")
+    check_t_max(args.t_max)
+    route = load_args_route(args)
+    check_t_max(args.t_max, route, params)
     best = best_constant_on_time(route, params, args.t_max, fine_kw=args.fine_kw)
     seg = segment(route, args.segmentation)
     heur = punctual_heuristic(route, seg.boundaries_m, params, args.t_max)
@@ -171,13 +203,19 @@ def _cli(args) -> int:
         for s in best["levels"]:
             print(f"{s['power_kw']:6.0f} kW  arrival {s['arrival_s']:9.1f} s  {s['energy_kwh']:8.1f} kWh"
                   f"  {'on time' if s['on_time'] else 'late'}")
-        print(f"lowest constant on time: {best['lowest_fine']} (crossing {best['crossing_kw']} kW)")
+        if best["lowest_fine"] is None:
+            print(f"lowest constant on time: none: no power up to {p_max:g} kW arrives by t_max {args.t_max:g} s")
+        else:
+            print(f"lowest constant on time: {best['lowest_fine']} (crossing {best['crossing_kw']} kW)")
         print(f"heuristic: arrival {heur['arrival_s']:.1f} s, {heur['energy_kwh']:.1f} kWh")
     return 0
 
 
 def register_cli(subparsers) -> None:
+    from .physics_cli import add_route_args
+
     p = subparsers.add_parser("baselines", help="constant-power and heuristic baselines")
+    add_route_args(p)
     p.add_argument("--t-max", type=float, default=15000.0)
     p.add_argument("--fine-kw", type=float, default=1.0)
     p.add_argument("--segmentation", default="combined")

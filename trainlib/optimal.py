@@ -631,10 +631,17 @@ def tradeoff_curve(route, boundaries_m, params: TrainParams | None = None, t_max
 
 def _cli(args) -> int:
     from .cli import print_json
-    from .segmentation import route_or_synthetic, segment
+    from .physics_cli import check_new_file, check_t_max, load_args_route
+    from .segmentation import segment
 
-    route = route_or_synthetic()
+    check_t_max(args.t_max)
+    route = load_args_route(args)
     seg = segment(route, args.segmentation)
+    check_t_max(args.t_max, route, TrainParams(), boundaries_m=seg.boundaries_m)
+    if args.plot:
+        from .plots import FIGURES_DIR
+
+        check_new_file(FIGURES_DIR / "optimal_trip.png", args.force, "--plot")
     res = solve(route, seg.boundaries_m, TrainParams(), args.t_max,
                 t_min_s=(0.9 * args.t_max if args.window else None))
     out = {"energy_kwh": res.energy_kwh, "arrival_s": res.arrival_s, "levels_kw": res.levels_kw.tolist(),
@@ -657,11 +664,15 @@ def _cli(args) -> int:
 
 
 def register_cli(subparsers) -> None:
+    from .physics_cli import add_route_args
+
     p = subparsers.add_parser("optimum", help="least-energy schedule of one level per segment")
+    add_route_args(p)
     p.add_argument("--segmentation", default="combined",
                    choices=("combined", "fixed", "equal", "slope", "speed"))
     p.add_argument("--t-max", type=float, default=15000.0)
     p.add_argument("--window", action="store_true", help="also arrive no earlier than 0.9 t_max")
     p.add_argument("--plot", action="store_true", help="write figures/optimal_trip.png")
+    p.add_argument("--force", action="store_true", help="overwrite an existing --plot figure")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cli)

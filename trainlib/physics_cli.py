@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import math
+from pathlib import Path
 
 import numpy as np
 
@@ -32,17 +33,93 @@ def _sigma(value: str):
     return s
 
 
-def _add_route_args(p: argparse.ArgumentParser) -> None:
+DS_RANGE_M = (1.0, 1000.0)
+"""Accepted grid step dS in m."""
+MASS_RANGE_KG = (1.0e4, 2.0e7)
+"""Accepted train mass in kg (10 t to 20 000 t)."""
+
+
+def _ds(value: str) -> float:
+    """--ds: a step length in metres within DS_RANGE_M."""
+    try:
+        v = float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--ds must be metres, got {value!r}") from None
+    if not (math.isfinite(v) and DS_RANGE_M[0] <= v <= DS_RANGE_M[1]):
+        raise argparse.ArgumentTypeError(f"--ds must lie in [{DS_RANGE_M[0]:g}, {DS_RANGE_M[1]:g}] m, got {value!r}")
+    return v
+
+
+def add_route_args(p: argparse.ArgumentParser, sigma: bool = True) -> None:
+    """``--route PATH``, ``--srtm DIR`` and (with ``sigma``) ``--sigma``/``--ds`` on a command."""
     p.add_argument("--route", metavar="PATH", default=None,
                    help="route folder, CSV, GPX or TTOBench JSON (default: data/kybartai_paneriai)")
-    p.add_argument("--sigma", metavar="M", type=_sigma, default="auto",
-                   help="smoothing sigma in m (thesis Eq. 8); 'none' = linear; default auto "
-                        "(1000 m for point samples, none for exact profiles)")
-    p.add_argument("--ds", metavar="M", type=float, default=DEFAULT_STEP_M, help="grid step dS in m (default 50)")
+    p.add_argument("--srtm", metavar="DIR", default=None,
+                   help="folder of SRTM .hgt tiles filling the heights of a CSV/GPX route without any")
+    if sigma:
+        p.add_argument("--sigma", metavar="M", type=_sigma, default="auto",
+                       help="smoothing sigma in m (thesis Eq. 8); 'none' = linear; default auto "
+                            "(1000 m for point samples, none for exact profiles)")
+        p.add_argument("--ds", metavar="M", type=_ds, default=DEFAULT_STEP_M,
+                       help=f"grid step dS in m, {DS_RANGE_M[0]:g}..{DS_RANGE_M[1]:g} (default 50)")
+
+
+_add_route_args = add_route_args
+
+
+def load_args_route(args):
+    """The route a command's ``--route/--srtm/--sigma/--ds`` name; the default route (or the synthetic
+    stand-in if its folder is missing) without ``--route``."""
+    sigma, ds = getattr(args, "sigma", "auto"), getattr(args, "ds", DEFAULT_STEP_M)
+    if args.route is None and args.srtm is None and sigma == "auto" and ds == DEFAULT_STEP_M:
+        from .segmentation import route_or_synthetic
+
+        return route_or_synthetic()
+    if args.srtm is not None and not Path(args.srtm).is_dir():
+        raise ValueError(f"--srtm {args.srtm}: not a folder")
+    return load_route(args.route, sigma_m=sigma, ds_m=ds, srtm_dir=args.srtm)
 
 
 def _load(args):
-    return load_route(args.route, sigma_m=args.sigma, ds_m=args.ds)
+    if args.srtm is not None and not Path(args.srtm).is_dir():
+        raise ValueError(f"--srtm {args.srtm}: not a folder")
+    return load_route(args.route, sigma_m=args.sigma, ds_m=args.ds, srtm_dir=args.srtm)
+
+
+def check_t_max(t_max_s: float, route=None, params: TrainParams | None = None, mass_kg: float | None = None,
+                boundaries_m=None, what: str = "--t-max") -> float:
+    """t_max must be positive and finite and (with a route) not below the fastest trip: full power throughout."""
+    if not (isinstance(t_max_s, (int, float)) and math.isfinite(t_max_s) and t_max_s > 0):
+        raise ValueError(f"{what} must be a positive finite number of seconds, got {t_max_s!r}")
+    if route is not None:
+        params = params or TrainParams()
+        fast = simulate_trip(route, params.power_levels_w[-1], params, t_max_s=t_max_s, mass_kg=mass_kg,
+                             boundaries_m=boundaries_m)
+        if fast.arrival_s > t_max_s:
+            raise ValueError(f"{what} {t_max_s:g} s is below the fastest trip on {route.name}: full power "
+                             f"({params.power_levels_kw[-1]:g} kW) throughout arrives at {fast.arrival_s:.1f} s; "
+                             f"no schedule can be on time")
+    return float(t_max_s)
+
+
+def check_new_file(path, force: bool = False, what: str = "output") -> Path:
+    """An output file path: refuse a folder, and an existing file unless ``force`` (``--force``)."""
+    path = Path(path)
+    if path.is_dir():
+        raise ValueError(f"{what} {path}: is a folder; give a file name")
+    if path.exists() and not force:
+        raise ValueError(f"{what} {path}: exists; pass --force to overwrite it")
+    if path.parent.exists() and not path.parent.is_dir():
+        raise ValueError(f"{what} {path}: {path.parent} is not a folder")
+    return path
+
+
+def check_mass_kg(mass_kg, what: str = "--mass-kg") -> float:
+    """A train mass within MASS_RANGE_KG."""
+    lo, hi = MASS_RANGE_KG
+    if not (isinstance(mass_kg, (int, float)) and math.isfinite(mass_kg) and lo <= mass_kg <= hi):
+        raise ValueError(f"{what} must lie in [{lo:g}, {hi:g}] kg ({lo / 1000:g} to {hi / 1000:g} t), got {mass_kg!r}")
+    return float(mass_kg)
 
 
 def route_summary(route) -> dict:
@@ -91,10 +168,18 @@ def cmd_simulate(args) -> int:
     """``simulate``: a constant-power trip (thesis 3.2, Fig. 14)."""
     from .cli import print_json
 
-    if not (math.isfinite(args.power_kw) and args.power_kw >= 0):
-        raise ValueError(f"--power-kw must be a finite number >= 0, got {args.power_kw}")
-    if not (math.isfinite(args.v0) and args.v0 > 0):
-        raise ValueError(f"--v0 must be a positive speed in m/s, got {args.v0}")
+    base = TrainParams()
+    p_max = base.power_levels_kw[-1]
+    if not (math.isfinite(args.power_kw) and 0 <= args.power_kw <= p_max):
+        raise ValueError(f"--power-kw must lie in [0, {p_max:g}] kW (the train's levels), got {args.power_kw}")
+    if not (math.isfinite(args.v0) and 0 < args.v0 <= base.max_speed_mps):
+        raise ValueError(f"--v0 must be a speed in (0, {base.max_speed_mps:.4g}] m/s (the train's maximum "
+                         f"{base.max_speed_kmh:g} km/h), got {args.v0}")
+    check_t_max(args.t_max)
+    if args.mass_kg is not None:
+        check_mass_kg(args.mass_kg)
+    if args.plot:
+        check_new_file(args.plot, args.force, "--plot")
     r = _load(args)
     params = TrainParams() if args.mass_kg is None else TrainParams(mass_kg=args.mass_kg)
     trip = simulate_trip(r, args.power_kw * 1000.0, params, v0_mps=args.v0, t_max_s=args.t_max)
@@ -144,4 +229,5 @@ def register_cli(subparsers) -> None:
     p.add_argument("--json", action="store_true",
                    help='print {"arrival_s", "late_s", "energy_kwh", "start_speed_mps", ...}')
     p.add_argument("--plot", metavar="FILE", default=None, help="write the Fig. 14 PNG here")
+    p.add_argument("--force", action="store_true", help="overwrite an existing --plot file")
     p.set_defaults(func=cmd_simulate)

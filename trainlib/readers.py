@@ -35,7 +35,8 @@ from typing import Callable, NamedTuple
 
 import numpy as np
 
-from .route import DEFAULT_LIMIT_KMH, RawRoute, SpeedZone, along_track_m
+from .route import DEFAULT_LIMIT_KMH, MAX_GRADIENT, MAX_ROUTE_LENGTH_M, MAX_SPEED_LIMIT_KMH, RawRoute, SpeedZone, \
+    along_track_m
 
 _EDGE_TOL_M = 1e-3
 """How far a zone or stop may poke past the route end (float rounding in files), as in route.validate_raw."""
@@ -46,6 +47,18 @@ ELEVATION_COLUMNS = ("elevation_m", "elevation", "ele")
 TTOBENCH_KEYS = ("stops", "speed limits", "metadata")
 _ROUTE_JSON = "route.json"
 _MPS_TO_KMH = 3.6
+MAX_TURN_DEG = 120.0
+"""Largest accepted change of direction between consecutive legs of a point route: a sharper
+turn means the points double back (out of order, or a point repeated later)."""
+
+
+def _open_error(path, exc: Exception) -> ValueError:
+    """One-line ValueError for a file that cannot be opened or decoded."""
+    if isinstance(exc, UnicodeDecodeError):
+        return ValueError(f"{path}: not a UTF-8 text file (byte {exc.start}: {exc.reason}); is it binary?")
+    if isinstance(exc, OSError):
+        return ValueError(f"{path}: cannot read the file ({exc.strerror or type(exc).__name__})")
+    return ValueError(f"{path}: {exc}")
 
 
 class PointsTable(NamedTuple):
@@ -68,12 +81,28 @@ def _read_csv_rows(path: Path) -> tuple[list[str], list[tuple[int, list[str]]]]:
     """Header (lower-cased, stripped) and (line number, cells) of every data row; blank and '#' lines skipped."""
     if not path.is_file():
         raise ValueError(f"{path}: file not found")
-    header = None
     rows: list[tuple[int, list[str]]] = []
+    try:
+        return _csv_rows(path, rows)
+    except (OSError, UnicodeDecodeError) as exc:
+        raise _open_error(path, exc) from None
+
+
+def _csv_rows(path: Path, rows: list) -> tuple[list[str], list[tuple[int, list[str]]]]:
+    header = None
     with open(path, newline="", encoding="utf-8-sig") as fh:
-        reader = csv.reader(fh)
-        for cells in reader:
+        reader = csv.reader(fh, strict=False)
+        cells_iter = iter(reader)
+        while True:
+            try:
+                cells = next(cells_iter)
+            except StopIteration:
+                break
+            except csv.Error as exc:
+                raise ValueError(f"{path}: line {reader.line_num}: unreadable CSV ({exc})") from None
             line = reader.line_num
+            if any("\x00" in c for c in cells):
+                raise ValueError(f"{path}: line {line}: a NUL byte in the text (is it a binary file?)")
             if not cells or (len(cells) == 1 and not cells[0].strip()):  # blank line
                 continue
             if cells[0].lstrip().startswith("#"):
@@ -145,7 +174,35 @@ def _check_points(source: str, lat: np.ndarray, lon: np.ndarray, rows: list[str]
     if bad.size:  # distinct coordinates closer than float resolution
         i = int(bad[0])
         raise ValueError(f"{source}: {rows[i + 1]}: zero distance from {rows[i]}; positions must increase strictly")
+    _check_no_doubling_back(source, lat, lon, rows)
     return x
+
+
+def _check_no_doubling_back(source: str, lat: np.ndarray, lon: np.ndarray, rows: list[str]) -> None:
+    """Refuse a point that repeats an earlier one, and a turn sharper than MAX_TURN_DEG between legs."""
+    pairs = np.stack([lat, lon], axis=1)
+    _, first, inverse = np.unique(pairs, axis=0, return_index=True, return_inverse=True)
+    inverse = inverse.ravel()
+    again = np.flatnonzero(first[inverse] != np.arange(lat.size))
+    if again.size:
+        j = int(again[0])
+        i = int(first[inverse[j]])
+        raise ValueError(f"{source}: {rows[j]}: repeats the point of {rows[i]} ({lat[j]}, {lon[j]}); "
+                         f"the route doubles back")
+    if lat.size < 3:
+        return
+    phi = np.radians(lat)
+    dlam = np.radians((np.diff(lon) + 180.0) % 360.0 - 180.0)
+    east = dlam * np.cos(0.5 * (phi[1:] + phi[:-1]))
+    north = np.diff(phi)
+    norm = np.hypot(east, north)
+    cos_turn = (east[1:] * east[:-1] + north[1:] * north[:-1]) / (norm[1:] * norm[:-1])
+    bad = np.flatnonzero(cos_turn < math.cos(math.radians(MAX_TURN_DEG)))
+    if bad.size:
+        k = int(bad[0]) + 1
+        turn = math.degrees(math.acos(max(-1.0, min(1.0, float(cos_turn[k - 1])))))
+        raise ValueError(f"{source}: {rows[k]}: the track turns by {turn:.0f} degrees here (more than "
+                         f"{MAX_TURN_DEG:g}); the route doubles back (points out of order?)")
 
 
 def read_points_csv(path) -> PointsTable:
@@ -201,6 +258,9 @@ def read_speed_zones(path, length_m: float | None = None,
         if start[k] < 0 or (length_m is not None and end[k] > length_m + _EDGE_TOL_M):
             span = "[0, ?]" if length_m is None else f"[0, {length_m:.3f}]"
             raise ValueError(f"{where}: zone [{start[k]}, {end[k]}] m lies outside the route {span} m")
+        if limit[k] > MAX_SPEED_LIMIT_KMH:
+            raise ValueError(f"{where}, column 'limit_kmh': {limit[k]:g} km/h exceeds the accepted "
+                             f"{MAX_SPEED_LIMIT_KMH:g} km/h")
         if max_limit_kmh is not None and limit[k] > max_limit_kmh:
             raise ValueError(f"{where}, column 'limit_kmh': {limit[k]} km/h exceeds the route's default limit "
                              f"{max_limit_kmh} km/h; zones may only lower the limit")
@@ -249,6 +309,8 @@ def read_points_gpx(path) -> PointsTable:
         raise ValueError(f"{path}: file not found")
     try:
         root = ET.parse(path).getroot()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise _open_error(path, exc) from None
     except ET.ParseError as exc:
         line, col = exc.position
         raise ValueError(f"{path}: line {line}, column {col}: not well-formed XML ({exc})") from None
@@ -324,6 +386,13 @@ def _fill_elevation(table: PointsTable, dem, srtm_dir) -> tuple[np.ndarray, str]
 
 def _points_route(table: PointsTable, name: str, source: str, dem, srtm_dir, **kw) -> RawRoute:
     h, how = _fill_elevation(table, dem, srtm_dir)
+    from .route import ELEVATION_RANGE_M
+
+    lo, hi = ELEVATION_RANGE_M
+    bad = np.flatnonzero((h < lo) | (h > hi))
+    if bad.size:
+        raise ValueError(f"{table.source}: {table.rows[bad[0]]}: elevation {h[bad[0]]:g} m ({how}) outside the "
+                         f"accepted range [{lo:g}, {hi:g}] m")
     x = _check_points(table.source, table.lat_deg, table.lon_deg, table.rows)
     meta = dict(kw.pop("meta", {}))
     meta["elevation_source"] = how
@@ -355,6 +424,8 @@ def read_route_folder(path, dem=None, srtm_dir=None) -> RawRoute:
         val = spec[field]
         if not isinstance(val, str) or not val:
             raise ValueError(f"{spec_path}: field '{field}' must be a file name, got {val!r}")
+        if "\x00" in val:
+            raise ValueError(f"{spec_path}: field '{field}': a file name may not hold a NUL character")
         p = folder / val
         if not p.is_file():
             raise ValueError(f"{spec_path}: field '{field}': file {p} not found")
@@ -364,8 +435,10 @@ def read_route_folder(path, dem=None, srtm_dir=None) -> RawRoute:
     x = along_track_m(table.lat_deg, table.lon_deg)
     length = float(x[-1])
     limit = spec.get("default_limit_kmh", DEFAULT_LIMIT_KMH)
-    if isinstance(limit, bool) or not isinstance(limit, (int, float)) or not math.isfinite(limit) or limit <= 0:
-        raise ValueError(f"{spec_path}: field 'default_limit_kmh' must be a positive number, got {limit!r}")
+    if isinstance(limit, bool) or not isinstance(limit, (int, float)) or not math.isfinite(limit) or limit <= 0 \
+            or limit > MAX_SPEED_LIMIT_KMH:
+        raise ValueError(f"{spec_path}: field 'default_limit_kmh' must be a positive number up to {MAX_SPEED_LIMIT_KMH:g} "
+                         f"km/h, got {limit!r}")
     zones = read_speed_zones(sub("speed_zones"), length, max_limit_kmh=float(limit)) \
         if spec.get("speed_zones") else ()
     stops, station_names = (), ()
@@ -393,6 +466,10 @@ def _load_json(path: Path):
             return json.load(fh)
     except json.JSONDecodeError as exc:
         raise ValueError(f"{path}: line {exc.lineno}, column {exc.colno}: invalid JSON ({exc.msg})") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise _open_error(path, exc) from None
+    except RecursionError:
+        raise ValueError(f"{path}: invalid JSON (nested too deeply)") from None
 
 
 def _is_ttobench(doc) -> bool:
@@ -487,6 +564,9 @@ def read_ttobench_track(path) -> RawRoute:
         raise ValueError(f"{path}: field 'stops.values[{i}]': stops must increase strictly "
                          f"({stops[i - 1]} m then {stops[i]} m)")
     length = float(stops[-1])
+    if length > MAX_ROUTE_LENGTH_M:
+        raise ValueError(f"{path}: field 'stops.values[{len(stops) - 1}]': the last stop at {length:g} m is "
+                         f"beyond the accepted route length {MAX_ROUTE_LENGTH_M:g} m")
 
     altitude = 0.0
     if "altitude" in doc:
@@ -500,9 +580,20 @@ def read_ttobench_track(path) -> RawRoute:
         _unit(path, units, "position", "gradients.units.position", ("m",))
         _unit(path, units, "slope", "gradients.units.slope", ("permil",))
         gpos, gval = _pairs(path, gsec, "gradients", length)
+        bad = np.flatnonzero(np.abs(gval) > MAX_GRADIENT * 1000.0)
+        if bad.size:
+            raise ValueError(f"{path}: field 'gradients.values[{bad[0]}]': gradient {gval[bad[0]]:g} permil "
+                             f"outside the accepted [-{MAX_GRADIENT * 1000:g}, {MAX_GRADIENT * 1000:g}] permil")
     else:
         gpos, gval = np.array([0.0]), np.array([0.0])
     x, h = ttobench_profile(altitude, gpos, gval, length)
+    from .route import ELEVATION_RANGE_M
+
+    bad = np.flatnonzero((h < ELEVATION_RANGE_M[0]) | (h > ELEVATION_RANGE_M[1]))
+    if bad.size:
+        where = "'altitude.value'" if bad[0] == 0 else f"'gradients' up to position {x[bad[0]]:g} m"
+        raise ValueError(f"{path}: field {where}: the height reaches {h[bad[0]]:g} m, outside the accepted "
+                         f"[{ELEVATION_RANGE_M[0]:g}, {ELEVATION_RANGE_M[1]:g}] m")
 
     ssec = _field(path, doc, "speed limits")
     units = _field(path, ssec, "units", "speed limits.units")
@@ -514,6 +605,10 @@ def read_ttobench_track(path) -> RawRoute:
         raise ValueError(f"{path}: field 'speed limits.values[{bad[0]}]': speed limit must be positive, "
                          f"got {slim[bad[0]]}")
     limit_kmh = slim * _MPS_TO_KMH if vunit == "m/s" else slim
+    bad = np.flatnonzero(limit_kmh > MAX_SPEED_LIMIT_KMH)
+    if bad.size:
+        raise ValueError(f"{path}: field 'speed limits.values[{bad[0]}]': speed limit {slim[bad[0]]:g} {vunit} "
+                         f"exceeds the accepted {MAX_SPEED_LIMIT_KMH:g} km/h")
     top = float(limit_kmh.max())
     ends = np.append(spos[1:], length)
     zones = tuple(SpeedZone(float(a), float(b), float(v))

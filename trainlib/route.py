@@ -34,6 +34,17 @@ DEFAULT_SIGMA_M = 1000.0
 DEFAULT_STEP_M = 50.0
 """Simulation step dS, thesis 3.2."""
 _EDGE_TOL_M = 1e-6
+ELEVATION_RANGE_M = (-500.0, 9000.0)
+"""Accepted heights in m (the Dead Sea shore is at -430 m, Everest at 8849 m); outside is an error."""
+MAX_GRADIENT = 0.1
+"""Largest accepted |slope| of a built profile and of a TTOBench gradient (100 permil; adhesion
+railways stay below ~70 permil, the shipped tracks below 40)."""
+MAX_SPEED_LIMIT_KMH = 500.0
+"""Largest accepted speed limit in km/h."""
+MAX_ROUTE_LENGTH_M = 1.0e7
+"""Largest accepted route length (10 000 km; the Trans-Siberian is 9 289 km)."""
+MIN_ROUTE_LENGTH_M = 100.0
+"""Shortest route a file may describe (two 50 m steps); shorter ones are refused by :func:`load_route`."""
 
 
 def haversine_m(lat1_deg, lon1_deg, lat2_deg, lon2_deg, radius_m: float = EARTH_RADIUS_M):
@@ -54,19 +65,76 @@ def along_track_m(lat_deg, lon_deg) -> np.ndarray:
     return np.concatenate([[0.0], np.cumsum(d)])
 
 
+_NW_TAIL = 40.0
+"""Weights below exp(-_NW_TAIL) ~ 4e-18 of the nearest point's are left out of Eq. (9)."""
+_NW_BLOCK = 2_000_000
+"""Largest (grid points x observations) block the windowed sum holds in memory at once."""
+_NW_DENSE = 4_000_000
+"""Up to this many (chunk x observations) weights the plain dense sum is used (the default route: 1.8e6)."""
+
+
 def nadaraya_watson(x_eval_m, x_obs_m, h_obs_m, sigma_m: float, chunk: int = 4096) -> np.ndarray:
     """Gaussian-kernel Nadaraya-Watson regression, thesis Eqs. (8)-(9).
 
-    ``w_i = exp(-(x - x_i)^2 / (2 sigma^2))`` and ``h(x) = sum w_i h_i / sum w_i``,
-    evaluated for all ``x_eval_m`` at once (chunked to bound memory).  Weights are
-    shifted by the nearest observation's exponent so far-away grid points cannot
-    underflow to 0/0.
+    ``w_i = exp(-(x - x_i)^2 / (2 sigma^2))`` and ``h(x) = sum w_i h_i / sum w_i``.  Weights are
+    taken relative to the nearest observation's (so far-away grid points cannot underflow to 0/0),
+    and only observations whose relative weight exceeds exp(-40) ~ 4e-18 enter the sums (the rest
+    change h by less than 1e-17 of the height range): each grid point sees the points within
+    about 9 sigma, found by binary search in the sorted positions, so memory is O(points) and
+    the work O(grid points x points per 9 sigma).  ``chunk`` caps the grid points per block.
+    Small problems (``min(chunk, grid points) x points <= 4e6``, e.g. the default route's 434
+    points) take the plain dense sum over every point (the terms left out elsewhere are below
+    double rounding); the two agree to 3e-14 m on the default route.
     """
     if not (np.isfinite(sigma_m) and sigma_m > 0):
         raise ValueError(f"sigma_m must be positive, got {sigma_m!r}")
     x_eval = np.asarray(x_eval_m, float)
-    x_obs = np.asarray(x_obs_m, float)
-    h_obs = np.asarray(h_obs_m, float)
+    x_obs = np.asarray(x_obs_m, float).ravel()
+    h_obs = np.asarray(h_obs_m, float).ravel()
+    if x_obs.size == 0 or x_obs.shape != h_obs.shape:
+        raise ValueError(f"nadaraya_watson: need matching non-empty observations, got {x_obs.shape} and {h_obs.shape}")
+    if min(int(chunk), x_eval.size) * x_obs.size <= _NW_DENSE:
+        return _nw_dense(x_eval, x_obs, h_obs, sigma_m, max(1, int(chunk)))
+    if np.any(np.diff(x_obs) < 0):
+        o = np.argsort(x_obs, kind="stable")
+        x_obs, h_obs = x_obs[o], h_obs[o]
+    flat = x_eval.ravel()
+    order = np.argsort(flat, kind="stable")
+    xe = flat[order]
+    n = x_obs.size
+    j = np.searchsorted(x_obs, xe)
+    d_left = np.where(j > 0, xe - x_obs[np.maximum(j - 1, 0)], np.inf)
+    d_right = np.where(j < n, x_obs[np.minimum(j, n - 1)] - xe, np.inf)
+    d_min = np.minimum(d_left, d_right)
+    reach = np.sqrt(d_min * d_min + 2.0 * _NW_TAIL * sigma_m * sigma_m)
+    lo = np.searchsorted(x_obs, xe - reach, side="left")
+    hi = np.searchsorted(x_obs, xe + reach, side="right")
+    lo = np.minimum(lo, np.maximum(j - 1, 0))            # the nearest point is always inside
+    hi = np.maximum(hi, np.minimum(j + 1, n))
+    out_sorted = np.empty(xe.size)
+    start, chunk = 0, max(1, int(chunk))
+    while start < xe.size:
+        width = int(hi[start] - lo[start])
+        stop = min(xe.size, start + chunk, start + max(1, _NW_BLOCK // max(width, 1)))
+        a, b = int(lo[start:stop].min()), int(hi[start:stop].max())
+        while stop - start > 1 and (stop - start) * (b - a) > _NW_BLOCK:
+            stop = start + (stop - start) // 2
+            a, b = int(lo[start:stop].min()), int(hi[start:stop].max())
+        cols = np.arange(a, b)
+        inside = (cols[None, :] >= lo[start:stop, None]) & (cols[None, :] < hi[start:stop, None])
+        z = -np.square(xe[start:stop, None] - x_obs[None, a:b]) / (2.0 * sigma_m * sigma_m)     # Eq. (8)
+        z = np.where(inside, z, -np.inf)
+        z -= z.max(axis=1, keepdims=True)
+        w = np.exp(z)
+        out_sorted[start:stop] = (w @ h_obs[a:b]) / w.sum(axis=1)                            # Eq. (9)
+        start = stop
+    out = np.empty(flat.size)
+    out[order] = out_sorted
+    return out.reshape(x_eval.shape)
+
+
+def _nw_dense(x_eval, x_obs, h_obs, sigma_m: float, chunk: int) -> np.ndarray:
+    """Eqs. (8)-(9) summed over every observation, ``chunk`` grid points at a time."""
     out = np.empty(x_eval.shape)
     flat_x, flat_out = x_eval.ravel(), out.ravel()
     for start in range(0, flat_x.size, chunk):
@@ -136,6 +204,13 @@ def validate_raw(raw: RawRoute) -> None:
             raise ValueError(f"{src}: point {bad[0]} (0-based): {name} is not a finite number")
     if abs(x[0]) > _EDGE_TOL_M:
         raise ValueError(f"{src}: point 0: the first position must be 0 m, got {x[0]}")
+    lo, hi = ELEVATION_RANGE_M
+    bad = np.flatnonzero((h < lo) | (h > hi))
+    if bad.size:
+        raise ValueError(f"{src}: point {bad[0]} (0-based): elevation {h[bad[0]]:g} m outside the accepted "
+                         f"range [{lo:g}, {hi:g}] m")
+    if x[-1] > MAX_ROUTE_LENGTH_M:
+        raise ValueError(f"{src}: route length {x[-1]:g} m exceeds the accepted {MAX_ROUTE_LENGTH_M:g} m")
     steps = np.diff(x)
     bad = np.flatnonzero(steps <= 0)
     if bad.size:
@@ -143,6 +218,9 @@ def validate_raw(raw: RawRoute) -> None:
                          f"({x[bad[0]]} m then {x[bad[0] + 1]} m; repeated or backward point)")
     if not (np.isfinite(raw.default_limit_kmh) and raw.default_limit_kmh > 0):
         raise ValueError(f"{src}: default_limit_kmh must be positive, got {raw.default_limit_kmh}")
+    if raw.default_limit_kmh > MAX_SPEED_LIMIT_KMH:
+        raise ValueError(f"{src}: default_limit_kmh {raw.default_limit_kmh:g} exceeds the accepted "
+                         f"{MAX_SPEED_LIMIT_KMH:g} km/h")
     length = x[-1]
     for i, z in enumerate(raw.zones):
         where = f"{src}: speed zone {i}"
@@ -331,6 +409,11 @@ def build_route(raw: RawRoute, sigma_m: float | None = DEFAULT_SIGMA_M, ds_m: fl
     ``sigma_m=None`` (or a raw route that does not need smoothing, such as a
     TTOBench profile, with ``sigma_m="auto"``) interpolates the points linearly.
     """
+    if not (isinstance(ds_m, (int, float)) and math.isfinite(ds_m) and ds_m > 0):
+        raise ValueError(f"{raw.source}: ds_m must be a positive number of metres, got {ds_m!r}")
+    if raw.length_m / ds_m > 2e7:
+        raise ValueError(f"{raw.source}: {raw.length_m:g} m at dS = {ds_m:g} m would be "
+                         f"{raw.length_m / ds_m:.3g} grid steps (at most 2e7)")
     x = uniform_grid(raw.length_m, ds_m)
     if sigma_m == "auto":
         sigma_m = raw.meta.get("sigma_m", DEFAULT_SIGMA_M) if raw.needs_smoothing else None
@@ -340,6 +423,13 @@ def build_route(raw: RawRoute, sigma_m: float | None = DEFAULT_SIGMA_M, ds_m: fl
     else:
         h = nadaraya_watson(x, raw.distance_m, raw.elevation_m, float(sigma_m))
         sigma = float(sigma_m)
+    if x.size > 1:
+        g = np.abs(slope(h, np.diff(x)))
+        k = int(np.argmax(g))
+        if not (g[k] <= MAX_GRADIENT):
+            raise ValueError(f"{raw.source}: the profile's slope reaches {g[k] * 1000:.1f} permil between "
+                             f"{x[k]:.1f} and {x[k + 1]:.1f} m; more than the accepted "
+                             f"{MAX_GRADIENT * 1000:g} permil (heights in the wrong unit or a bad point?)")
     return Route(name=raw.name, x_m=x, elevation_m=h, zones=tuple(raw.zones),
                  default_limit_kmh=float(raw.default_limit_kmh), raw=raw, sigma_m=sigma,
                  ds_m=float(ds_m), stops_m=tuple(raw.stops_m))
@@ -382,15 +472,20 @@ DATA_DIR = Path(__file__).resolve().parent.parent / "data"
 DEFAULT_ROUTE_DIR = DATA_DIR / "kybartai_paneriai"
 
 
-def load_route(path=None, sigma_m="auto", ds_m: float = DEFAULT_STEP_M) -> Route:
+def load_route(path=None, sigma_m="auto", ds_m: float = DEFAULT_STEP_M, *, srtm_dir=None) -> Route:
     """Read and build a route: a CSV, GPX, TTOBench JSON file or a route folder.
 
     With no path, the default Kybartai-Paneriai stand-in in ``data/kybartai_paneriai``.
     ``sigma_m="auto"`` smooths point samples with 1000 m and leaves exact profiles as they are.
+    ``srtm_dir``: a folder of SRTM ``.hgt`` tiles that fills the heights of a CSV/GPX without any.
+    A route shorter than ``MIN_ROUTE_LENGTH_M`` (100 m) is refused.
     """
     from . import readers
 
-    raw = readers.read_route(DEFAULT_ROUTE_DIR if path is None else Path(path))
+    raw = readers.read_route(DEFAULT_ROUTE_DIR if path is None else Path(path), srtm_dir=srtm_dir)
+    if raw.length_m < MIN_ROUTE_LENGTH_M:
+        raise ValueError(f"{raw.source}: the route is {raw.length_m:.6g} m long; at least "
+                         f"{MIN_ROUTE_LENGTH_M:g} m is needed")
     return build_route(raw, sigma_m=sigma_m, ds_m=ds_m)
 
 

@@ -357,10 +357,40 @@ def route_or_synthetic() -> Route:
 # command line
 # ---------------------------------------------------------------------------
 
+def check_segment_args(route: Route, length_m: float, count: int | None, max_length_m: float,
+                       slope_thresh: float) -> None:
+    """Range checks of the command-line segmentation settings (a ``ValueError`` naming the option).
+
+    Segment lengths must be at least the route's step dS (and at most the route length for
+    ``--length-m``/``--max-length-m`` to matter); ``--count`` at most L / dS segments;
+    ``--slope-thresh`` in [0, 0.1] (0 to 100 permil).
+    """
+    ds, L = route.ds_m, route.length_m
+    for name, v in (("--length-m", length_m), ("--max-length-m", max_length_m)):
+        if not (math.isfinite(v) and v >= ds):
+            raise ValueError(f"{name} must be a finite length >= the route's step dS = {ds:g} m, got {v:g}")
+    if count is not None and not (1 <= count <= max(1, int(L // ds))):
+        raise ValueError(f"--count must lie in [1, {max(1, int(L // ds))}] (segments of at least dS = {ds:g} m "
+                         f"on {L:.1f} m), got {count}")
+    if not (math.isfinite(slope_thresh) and 0 <= slope_thresh <= 0.1):
+        raise ValueError(f"--slope-thresh must lie in [0, 0.1] (a slope, 0 to 100 permil), got {slope_thresh:g}")
+
+
 def _cli(args) -> int:
     from .cli import print_json
+    from .physics_cli import check_new_file, load_args_route
 
-    route = route_or_synthetic()
+    if args.noise_seed is not None and args.noise_seed < 0:
+        raise ValueError(f"--noise-seed must be a non-negative integer, got {args.noise_seed}")
+    if not (math.isfinite(args.sigma_m) and 0 <= args.sigma_m <= 1000):
+        raise ValueError(f"--sigma-m (boundary noise) must lie in [0, 1000] m, got {args.sigma_m:g}")
+    route = load_args_route(args)
+    check_segment_args(route, args.length_m, args.count, args.max_length_m, args.slope_thresh)
+    fig_path = None
+    if args.plot:
+        from .plots import FIGURES_DIR
+
+        fig_path = check_new_file(FIGURES_DIR / f"segmentation_{args.strategy}.png", args.force, "--plot")
     seg = segment(route, args.strategy, length_m=args.length_m, count=args.count,
                   slope_thresh=args.slope_thresh, max_length_m=args.max_length_m)
     if args.noise_seed is not None:
@@ -369,7 +399,7 @@ def _cli(args) -> int:
     if args.plot:
         from .plots.segmentation import plot_segmentation
 
-        out["figure"] = str(plot_segmentation(seg))
+        out["figure"] = str(plot_segmentation(seg, fig_path))
     if args.json:
         print_json(out)
     else:
@@ -380,7 +410,10 @@ def _cli(args) -> int:
 
 
 def register_cli(subparsers) -> None:
+    from .physics_cli import add_route_args
+
     p = subparsers.add_parser("segment", help="cut the route into segments (thesis 2.3, 3.4)")
+    add_route_args(p)
     p.add_argument("--strategy", choices=STRATEGIES, default="combined")
     p.add_argument("--length-m", type=float, default=DEFAULT_LENGTH_M, help="fixed length / equal default")
     p.add_argument("--count", type=int, default=None, help="segments of the equal strategy")
@@ -389,5 +422,6 @@ def register_cli(subparsers) -> None:
     p.add_argument("--noise-seed", type=int, default=None, help="add N(0, sigma) boundary noise (Eq. 20)")
     p.add_argument("--sigma-m", type=float, default=DEFAULT_SIGMA_SEG_M)
     p.add_argument("--plot", action="store_true", help="write figures/segmentation_<strategy>.png")
+    p.add_argument("--force", action="store_true", help="overwrite an existing --plot figure")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cli)

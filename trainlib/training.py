@@ -18,14 +18,27 @@ The whole algorithm is :func:`train`, top to bottom (CleanRL style; thesis 2.4-2
 A checkpoint (``checkpoint.pt``: networks, optimiser, buffer, every RNG state, history and the
 evaluation snapshots) is written every ``checkpoint_every`` episodes; ``train(..., resume=True)``
 continues from it and ends bit-identical to an uninterrupted run.
+
+Run folders (beyond the thesis): a folder is trained into under an exclusive lock
+(``.train.lock``); every file is written atomically (a unique temporary name in the folder, then
+``os.replace``); ``summary.json`` comes last and records the sha256 of the model, config and
+boundaries files and a fingerprint of the route the run was trained on (grid, heights, speed
+limits, stops), so :func:`load_run` refuses a folder whose files do not belong together, a route
+file that changed since training, or a boundaries file that does not match the model.  The
+``train`` command refuses a folder holding a run unless ``--resume`` or ``--overwrite`` is given.
 """
 from __future__ import annotations
 
 import argparse
 import csv
 import dataclasses
+import hashlib
+import io
 import json
 import math
+import os
+import shutil
+import tempfile
 import time
 import tomllib
 from dataclasses import dataclass, field
@@ -56,6 +69,8 @@ class TrainConfig:
     """"default" (data/kybartai_paneriai), a route file/folder path, or an inline table of points."""
     route_sigma_m: float | None = 1000.0
     """Gaussian smoothing sigma of the route in metres (thesis 3.1); 0 (or None) interpolates linearly."""
+    route_srtm_dir: str | None = None
+    """Folder of SRTM .hgt tiles filling the heights of a CSV/GPX route that has none (None: the file's own)."""
     episodes: int = 3000
     """Number of training episodes N (thesis 3.6)."""
     seed: int = 0
@@ -155,8 +170,10 @@ class TrainConfig:
                         for f in self.selection_masses)):
             raise ValueError(f"TrainConfig.selection_masses must be a list of mass factors in [0.5, 2], "
                              f"got {self.selection_masses!r}")
-        if not isinstance(self.seed, int):
-            raise ValueError(f"TrainConfig.seed must be an integer, got {self.seed!r}")
+        if not (isinstance(self.seed, int) and not isinstance(self.seed, bool) and 0 <= self.seed < 2 ** 32):
+            raise ValueError(f"TrainConfig.seed must be an integer in [0, 2^32), got {self.seed!r}")
+        if self.route_srtm_dir is not None and not isinstance(self.route_srtm_dir, str):
+            raise ValueError(f"TrainConfig.route_srtm_dir must be a folder name, got {self.route_srtm_dir!r}")
 
     def replace(self, **changes) -> "TrainConfig":
         return dataclasses.replace(self, **changes)
@@ -203,6 +220,8 @@ def load_config(path) -> TrainConfig:
     A relative route path is resolved against the TOML file's folder.
     """
     path = Path(path)
+    if path.is_dir():
+        raise ValueError(f"{path}: is a folder; give an experiment TOML file (e.g. configs/final.toml)")
     try:
         with open(path, "rb") as fh:
             d = tomllib.load(fh)
@@ -210,10 +229,15 @@ def load_config(path) -> TrainConfig:
         raise ValueError(f"{path}: config file not found") from exc
     except tomllib.TOMLDecodeError as exc:
         raise ValueError(f"{path}: invalid TOML: {exc}") from exc
-    route = d.get("route")
-    if isinstance(route, str) and route != "default":
-        p = Path(route)
-        d["route"] = str(p if p.is_absolute() else (path.parent / p).resolve())
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"{path}: not a UTF-8 TOML file (byte {exc.start}: {exc.reason})") from None
+    except OSError as exc:
+        raise ValueError(f"{path}: cannot read the config ({exc.strerror or type(exc).__name__})") from None
+    for key in ("route", "route_srtm_dir"):
+        value = d.get(key)
+        if isinstance(value, str) and not (key == "route" and value == "default"):
+            p = Path(value)
+            d[key] = str(p if p.is_absolute() else (path.parent / p).resolve())
     d.setdefault("name", path.stem)
     return TrainConfig.from_dict(d, source=str(path))
 
@@ -232,12 +256,129 @@ def build_config_route(config: TrainConfig) -> Route:
                        distance_m=np.asarray(spec["distance_m"], float),
                        elevation_m=np.asarray(spec["elevation_m"], float), zones=zones,
                        default_limit_kmh=float(spec.get("default_limit_kmh", 90.0)))
+        from .route import MIN_ROUTE_LENGTH_M
+
+        if raw.length_m < MIN_ROUTE_LENGTH_M:
+            raise ValueError(f"{raw.source}: the route is {raw.length_m:g} m long; at least {MIN_ROUTE_LENGTH_M:g} m")
         return build_route(raw, sigma_m=sigma, ds_m=config.params.step_m)
     from .route import default_route, load_route
 
-    if spec == "default":
+    if spec == "default" and config.route_srtm_dir is None:
         return default_route(sigma_m=sigma, ds_m=config.params.step_m)
-    return load_route(spec, sigma_m=sigma, ds_m=config.params.step_m)
+    return load_route(None if spec == "default" else spec, sigma_m=sigma, ds_m=config.params.step_m,
+                      srtm_dir=config.route_srtm_dir)
+
+
+# ---------------------------------------------------------------------------
+# run folders: fingerprints, atomic writes, the lock
+# ---------------------------------------------------------------------------
+
+RUN_FILES = ("checkpoint.pt", "model.pt", "last_model.pt", "config.json", "boundaries.csv", "history.csv",
+             "summary.json", "recommendation.csv", "comparison.json")
+"""Files a run folder may hold (``--overwrite`` removes these and ``figures/``, nothing else)."""
+_LOCK = ".train.lock"
+
+
+def _sha256_array(a) -> str:
+    """sha256 of an array rounded to 1e-6 (m, m/s), so float noise in the last bits does not count."""
+    return hashlib.sha256(np.ascontiguousarray(np.round(np.asarray(a, float), 6)).tobytes()).hexdigest()
+
+
+def route_fingerprint(route: Route) -> dict:
+    """What a run was trained on: the route's grid, heights, step speed limits and stops, as sha256."""
+    return {"name": route.name, "source": route.raw.source, "length_m": round(route.length_m, 6),
+            "n_grid": int(route.x_m.size), "sigma_m": route.sigma_m,
+            "sha256": {"x_m": _sha256_array(route.x_m), "elevation_m": _sha256_array(route.elevation_m),
+                       "speed_limit_mps": _sha256_array(route.step_speed_limit_mps),
+                       "stops_m": _sha256_array(np.asarray(route.stops_m, float))}}
+
+
+def route_changes(recorded: dict, route: Route) -> list[str]:
+    """What differs between a recorded fingerprint and ``route`` (empty if nothing)."""
+    now = route_fingerprint(route)
+    out = []
+    if recorded.get("length_m") != now["length_m"]:
+        out.append(f"length {recorded.get('length_m')} m -> {now['length_m']} m")
+    if recorded.get("n_grid") != now["n_grid"]:
+        out.append(f"grid points {recorded.get('n_grid')} -> {now['n_grid']}")
+    for key, label in (("x_m", "grid positions"), ("elevation_m", "heights"),
+                       ("speed_limit_mps", "speed limits"), ("stops_m", "stops")):
+        if recorded.get("sha256", {}).get(key) != now["sha256"][key] and not (key == "x_m" and out):
+            out.append(f"{label} changed")
+    return out
+
+
+def _sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def atomic_write_bytes(path, data: bytes) -> Path:
+    """Write ``data`` to a unique temporary file beside ``path``, then rename it over ``path``."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def atomic_write_text(path, text: str) -> Path:
+    return atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def atomic_torch_save(obj, path) -> Path:
+    buf = io.BytesIO()
+    torch.save(obj, buf)
+    return atomic_write_bytes(path, buf.getvalue())
+
+
+def run_folder_state(out: Path) -> list[str]:
+    """Names of the run files present in ``out`` (empty: a fresh or empty folder)."""
+    if not out.exists():
+        return []
+    return [n for n in RUN_FILES if (out / n).exists()] + (["figures/"] if (out / "figures").is_dir() else [])
+
+
+def _clear_run(out: Path) -> None:
+    for n in RUN_FILES:
+        if (out / n).exists():
+            (out / n).unlink()
+    if (out / "figures").is_dir():
+        shutil.rmtree(out / "figures")
+
+
+def _lock(out: Path):
+    from filelock import FileLock, Timeout
+
+    lock = FileLock(str(out / _LOCK), timeout=0)
+    try:
+        lock.acquire()
+    except Timeout:
+        raise ValueError(f"{out}: another training is writing into this folder (lock {out / _LOCK} is held); "
+                         f"wait for it or choose another --out") from None
+    return lock
+
+
+def _config_diff(a: dict, b: dict, prefix: str = "") -> list[str]:
+    keys = []
+    for k in sorted(set(a) | set(b)):
+        va, vb = a.get(k), b.get(k)
+        if isinstance(va, dict) and isinstance(vb, dict):
+            keys += _config_diff(va, vb, f"{prefix}{k}.")
+        elif va != vb:
+            keys.append(f"{prefix}{k}")
+    return keys
 
 
 # ---------------------------------------------------------------------------
@@ -299,7 +440,7 @@ def _set_rng_state(rng: np.random.Generator, s: str) -> None:
 
 def train(config: TrainConfig, out_dir=None, *, route: Route | None = None, boundaries_m=None,
           resume: bool = False, stop_after: int | None = None, progress: bool | None = None,
-          reference_dir=None, figures: bool = True, on_eval=None) -> dict:
+          reference_dir=None, figures: bool = True, on_eval=None, overwrite: bool = True) -> dict:
     """Train a DQN agent (thesis 2.4-2.5) and write the run directory; returns the summary dict.
 
     ``route``/``boundaries_m`` override the config's route and segmentation (tests).
@@ -307,12 +448,36 @@ def train(config: TrainConfig, out_dir=None, *, route: Route | None = None, boun
     episode k (a checkpoint is written), as if interrupted.  ``reference_dir``: a run whose
     loss/reward curves are overlaid on the figure.  ``on_eval(episode, row, policy, eval_env)`` is
     called after every greedy evaluation (a callback beside the loop, e.g. an Optuna pruner, which
-    may raise to stop the run).
+    may raise to stop the run).  A folder that already holds a run (:data:`RUN_FILES`) is
+    replaced (its run files removed first, so it is never a mix of two runs) when ``overwrite``
+    (the default for library callers), else refused; the ``train`` command passes
+    ``overwrite=False`` unless ``--overwrite``.  The folder is locked while training.
     """
     cfg = config
     out = Path(out_dir) if out_dir is not None else RUNS_DIR / cfg.name
-    out.mkdir(parents=True, exist_ok=True)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"{out}: exists and is not a folder; give a run folder for --out")
+    if cfg.episodes < cfg.eval_every:
+        raise ValueError(f"run {cfg.name}: {cfg.episodes} episodes give no evaluation (eval_every="
+                         f"{cfg.eval_every}); train at least {cfg.eval_every} episodes")
     route = route if route is not None else build_config_route(cfg)
+    out.mkdir(parents=True, exist_ok=True)
+    lock = _lock(out)
+    try:
+        present = run_folder_state(out)
+        if not resume and present:
+            if not overwrite:
+                raise ValueError(f"{out}: already holds a run ({', '.join(present)}); pass --resume to continue "
+                                 f"it or --overwrite to replace it (or choose another --out)")
+            _clear_run(out)
+        return _train_locked(cfg, out, route, boundaries_m, resume, stop_after, progress, reference_dir,
+                             figures, on_eval)
+    finally:
+        lock.release()
+
+
+def _train_locked(cfg: TrainConfig, out: Path, route: Route, boundaries_m, resume, stop_after, progress,
+                  reference_dir, figures, on_eval) -> dict:
     torch.set_num_threads(cfg.torch_threads)
 
     # --- seeding: every random draw of the run comes from these three ---------------------------
@@ -321,6 +486,11 @@ def train(config: TrainConfig, out_dir=None, *, route: Route | None = None, boun
     env = TrainPowerEnv(route, cfg.env, cfg.params, boundaries_m=boundaries_m)   # reset(seed) below
     eval_env = TrainPowerEnv(route, cfg.env, cfg.params, boundaries_m=env.nominal_boundaries_m)
 
+    from .physics_cli import check_t_max
+
+    check_t_max(cfg.env.t_max_s, route, cfg.params, boundaries_m=env.nominal_boundaries_m,
+                what=f"run {cfg.name}: env.t_max_s")
+    fingerprint = route_fingerprint(route)
     n_obs, n_act = env.obs_dim, env.action_space.n
     policy = QNetwork(n_obs, n_act, cfg.hidden, cfg.dropout, dueling=cfg.dueling)
     target = QNetwork(n_obs, n_act, cfg.hidden, 0.0, dueling=cfg.dueling)
@@ -338,9 +508,19 @@ def train(config: TrainConfig, out_dir=None, *, route: Route | None = None, boun
     if resume:
         if not ckpt_path.exists():
             raise ValueError(f"{ckpt_path}: no checkpoint to resume from")
-        ck = torch.load(ckpt_path, weights_only=True)
-        if ck["config"] != json.dumps(cfg.to_dict(), sort_keys=True, default=float):
-            raise ValueError(f"{ckpt_path}: checkpoint was written by a different configuration")
+        try:
+            ck = torch.load(ckpt_path, weights_only=True)
+        except Exception as exc:           # truncated or foreign file: torch raises several kinds
+            raise ValueError(f"{ckpt_path}: unreadable checkpoint ({type(exc).__name__}); "
+                             f"pass --overwrite to start over") from None
+        now = json.dumps(cfg.to_dict(), sort_keys=True, default=float)
+        if ck["config"] != now:
+            diff = _config_diff(json.loads(ck["config"]), json.loads(now))
+            raise ValueError(f"{ckpt_path}: checkpoint was written by a different configuration "
+                             f"(differs in {', '.join(diff[:8])}{' ...' if len(diff) > 8 else ''})")
+        if "route" in ck and json.loads(ck["route"]).get("sha256") != fingerprint["sha256"]:
+            changed = route_changes(json.loads(ck["route"]), route)
+            raise ValueError(f"{ckpt_path}: the route changed since the checkpoint ({'; '.join(changed)})")
         policy.load_state_dict(ck["policy"])
         target.load_state_dict(ck["target"])
         optimizer.load_state_dict(ck["optimizer"])
@@ -354,14 +534,13 @@ def train(config: TrainConfig, out_dir=None, *, route: Route | None = None, boun
         timing = json.loads(ck["timing"])
 
     def checkpoint(next_episode: int) -> None:
-        torch.save({"config": json.dumps(cfg.to_dict(), sort_keys=True, default=float),
-                    "policy": policy.state_dict(), "target": target.state_dict(),
-                    "optimizer": optimizer.state_dict(), "buffer": buffer.state_dict(),
-                    "numpy_rng": _rng_state_json(rng), "torch_rng": torch.get_rng_state(),
-                    "env_rng": _rng_state_json(env.np_random), "history": json.dumps(history),
-                    "snapshots": snapshots, "episode": next_episode, "timing": json.dumps(timing)},
-                   ckpt_path.with_suffix(".tmp"))
-        ckpt_path.with_suffix(".tmp").replace(ckpt_path)
+        atomic_torch_save({"config": json.dumps(cfg.to_dict(), sort_keys=True, default=float),
+                           "policy": policy.state_dict(), "target": target.state_dict(),
+                           "optimizer": optimizer.state_dict(), "buffer": buffer.state_dict(),
+                           "numpy_rng": _rng_state_json(rng), "torch_rng": torch.get_rng_state(),
+                           "env_rng": _rng_state_json(env.np_random), "history": json.dumps(history),
+                           "snapshots": snapshots, "episode": next_episode, "timing": json.dumps(timing),
+                           "route": json.dumps(fingerprint)}, ckpt_path)
 
     from tqdm.auto import tqdm
 
@@ -449,13 +628,15 @@ def train(config: TrainConfig, out_dir=None, *, route: Route | None = None, boun
         r["selection_score"] = float(s)
     best = int(np.argmax(scores))
     selected = eval_rows[best]
-    torch.save(snapshots[best], out / "model.pt")
-    torch.save(policy.state_dict(), out / "last_model.pt")
+    atomic_torch_save(snapshots[best], out / "model.pt")
+    atomic_torch_save(policy.state_dict(), out / "last_model.pt")
     policy.load_state_dict(snapshots[best])
     ev = run_greedy(policy, eval_env)
 
-    (out / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2, default=float))
-    np.savetxt(out / "boundaries.csv", env.nominal_boundaries_m, header="boundary_m", comments="", fmt="%.6f")
+    atomic_write_text(out / "config.json", json.dumps(cfg.to_dict(), indent=2, default=float))
+    bbuf = io.StringIO()
+    np.savetxt(bbuf, env.nominal_boundaries_m, header="boundary_m", comments="", fmt="%.6f")
+    atomic_write_text(out / "boundaries.csv", bbuf.getvalue())
     write_history(out / "history.csv", history)
     summary = {
         "name": cfg.name, "status": "done", "episodes": n_ep, "seed": cfg.seed, "n_segments": env.n_segments,
@@ -467,19 +648,22 @@ def train(config: TrainConfig, out_dir=None, *, route: Route | None = None, boun
         "wall_s": round(wall, 2), "episodes_per_s": round((n_ep - start) / wall, 3) if wall > 0 else None,
         "timing_s": {k: round(v, 3) for k, v in timing.items()},
         "torch_threads": cfg.torch_threads,
+        "route": fingerprint,
+        "files_sha256": {n: _sha256_file(out / n) for n in ("model.pt", "config.json", "boundaries.csv")},
     }
-    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float))
+    atomic_write_text(out / "summary.json", json.dumps(summary, indent=2, default=float))
     if figures:
         write_run_figures(out, route, cfg, env.nominal_boundaries_m, ev, reference_dir)
     return summary
 
 
 def write_history(path: Path, history: list[dict]) -> None:
-    with open(path, "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=HISTORY_FIELDS)
-        w.writeheader()
-        for row in history:
-            w.writerow({k: ("" if isinstance(row[k], float) and math.isnan(row[k]) else row[k]) for k in HISTORY_FIELDS})
+    fh = io.StringIO(newline="")
+    w = csv.DictWriter(fh, fieldnames=HISTORY_FIELDS)
+    w.writeheader()
+    for row in history:
+        w.writerow({k: ("" if isinstance(row[k], float) and math.isnan(row[k]) else row[k]) for k in HISTORY_FIELDS})
+    atomic_write_text(path, fh.getvalue())
 
 
 def read_history(path) -> dict[str, np.ndarray]:
@@ -525,18 +709,67 @@ class TrainedRun:
         return TrainPowerEnv(self.route, self.config.env, self.config.params, boundaries_m=self.boundaries_m)
 
 
+def _read_json(path: Path, what: str):
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path}: line {exc.lineno}, column {exc.colno}: invalid JSON ({exc.msg}); "
+                         f"the {what} is damaged") from None
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"{path}: not UTF-8 text (byte {exc.start}); the {what} is damaged") from None
+
+
 def load_run(run_dir, route: Route | None = None) -> TrainedRun:
-    """Read config.json, boundaries.csv and model.pt (``torch.load(weights_only=True)``)."""
+    """Read config.json, boundaries.csv and model.pt (``torch.load(weights_only=True)``).
+
+    A run with a ``summary.json`` that records its files and route (every run trained since
+    run fingerprints exist) is checked: the model, config and boundaries files must be the ones
+    the run wrote, and the route (rebuilt from the config, or ``route``) must be the one it was
+    trained on; otherwise a ``ValueError`` names what changed.
+    """
     run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise ValueError(f"{run_dir}: not a run folder" + (" (it is a file)" if run_dir.exists() else " (not found)"))
     for name in ("config.json", "boundaries.csv", "model.pt"):
         if not (run_dir / name).exists():
             raise ValueError(f"{run_dir}: missing {name} (not a finished run directory)")
-    cfg = TrainConfig.from_dict(json.loads((run_dir / "config.json").read_text()), source=str(run_dir / "config.json"))
+    cfg_json = _read_json(run_dir / "config.json", "run's configuration")
+    if not isinstance(cfg_json, dict):
+        raise ValueError(f"{run_dir / 'config.json'}: expected a JSON object")
+    cfg = TrainConfig.from_dict(cfg_json, source=str(run_dir / "config.json"))
+    summary = _read_json(run_dir / "summary.json", "run's summary") if (run_dir / "summary.json").exists() else {}
+    recorded = summary.get("files_sha256", {}) if isinstance(summary, dict) else {}
+    for name, sha in recorded.items():
+        if (run_dir / name).exists() and _sha256_file(run_dir / name) != sha:
+            raise ValueError(f"{run_dir / name}: is not the file this run wrote (its sha256 differs from the one "
+                             f"in summary.json); the folder mixes two runs or the file was edited")
     route = route if route is not None else build_config_route(cfg)
-    b = np.loadtxt(run_dir / "boundaries.csv", skiprows=1, ndmin=1)
+    if isinstance(summary, dict) and isinstance(summary.get("route"), dict):
+        changed = route_changes(summary["route"], route)
+        if changed:
+            raise ValueError(f"{run_dir}: the route ({route.raw.source}) differs from the one this run was trained "
+                             f"on: {'; '.join(changed)}; retrain, or restore the route file")
+    try:
+        b = np.loadtxt(run_dir / "boundaries.csv", skiprows=1, ndmin=1)
+    except ValueError as exc:
+        raise ValueError(f"{run_dir / 'boundaries.csv'}: unreadable ({exc})") from None
+    n_seg = summary.get("n_segments") if isinstance(summary, dict) else None
+    if n_seg is not None and b.size - 1 != n_seg:
+        raise ValueError(f"{run_dir / 'boundaries.csv'}: holds {b.size - 1} segments, the model was trained on "
+                         f"{n_seg}")
     env = TrainPowerEnv(route, cfg.env, cfg.params, boundaries_m=b)
     policy = QNetwork(env.obs_dim, env.action_space.n, cfg.hidden, cfg.dropout, dueling=cfg.dueling)
-    policy.load_state_dict(torch.load(run_dir / "model.pt", weights_only=True))
+    try:
+        state = torch.load(run_dir / "model.pt", weights_only=True)
+    except Exception as exc:          # empty, truncated or foreign file: torch raises EOFError, RuntimeError, ...
+        raise ValueError(f"{run_dir / 'model.pt'}: unreadable model file ({type(exc).__name__}: "
+                         f"{' '.join(str(exc).split())[:120]})") from None
+    try:
+        policy.load_state_dict(state)
+    except (RuntimeError, TypeError, AttributeError) as exc:
+        raise ValueError(f"{run_dir / 'model.pt'}: does not fit the run's network ({env.obs_dim} inputs, "
+                         f"{env.action_space.n} actions, {cfg.hidden} hidden): "
+                         f"{' '.join(str(exc).split())[:160]}") from None
     policy.eval()
     return TrainedRun(run_dir, cfg, route, env.nominal_boundaries_m, policy)
 
@@ -587,11 +820,12 @@ def write_recommendation_csv(rec: dict, path) -> Path:
     fields = ["segment", "start_km", "end_km", "power_kw", "speed_end_kmh", "time_end_s", "energy_end_kwh"]
     if rec["rows"] and "optimal_power_kw" in rec["rows"][0]:
         fields.append("optimal_power_kw")
-    with open(path, "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=fields, extrasaction="ignore")
-        w.writeheader()
-        for r in rec["rows"]:
-            w.writerow({k: (round(v, 4) if isinstance(v, float) else v) for k, v in r.items()})
+    fh = io.StringIO(newline="")
+    w = csv.DictWriter(fh, fieldnames=fields, extrasaction="ignore")
+    w.writeheader()
+    for r in rec["rows"]:
+        w.writerow({k: (round(v, 4) if isinstance(v, float) else v) for k, v in r.items()})
+    atomic_write_text(path, fh.getvalue())
     return path
 
 
@@ -621,23 +855,49 @@ def format_recommendation(rec: dict) -> str:
 def _mass_kg(args) -> float | None:
     if getattr(args, "mass_t", None) is None:
         return None
-    if not (args.mass_t > 0):
-        raise ValueError(f"--mass-t must be positive, got {args.mass_t}")
-    return float(args.mass_t) * 1000.0
+    from .physics_cli import check_mass_kg
+
+    return check_mass_kg(float(args.mass_t) * 1000.0, "--mass-t (x 1000 kg)")
+
+
+def apply_overrides(cfg: TrainConfig, args) -> TrainConfig:
+    """``--episodes --seed --route --srtm --t-max --mass-t`` of ``train``/``main`` applied to a config."""
+    from .physics_cli import check_t_max
+
+    changes = {}
+    if getattr(args, "episodes", None) is not None:
+        if args.episodes < 1:
+            raise ValueError(f"--episodes must be a positive integer, got {args.episodes}")
+        changes["episodes"] = args.episodes
+    if getattr(args, "seed", None) is not None:
+        if not (0 <= args.seed < 2 ** 32):
+            raise ValueError(f"--seed must be an integer in [0, 2^32), got {args.seed}")
+        changes["seed"] = args.seed
+    if getattr(args, "route", None) is not None:
+        changes["route"] = str(Path(args.route).resolve())
+    if getattr(args, "srtm", None) is not None:
+        if not Path(args.srtm).is_dir():
+            raise ValueError(f"--srtm {args.srtm}: not a folder")
+        changes["route_srtm_dir"] = str(Path(args.srtm).resolve())
+    if getattr(args, "t_max", None) is not None:
+        changes["env"] = cfg.env.replace(t_max_s=check_t_max(args.t_max))
+    mass = _mass_kg(args)
+    if mass is not None:
+        changes["params"] = cfg.params.replace(mass_kg=mass)
+    return cfg.replace(**changes) if changes else cfg
 
 
 def _cmd_train(args) -> int:
     from .cli import print_json
 
-    cfg = load_config(args.config)
-    changes = {}
-    if args.episodes is not None:
-        changes["episodes"] = args.episodes
-    if args.seed is not None:
-        changes["seed"] = args.seed
-    cfg = cfg.replace(**changes) if changes else cfg
+    if args.resume and args.overwrite:
+        raise ValueError("--resume and --overwrite exclude each other")
+    cfg = apply_overrides(load_config(args.config), args)
+    if cfg.episodes < cfg.eval_every:
+        raise ValueError(f"--episodes {cfg.episodes} gives no evaluation: {args.config} evaluates every "
+                         f"{cfg.eval_every} episodes (eval_every); train at least {cfg.eval_every}")
     out = Path(args.out) if args.out else RUNS_DIR / cfg.name
-    summary = train(cfg, out, resume=args.resume, reference_dir=args.reference)
+    summary = train(cfg, out, resume=args.resume, reference_dir=args.reference, overwrite=args.overwrite)
     if args.json:
         print_json(summary)
     else:
@@ -663,7 +923,16 @@ def _cmd_evaluate(args) -> int:
 def _cmd_recommend(args) -> int:
     from .cli import print_json
 
-    rec = recommend(load_run(args.run_dir), _mass_kg(args), with_optimum=not args.no_optimum)
+    from .physics_cli import check_new_file
+
+    mass = _mass_kg(args)
+    if args.csv:
+        check_new_file(args.csv, args.force, "--csv")
+        target = Path(args.csv).resolve()
+        run_dir = Path(args.run_dir).resolve()
+        if target.parent == run_dir and target.name in RUN_FILES[:-2] + (_LOCK,):
+            raise ValueError(f"--csv {args.csv}: is one of the run's own files; write the table elsewhere")
+    rec = recommend(load_run(args.run_dir), mass, with_optimum=not args.no_optimum)
     if args.csv:
         write_recommendation_csv(rec, args.csv)
     if args.json:
@@ -674,12 +943,18 @@ def _cmd_recommend(args) -> int:
 
 
 def register_cli(subparsers) -> None:
+    from .physics_cli import add_route_args
+
     p = subparsers.add_parser("train", help="train a DQN agent from a TOML experiment config")
     p.add_argument("config", help="configs/*.toml")
     p.add_argument("--episodes", type=int, default=None, help="override the number of episodes")
-    p.add_argument("--seed", type=int, default=None, help="override the seed")
+    p.add_argument("--seed", type=int, default=None, help="override the seed (0 <= seed < 2^32)")
+    add_route_args(p, sigma=False)
+    p.add_argument("--t-max", type=float, default=None, help="override the time target env.t_max_s in s")
+    p.add_argument("--mass-t", type=float, default=None, help="override the nominal train mass in tonnes")
     p.add_argument("--out", default=None, help="run directory (default runs/<name>)")
     p.add_argument("--resume", action="store_true", help="continue from the run directory's checkpoint")
+    p.add_argument("--overwrite", action="store_true", help="replace the run the directory already holds")
     p.add_argument("--reference", default=None, help="run directory whose curves are overlaid")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_train)
@@ -693,7 +968,8 @@ def register_cli(subparsers) -> None:
     p = subparsers.add_parser("recommend", help="per-segment power advice of a trained run, beside the optimum")
     p.add_argument("run_dir")
     p.add_argument("--mass-t", type=float, default=None, help="train mass in tonnes (default nominal)")
-    p.add_argument("--csv", default=None, help="write the table to this CSV file")
+    p.add_argument("--csv", default=None, help="write the table to this CSV file (a new file, or --force)")
+    p.add_argument("--force", action="store_true", help="overwrite an existing --csv file")
     p.add_argument("--no-optimum", action="store_true", help="skip the exact optimum")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_recommend)
