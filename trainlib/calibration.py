@@ -44,6 +44,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -63,6 +64,10 @@ _FALSE_STRINGS = {"false", "0", "no", "f", "n"}
 _EDGE_TOL_M = 1e-3
 _CHUNK_ELEMENTS = 1 << 21          # bound on (batch x steps) per kernel call, memory only
 _MAX_CHAIN_STEPS = 1024            # accumulated mode: steps per kernel call
+
+
+MIN_SCORED_SEGMENTS = 10
+"""Fewest non-braking recording segments a fit accepts (:meth:`Recording.check_usable`)."""
 
 
 def thesis_mu_grid() -> np.ndarray:
@@ -134,15 +139,19 @@ class Recording:
                              f"end of route {route.name!r} ({length:.3f} m)")
 
     def check_usable(self) -> None:
-        """Raise ``ValueError`` unless at least two non-braking segments can be scored (two parameters)."""
+        """Raise ``ValueError`` unless ``MIN_SCORED_SEGMENTS`` (10) non-braking segments can be scored.
+
+        Two parameters need at least two; a handful fits the noise (a 3-point recording lands on the
+        grid's corner), so ten are required.
+        """
         if self.n_segments < 2:
             raise ValueError(f"{self.source}: a recording needs at least two segments (three points) to fit "
                              f"mu and C_d, got {self.n_points} point(s) = {self.n_segments} segment(s)")
         used = int(self.scored_segments.sum())
-        if used < 2:
+        if used < MIN_SCORED_SEGMENTS:
             raise ValueError(f"{self.source}: only {used} of {self.n_segments} segments are free of braking; "
-                             "at least two non-braking segments are needed to fit mu and C_d "
-                             "(braking segments are excluded, thesis 3.3)")
+                             f"at least {MIN_SCORED_SEGMENTS} non-braking segments are needed to fit mu and C_d "
+                             "(braking segments are excluded, thesis 3.3; the recording is too short)")
 
     def to_frame(self):
         import pandas as pd
@@ -507,6 +516,20 @@ class CalibrationResult:
             return float(t["mu"]), float(t["cd"])
         return None
 
+    @property
+    def on_grid_edge(self) -> list[str]:
+        """Parameters whose optimum sits on the first or last value of its grid (the true optimum may lie
+        outside the grid): e.g. ``["mu at the grid maximum 0.005"]``; empty when both are interior."""
+        out = []
+        for name, value, grid in (("mu", self.mu, self.mu_grid), ("cd", self.cd, self.cd_grid)):
+            if grid.size < 3:
+                continue
+            if value == float(grid.min()):
+                out.append(f"{name} at the grid minimum {value:g}")
+            elif value == float(grid.max()):
+                out.append(f"{name} at the grid maximum {value:g}")
+        return out
+
     def summary(self) -> dict:
         out = {"mu": self.mu, "cd": self.cd, "rmse_reset_mps": round(self.rmse_reset_mps, 6),
                "rmse_accumulated_mps": round(self.rmse_accumulated_mps, 6),
@@ -522,6 +545,7 @@ class CalibrationResult:
         t = self.truth()
         if t is not None:
             out["true_mu"], out["true_cd"] = t
+        out["on_grid_edge"] = self.on_grid_edge
         return out
 
     def to_dict(self) -> dict:
@@ -875,22 +899,35 @@ def synthesize_recording(route, mu: float, cd: float, *, seed: int = 0, noise_mp
 def register_cli(subparsers) -> None:
     p = subparsers.add_parser("calibrate", help="fit mu and C_d to a recorded trip by the thesis grid search",
                               description=__doc__.splitlines()[0])
+    from .physics_cli import add_route_args
+
     p.add_argument("--recording", default=None, help=f"recording CSV (default {DEFAULT_RECORDING})")
-    p.add_argument("--route", default=None, help="route file or folder (default: the default route)")
+    add_route_args(p, sigma=False)
     p.add_argument("--criterion", choices=("reset", "accumulated"), default="reset",
                    help="error that picks the optimum (default: reset, the thesis's Eq. 18)")
     p.add_argument("--refine", action="store_true", help="continue from the grid optimum with scipy")
     p.add_argument("--save", default=None, help="write the result with both error surfaces as JSON")
     p.add_argument("--figures", action="store_true", help="write figures/calibration_*.png")
+    p.add_argument("--force", action="store_true", help="overwrite an existing --save file or figures")
     p.add_argument("--json", action="store_true", help="print JSON")
     p.set_defaults(func=_cli)
 
 
 def _cli(args) -> int:
     from .cli import print_json
+    from .physics_cli import check_new_file
     from .route import default_route, load_route
 
-    route = default_route() if args.route is None else load_route(args.route)
+    if args.save:
+        check_new_file(args.save, args.force, "--save")
+    if args.figures:
+        from .plots import FIGURES_DIR
+
+        for name in ("calibration_surface.png", "calibration_reset.png", "calibration_accumulated.png"):
+            check_new_file(FIGURES_DIR / name, args.force, "--figures")
+    if args.srtm is not None and not Path(args.srtm).is_dir():
+        raise ValueError(f"--srtm {args.srtm}: not a folder")
+    route = default_route() if args.route is None and args.srtm is None else load_route(args.route, srtm_dir=args.srtm)
     rec = load_recording(args.recording, route=route)
     res = grid_search(route, rec, criterion=args.criterion)
     out = res.summary()
@@ -909,4 +946,7 @@ def _cli(args) -> int:
     else:
         for k, v in out.items():
             print(f"{k}: {v}")
+    if res.on_grid_edge:
+        print(f"warning: the best fit lies on the grid's edge ({'; '.join(res.on_grid_edge)}); the true value may "
+              f"lie outside the grid, or the recording cannot pin it", file=sys.stderr)
     return 0

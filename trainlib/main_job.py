@@ -10,6 +10,12 @@ configs/final.toml`` trains the thesis's own final experiment) into ``runs/main/
   constant-800 kW trip (thesis 3.11), the lowest constant power that is on time, and the exact
   optimum (:mod:`trainlib.optimal`) for the same segmentation and mass;
 * ``figures/main_trip.png`` and ``figures/main_loss_reward.png`` (copies of the run's figures).
+
+A folder that already holds a run is refused unless ``--resume`` (continue its checkpoint, e.g.
+after ``make run`` was killed; a folder without a checkpoint starts fresh) or ``--overwrite``.
+``--from-run RUN`` trains nothing and leaves RUN untouched: the comparison goes to ``--out``
+(default ``runs/main_from_<RUN name>``) and the figures to its ``figures/`` unless ``--figures`` is
+given, so the tracked ``figures/main_*.png`` are only rewritten by a training run or when asked.
 """
 from __future__ import annotations
 
@@ -19,8 +25,8 @@ import sys
 import time
 from pathlib import Path
 
-from .training import CONFIG_DIR, RUNS_DIR, format_recommendation, load_config, load_run, recommend, train, \
-    write_recommendation_csv, write_run_figures
+from .training import CONFIG_DIR, RUNS_DIR, atomic_write_text, format_recommendation, load_config, load_run, \
+    recommend, train, write_recommendation_csv, write_run_figures
 
 FINAL_CONFIG = CONFIG_DIR / "final_shielded.toml"
 
@@ -96,27 +102,48 @@ def recommend_with_optimum(run, mass_kg=None) -> dict:
 
 
 def main_job(episodes: int | None = None, out_dir=None, figures_dir=None, seed: int | None = None,
-             from_run=None, config=None) -> dict:
-    """Train (or, with ``from_run``, reuse a finished run directory of the final config) and compare."""
+             from_run=None, config=None, resume: bool = False, overwrite: bool = False) -> dict:
+    """Train (or, with ``from_run``, reuse a finished run directory of the final config) and compare.
+
+    ``resume``: continue the checkpoint in the run folder (start fresh if it holds no run);
+    ``overwrite``: replace the run it holds.  Without either, a folder holding a run is refused.
+    """
     from .plots import FIGURES_DIR
 
+    if resume and overwrite:
+        raise ValueError("--resume and --overwrite exclude each other")
     config_path = Path(config) if config is not None else FINAL_CONFIG
     cfg = load_config(config_path)
     changes = {k: v for k, v in (("episodes", episodes), ("seed", seed)) if v is not None}
     cfg = cfg.replace(name="main", **changes)
-    out = Path(out_dir) if out_dir else RUNS_DIR / "main"
-    figs = Path(figures_dir) if figures_dir else FIGURES_DIR
     t0 = time.perf_counter()
     if from_run is not None:
-        out = Path(from_run)
-        summary = json.loads((out / "summary.json").read_text()) if (out / "summary.json").exists() else None
+        run_dir = Path(from_run)
+        if not run_dir.is_dir():
+            raise ValueError(f"--from-run {run_dir}: not a run folder")
+        summary = json.loads((run_dir / "summary.json").read_text()) if (run_dir / "summary.json").exists() else None
         if summary is None:
-            raise ValueError(f"{out}: missing summary.json (not a finished run directory)")
-        print(f"main: reusing the finished run {out}", file=sys.stderr)
+            raise ValueError(f"{run_dir}: missing summary.json (not a finished run directory)")
+        out = Path(out_dir) if out_dir else RUNS_DIR / f"main_from_{run_dir.resolve().name}"
+        if out.resolve() == run_dir.resolve():
+            raise ValueError(f"--out {out}: is the reused run itself; --from-run never writes into the run")
+        if out.exists() and not out.is_dir():
+            raise ValueError(f"--out {out}: exists and is not a folder")
+        old = [n for n in ("comparison.json", "recommendation.csv") if (out / n).exists()]
+        if old and not overwrite:
+            raise ValueError(f"--out {out}: already holds {', '.join(old)}; pass --overwrite to replace them")
+        out.mkdir(parents=True, exist_ok=True)
+        figs = Path(figures_dir) if figures_dir else out / "figures"
+        print(f"main: reusing the finished run {run_dir}; writing into {out}", file=sys.stderr)
+        run = load_run(run_dir)
     else:
-        print(f"main: training {cfg.episodes} episodes of {config_path.name} into {out}", file=sys.stderr)
-        summary = train(cfg, out)
-    run = load_run(out)
+        out = Path(out_dir) if out_dir else RUNS_DIR / "main"
+        figs = Path(figures_dir) if figures_dir else FIGURES_DIR
+        go_on = resume and (out / "checkpoint.pt").exists()
+        print(f"main: {'resuming' if go_on else 'training'} {cfg.episodes} episodes of {config_path.name} "
+              f"into {out}", file=sys.stderr)
+        summary = train(cfg, out, resume=go_on, overwrite=overwrite)
+        run = load_run(out)
     print("main: exact optimum and baselines ...", file=sys.stderr)
     rec = recommend_with_optimum(run)
     write_recommendation_csv(rec, out / "recommendation.csv")
@@ -124,8 +151,10 @@ def main_job(episodes: int | None = None, out_dir=None, figures_dir=None, seed: 
     cmp["training"] = {k: summary[k] for k in ("episodes", "selected_episode", "selected_eval_reward", "wall_s",
                                                "episodes_per_s", "n_segments")}
     cmp["wall_s"] = round(time.perf_counter() - t0, 1)
-    (out / "comparison.json").write_text(json.dumps(cmp, indent=2, default=float))
+    atomic_write_text(out / "comparison.json", json.dumps(cmp, indent=2, default=float))
     figs.mkdir(parents=True, exist_ok=True)
+    if from_run is not None and (run.path / "history.csv").exists():   # the learning curves of the reused run
+        shutil.copyfile(run.path / "history.csv", out / "history.csv")
     write_run_figures(out, run.route, run.config, run.boundaries_m, {"levels_kw": [r["power_kw"] for r in rec["rows"]]})
     shutil.copyfile(out / "figures" / "trip.png", figs / "main_trip.png")
     shutil.copyfile(out / "figures" / "loss_reward.png", figs / "main_loss_reward.png")
@@ -138,7 +167,7 @@ def _cmd_main(args) -> int:
     from .cli import print_json
 
     cmp = main_job(args.episodes, args.out, figures_dir=args.figures, seed=args.seed, from_run=args.from_run,
-                   config=args.config)
+                   config=args.config, resume=args.resume, overwrite=args.overwrite)
     if args.json:
         print_json(cmp)
     else:
@@ -165,6 +194,9 @@ def register_cli(subparsers) -> None:
     p.add_argument("--config", default=None, help="experiment file (default configs/final_shielded.toml)")
     p.add_argument("--out", default=None, help="run directory (default runs/main)")
     p.add_argument("--figures", default=None, help="figure folder (default figures/)")
-    p.add_argument("--from-run", default=None, help="skip training: compare this finished run directory")
+    p.add_argument("--from-run", default=None, help="skip training: compare this finished run directory "
+                   "(read only; output into --out, default runs/main_from_<name>)")
+    p.add_argument("--resume", action="store_true", help="continue the run folder's checkpoint (after a kill)")
+    p.add_argument("--overwrite", action="store_true", help="replace the run the folder already holds")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_main)
