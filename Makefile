@@ -5,7 +5,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 EPISODES ?=
 
-.PHONY: run test bench lab notebooks clean
+.PHONY: run test bench lab notebooks git-filter clean
 
 $(PY):
 	@test -n "$(PYTHON)" || { echo "need python3.11 on PATH"; exit 1; }
@@ -25,10 +25,22 @@ test: $(STAMP)
 bench: $(STAMP)
 	$(PY) bench/physics.py
 
-lab: $(STAMP)
-	$(VENV)/bin/jupyter lab notebooks/
+# JupyterLab refuses to run as root without --allow-root (the usual case in containers).
+# Git's nbstripout filter (.gitattributes) strips the outputs a JupyterLab session saves into the
+# .ipynb files whenever they are added, so they never reach a commit; after each save the hook
+# refreshes git's index entry of a notebook whose only change is outputs, so `git status` stays clean.
+NBSTRIP_KEYS := metadata.language_info metadata.papermill cell.metadata.papermill cell.metadata.trusted
+git-filter: $(STAMP)
+	@if git rev-parse --git-dir >/dev/null 2>&1; then \
+	  git config filter.nbstripout.clean '"$(abspath $(PY))" -m nbstripout --extra-keys "$(NBSTRIP_KEYS)"' && \
+	  git config filter.nbstripout.smudge cat && \
+	  git config diff.ipynb.textconv '"$(abspath $(PY))" -m nbstripout -t --extra-keys "$(NBSTRIP_KEYS)"'; fi
 
-notebooks: $(STAMP)
+lab: git-filter
+	$(VENV)/bin/jupyter lab $(if $(filter 0,$(shell id -u)),--allow-root,) \
+	  --FileContentsManager.post_save_hook=trainlib.notebooks.lab_post_save notebooks/
+
+notebooks: git-filter
 	$(PY) -m trainlib notebooks --full
 
 clean:

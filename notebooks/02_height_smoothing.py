@@ -2,11 +2,11 @@
 # jupyter:
 #   jupytext:
 #     formats: ipynb,py:percent
+#     notebook_metadata_filter: -jupytext.text_representation.jupytext_version
 #     text_representation:
 #       extension: .py
 #       format_name: percent
 #       format_version: '1.3'
-#       jupytext_version: 1.19.7
 #   kernelspec:
 #     display_name: Python 3 (ipykernel)
 #     language: python
@@ -27,7 +27,7 @@
 
 # %% tags=["parameters"]
 fast = True          # True: fewer sigmas; False: 200..1500 m in 100 m steps
-figures_dir = None   # None: the repository's figures/
+figures_dir = None   # None: notebooks/_executed/figures/ (ignored); make notebooks writes figures/
 route_path = None    # None: the default route
 sigmas_m = None      # None: the thesis's range 200..1500 m
 
@@ -53,7 +53,7 @@ for s, r, d in zip(study["sigma_m"], study["roughness_m"], study["deviation_m"])
 # %%
 shown = [r for r in study["routes"] if r.sigma_m in (200, 500, 1000, 1500)] or study["routes"]
 fig = plot_smoothing(raw, shown)
-nb.save_figure(fig, "02_height_smoothing.png", figures_dir)
+nb.save_figure(fig, "02_height_smoothing.png", figures_dir);
 
 # %% [markdown]
 # ## Roughness against fidelity
@@ -68,26 +68,28 @@ ax2.plot(study["sigma_m"], study["deviation_m"], "s--", color="tab:red", label="
 ax2.set_ylabel("RMS deviation from the points, m", color="tab:red")
 ax.axvline(1000, color="0.5", lw=0.8)
 ax.set_title("Smoothing trade-off")
-nb.save_figure(fig2, "02_smoothing_tradeoff.png", figures_dir)
+nb.save_figure(fig2, "02_smoothing_tradeoff.png", figures_dir);
 
 # %% [markdown]
 # ## Try it: a slider for sigma
-# In JupyterLab, move the slider to redraw the profile (headless runs only create the widget).
+# The figure below shows sigma = 1000 m.  Run the cell to get the slider (it needs a live
+# kernel); moving it redraws the profile in place.
 
 # %%
 import ipywidgets as widgets
 
 
-def _redraw(sigma_m=1000):
+def _draw(sigma_m):
     one = smoothing_study(raw, [sigma_m])
     f = plot_smoothing(raw, one["routes"])
     f.axes[0].set_title(f"sigma = {sigma_m} m: roughness {one['roughness_m'][0]:.4f} m, "
                         f"deviation {one['deviation_m'][0]:.2f} m")
-    plt.show()
+    return f
 
 
-slider = widgets.interactive(_redraw, sigma_m=widgets.IntSlider(value=1000, min=100, max=3000, step=100))
-nb.show(slider)
+sigma_slider = widgets.IntSlider(value=1000, min=100, max=3000, step=100, description="sigma, m",
+                                 style={"description_width": "initial"}, layout=widgets.Layout(width="640px"))
+nb.slider_figure(_draw, sigma_slider);
 
 # %%
 i1000 = study["sigma_m"].index(1000.0) if 1000.0 in study["sigma_m"] else None

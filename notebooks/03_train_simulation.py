@@ -2,6 +2,11 @@
 # jupyter:
 #   jupytext:
 #     formats: ipynb,py:percent
+#     notebook_metadata_filter: -jupytext.text_representation.jupytext_version
+#     text_representation:
+#       extension: .py
+#       format_name: percent
+#       format_version: '1.3'
 #   kernelspec:
 #     display_name: Python 3 (ipykernel)
 #     language: python
@@ -19,14 +24,12 @@
 
 # %% tags=["parameters"]
 fast = True          # the simulation is fast either way; kept for a uniform interface
-figures_dir = None   # None: the repository's figures/
+figures_dir = None   # None: notebooks/_executed/figures/ (ignored); make notebooks writes figures/
 route_path = None    # None: the default route
 power_kw = 800.0     # the reference trip's constant power
 t_max_s = 15000.0    # time target
 
 # %%
-import matplotlib.pyplot as plt
-
 import trainlib
 from trainlib import baselines
 from trainlib import notebooks as nb
@@ -49,7 +52,7 @@ print(f"arrival {trip.arrival_s:.0f} s (thesis {THESIS['arrival_s']:.0f} s), "
 
 # %%
 fig = plot_trip(trip, route, title=f"Constant {power_kw:.0f} kW (thesis Fig. 14)")
-nb.save_figure(fig, "03_train_simulation.png", figures_dir)
+nb.save_figure(fig, "03_train_simulation.png", figures_dir);
 
 # %% [markdown]
 # ## Every power level
@@ -64,20 +67,22 @@ for s in levels:
 
 # %% [markdown]
 # ## Try it: a slider for the power level
+# The figure below shows 800 kW.  Run the cell to get the slider (it needs a live kernel);
+# moving it redraws the trip in place.
 
 # %%
 import ipywidgets as widgets
 
 
-def _redraw(power_kw=800.0):
+def _draw(power_kw):
     t = simulate_trip(route, power_kw * 1000.0, params, t_max_s=t_max_s)
-    plot_trip(t, route, title=f"Constant {power_kw:.0f} kW: {t.arrival_s:.0f} s, {t.energy_kwh:.1f} kWh")
-    plt.show()
+    return plot_trip(t, route, title=f"Constant {power_kw:.0f} kW: {t.arrival_s:.0f} s, {t.energy_kwh:.1f} kWh")
 
 
-slider = widgets.interactive(_redraw, power_kw=widgets.SelectionSlider(options=list(params.power_levels_kw),
-                                                                       value=800.0))
-nb.show(slider)
+power_slider = widgets.SelectionSlider(options=[(f"{p:.0f} kW", float(p)) for p in params.power_levels_kw],
+                                       value=800.0, description="power", style={"description_width": "initial"},
+                                       layout=widgets.Layout(width="480px"))
+nb.slider_figure(_draw, power_slider);
 
 # %%
 numbers = {

@@ -2,6 +2,11 @@
 # jupyter:
 #   jupytext:
 #     formats: ipynb,py:percent
+#     notebook_metadata_filter: -jupytext.text_representation.jupytext_version
+#     text_representation:
+#       extension: .py
+#       format_name: percent
+#       format_version: '1.3'
 #   kernelspec:
 #     display_name: Python 3 (ipykernel)
 #     language: python
@@ -24,7 +29,7 @@
 
 # %% tags=["parameters"]
 fast = True          # True: every other C_d value, no continuous refinement
-figures_dir = None   # None: the repository's figures/
+figures_dir = None   # None: notebooks/_executed/figures/ (ignored); make notebooks writes figures/
 mu_grid = None       # None: the thesis grid 0.001..0.005 step 0.00025
 cd_grid = None       # None: the thesis grid 0.1..1.5 step 0.05 (step 0.1 when fast)
 
@@ -61,14 +66,14 @@ print(f"true:                     mu = {true_mu:.5f}, C_d = {true_cd:.2f}")
 
 # %%
 fig = plot_error_surface(result)
-nb.save_figure(fig, "04_error_surface.png", figures_dir)
+nb.save_figure(fig, "04_error_surface.png", figures_dir);
 
 # %% [markdown]
 # ## Fig. 15: reset at every segment
 
 # %%
 fig = plot_speed_comparison(route, recording, result.mu, result.cd, "reset", result.params)
-nb.save_figure(fig, "04_speed_reset.png", figures_dir)
+nb.save_figure(fig, "04_speed_reset.png", figures_dir);
 
 # %% [markdown]
 # ## Fig. 16: errors accumulate
@@ -77,7 +82,7 @@ nb.save_figure(fig, "04_speed_reset.png", figures_dir)
 
 # %%
 fig = plot_speed_comparison(route, recording, result.mu, result.cd, "accumulated", result.params)
-nb.save_figure(fig, "04_speed_accumulated.png", figures_dir)
+nb.save_figure(fig, "04_speed_accumulated.png", figures_dir);
 
 # %% [markdown]
 # ## How well is each parameter determined?

@@ -2,6 +2,11 @@
 # jupyter:
 #   jupytext:
 #     formats: ipynb,py:percent
+#     notebook_metadata_filter: -jupytext.text_representation.jupytext_version
+#     text_representation:
+#       extension: .py
+#       format_name: percent
+#       format_version: '1.3'
 #   kernelspec:
 #     display_name: Python 3 (ipykernel)
 #     language: python
@@ -26,7 +31,7 @@
 
 # %% tags=["parameters"]
 fast = True            # segmentation is fast either way; kept for a uniform interface
-figures_dir = None     # None: the repository's figures/
+figures_dir = None     # None: notebooks/_executed/figures/ (ignored); make notebooks writes figures/
 slope_thresh = 0.002   # h'_thresh
 max_length_m = 6000.0  # Delta S_max
 thresholds = None      # h'_thresh values for the count curve (None: 0.0005 .. 0.004)
@@ -82,7 +87,7 @@ ax2 = ax.twinx()
 ax2.step(route.x_m[:-1] / 1000, route.step_speed_limit_mps * 3.6, where="post", color="tab:orange", lw=0.8)
 ax2.set_ylabel("speed limit, km/h", color="tab:orange")
 ax.set_xlabel("distance, km")
-nb.save_figure(fig17, "05_fig17_speed_boundaries.png", figures_dir)
+nb.save_figure(fig17, "05_fig17_speed_boundaries.png", figures_dir);
 
 # %%
 fig18, (ax, axs) = plt.subplots(2, 1, figsize=(11, 5.5), sharex=True)
@@ -99,14 +104,14 @@ axs.plot(x_c[d_c < 0] / 1000, np.full((d_c < 0).sum(), -slope_thresh), "v", colo
 axs.set_ylabel("slope")
 axs.set_xlabel("distance, km")
 axs.legend(fontsize=8, ncol=3)
-nb.save_figure(fig18, "05_fig18_slope_boundaries.png", figures_dir)
+nb.save_figure(fig18, "05_fig18_slope_boundaries.png", figures_dir);
 
 # %%
 fig19, ax = plt.subplots(figsize=(11, 3.5))
 _profile(ax, f"Combined segmentation with length refinement (thesis Fig. 19): {combined.n_segments} segments")
 _dots(ax, combined)
 ax.set_xlabel("distance, km")
-nb.save_figure(fig19, "05_fig19_combined.png", figures_dir)
+nb.save_figure(fig19, "05_fig19_combined.png", figures_dir);
 
 # %% [markdown]
 # ## How the slope threshold sets the count
@@ -122,22 +127,26 @@ for h, a, b in zip(*curve.values()):
 
 # %% [markdown]
 # ## Try it: a slider for h'_thresh
+# The figure below shows h'_thresh = 0.002.  Run the cell to get the slider (it needs a live
+# kernel); moving it redraws the combined segmentation in place.
 
 # %%
 import ipywidgets as widgets
 
 
-def _redraw(slope_thresh=0.002):
+def _draw(slope_thresh):
     seg = sg.segment(route, "combined", slope_thresh=slope_thresh, max_length_m=max_length_m)
     f, a = plt.subplots(figsize=(11, 3.5))
     _profile(a, f"h'_thresh = {slope_thresh:.4f}: {seg.n_segments} segments {seg.counts()}")
     _dots(a, seg)
-    plt.show()
+    a.set_xlabel("distance, km")
+    return f
 
 
-slider = widgets.interactive(_redraw, slope_thresh=widgets.FloatSlider(value=0.002, min=0.0005, max=0.006,
-                                                                       step=0.0005, readout_format=".4f"))
-nb.show(slider)
+thresh_slider = widgets.FloatSlider(value=0.002, min=0.0005, max=0.006, step=0.0005, readout_format=".4f",
+                                    description="slope threshold h'_thresh", style={"description_width": "initial"},
+                                    layout=widgets.Layout(width="640px"))
+nb.slider_figure(_draw, thresh_slider);
 
 # %%
 noisy = combined.with_noise(np.random.default_rng(0), 5.0)

@@ -2,6 +2,11 @@
 # jupyter:
 #   jupytext:
 #     formats: ipynb,py:percent
+#     notebook_metadata_filter: -jupytext.text_representation.jupytext_version
+#     text_representation:
+#       extension: .py
+#       format_name: percent
+#       format_version: '1.3'
 #   kernelspec:
 #     display_name: Python 3 (ipykernel)
 #     language: python
@@ -28,7 +33,7 @@
 
 # %% tags=["parameters"]
 fast = True          # the rollouts are fast either way; kept for a uniform interface
-figures_dir = None   # None: the repository's figures/
+figures_dir = None   # None: notebooks/_executed/figures/ (ignored); make notebooks writes figures/
 t_max_s = 15000.0    # time target
 
 # %%
@@ -89,7 +94,7 @@ for ax, reward in zip(axes, ("punctual", "energy")):
     ax.set_title(f"{reward} reward (Eq. 33)")
     ax.legend(fontsize=8, loc="lower right")
 fig.tight_layout()
-nb.save_figure(fig, "06_reward_terms.png", figures_dir)
+nb.save_figure(fig, "06_reward_terms.png", figures_dir);
 
 # %%
 numbers = {

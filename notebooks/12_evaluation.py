@@ -2,6 +2,11 @@
 # jupyter:
 #   jupytext:
 #     formats: ipynb,py:percent
+#     notebook_metadata_filter: -jupytext.text_representation.jupytext_version
+#     text_representation:
+#       extension: .py
+#       format_name: percent
+#       format_version: '1.3'
 #   kernelspec:
 #     display_name: Python 3 (ipykernel)
 #     language: python
@@ -25,7 +30,7 @@
 
 # %% tags=["parameters"]
 fast = True          # True: 60 training episodes, 3 curve points, optimum at the nominal mass only
-figures_dir = None   # None: the repository's figures/
+figures_dir = None   # None: notebooks/_executed/figures/ (ignored); make notebooks writes figures/
 runs_dir = None      # None: runs/notebooks[_fast]/ (ignored by git)
 episodes = None      # override the final model's episodes (config: 5000)
 eval_every = None    # override the evaluation period
@@ -86,7 +91,7 @@ ax_v.set_ylabel("speed, km/h")
 ax_v.set_xlabel("distance, km")
 ax_p.legend(fontsize=8)
 fig.tight_layout()
-nb.save_figure(fig, "12_model_vs_optimum.png", figures_dir)
+nb.save_figure(fig, "12_model_vs_optimum.png", figures_dir);
 
 # %% [markdown]
 # ## Energy against arrival time
@@ -110,7 +115,7 @@ ax.axvline(t_max, color="tab:red", lw=0.8, label="t_max")
 ax.set_xlabel("arrival, s")
 ax.set_ylabel("energy, kWh")
 ax.legend(fontsize=8)
-nb.save_figure(fig, "12_energy_time_curve.png", figures_dir)
+nb.save_figure(fig, "12_energy_time_curve.png", figures_dir);
 
 # %% [markdown]
 # ## Other train masses

@@ -2,6 +2,11 @@
 # jupyter:
 #   jupytext:
 #     formats: ipynb,py:percent
+#     notebook_metadata_filter: -jupytext.text_representation.jupytext_version
+#     text_representation:
+#       extension: .py
+#       format_name: percent
+#       format_version: '1.3'
 #   kernelspec:
 #     display_name: Python 3 (ipykernel)
 #     language: python
@@ -22,7 +27,7 @@
 
 # %% tags=["parameters"]
 fast = True          # True: one track, 100 training episodes; False: three tracks, the config's 5000
-figures_dir = None   # None: the repository's figures/
+figures_dir = None   # None: notebooks/_executed/figures/ (ignored); make notebooks writes figures/
 runs_dir = None      # None: runs/notebooks[_fast]/ (ignored by git)
 tracks = None        # None: CH_StGallen_Wil (fast) or CH_StGallen_Wil, CH_Fribourg_Bern, 00_reference
 episodes = None      # override the agent's episodes

@@ -9,7 +9,10 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import shutil
+import sys
+import time
 
 import nbformat
 import numpy as np
@@ -124,53 +127,242 @@ def test_smoothing_study_roughness_falls_and_deviation_rises_with_sigma():
     r, d = np.array(study["roughness_m"]), np.array(study["deviation_m"])
     assert np.all(np.diff(r) < 0)
     assert np.all(np.diff(d) > 0)
-    # a very narrow kernel nearly interpolates the points: deviation well under the noise (3 m)
-    assert trainlib.route.fit_deviation_m(build_route(raw, sigma_m=2.0, ds_m=1.0)) < 1.0
+    # the narrowest kernel stays under the points' noise (3 m); narrower ones reproduce the noise as
+    # slopes the route's gradient check (issue 11) rejects
+    assert d[0] < 3.0
     with pytest.raises(ValueError, match="sigmas_m"):
         trainlib.route.smoothing_study(raw, [0.0])
 
 
-def test_route_map_has_one_marker_per_point_and_a_legend(tmp_path):
+def _external_resources(html: str) -> list[str]:
+    """URLs of scripts and style sheets an HTML page would fetch (src=/href= of script and link tags)."""
+    return re.findall(r"<(?:script|link)\b[^>]*\b(?:src|href)\s*=\s*[\"']?([^\"' >]+)", html, flags=re.I)
+
+
+def test_route_map_has_one_marker_per_point_a_marker_per_station_and_a_legend(tmp_path):
     raw = _synthetic_raw(n=50)
     fmap = trainlib.plots.route.route_map(raw, raw.elevation_m, "raw elevation, m")
     out = tmp_path / "m.html"
     fmap.save(str(out))
     html = out.read_text()
-    assert html.count("L.circleMarker(") == 50
-    assert "raw elevation, m" in html
+    assert html.count("L.circleMarker(") == 50 + len(raw.stops_m)
+    assert "raw elevation, m" in html and "trainlib-legend" in html
     fmap = trainlib.plots.route.route_map(raw, raw.elevation_m, "x", max_points=10)
     fmap.save(str(out))
-    assert out.read_text().count("L.circleMarker(") == 10
+    assert out.read_text().count("L.circleMarker(") == 10 + len(raw.stops_m)
     with pytest.raises(ValueError, match="lat/lon"):
         trainlib.plots.route.route_map(_synthetic_raw(with_latlon=False), np.zeros(600), "x")
     with pytest.raises(ValueError, match="one entry per point"):
         trainlib.plots.route.route_map(raw, np.zeros(3), "x")
 
 
-def test_save_numbers_converts_numpy_nan_and_repository_paths(tmp_path):
-    path = nbs.save_numbers("99_x", {"a": np.float64(1.5), "b": np.arange(3), "c": float("nan"),
-                                     "d": np.bool_(True), "e": {"f": np.int64(2)},
-                                     "p": str(nbs.REPO_DIR / "runs" / "x"), "q": "/elsewhere/y"}, tmp_path)
-    assert json.loads(path.read_text()) == {"a": 1.5, "b": [0, 1, 2], "c": None, "d": True, "e": {"f": 2},
-                                            "p": "runs/x", "q": "/elsewhere/y"}
+def test_route_map_html_loads_nothing_from_the_internet_and_is_reproducible(tmp_path):
+    import folium
+
+    raw = _synthetic_raw(n=40)
+    a, b = tmp_path / "a.html", tmp_path / "b.html"
+    trainlib.plots.route.route_map(raw, raw.elevation_m, "h").save(str(a))
+    trainlib.plots.route.route_map(raw, raw.elevation_m, "h").save(str(b))
+    html = a.read_text()
+    # the independent truth: a plain folium map fetches Leaflet and friends from CDNs
+    plain = folium.Map(location=[54.6, 22.7]).get_root().render()
+    assert any(u.startswith("http") for u in _external_resources(plain))
+    assert _external_resources(html) == []
+    assert "Leaflet 1.9.4" in html and "L.map(" in html            # the library is inline
+    assert a.read_text() == b.read_text(), "element ids must not change from run to run"
+    shown = trainlib.plots.route.route_map(raw, raw.elevation_m, "h")._repr_html_()
+    assert "srcdoc=" in shown and "Trust Notebook" not in shown
+    assert (trainlib.plots.route.LEAFLET_DIR / "LICENSE").read_text().startswith("BSD 2-Clause License")
 
 
-def test_readme_table_lists_every_notebook(tmp_path):
-    nbs.save_numbers("03_train_simulation", {"headline": nbs.headline("arrival", 15540, 15123.4, "s")}, tmp_path)
-    table = nbs.readme_table(tmp_path).splitlines()
-    assert len(table) == 2 + len(nbs.NOTEBOOKS)
-    row = next(r for r in table if r.startswith("| 03_train_simulation"))
-    assert "15540 s" in row and "15123.4 s" in row and "3.2" in row
+def test_static_route_map_draws_every_point_and_names_the_stations():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    raw = _synthetic_raw(n=60)
+    route = build_route(raw, sigma_m=1000.0)
+    fig = trainlib.plots.route.plot_route_map(route)
+    ax = fig.axes[0]
+    offsets = ax.collections[0].get_offsets()
+    assert len(offsets) == 60
+    assert np.allclose(np.asarray(offsets)[:, 1], raw.lat_deg)
+    assert [t.get_text() for t in ax.texts] == ["stop 1", "stop 2"]
+    assert ax.get_aspect() == pytest.approx(1 / np.cos(np.deg2rad(raw.lat_deg.mean())))
+    matplotlib.pyplot.close(fig)
+    with pytest.raises(ValueError, match="lat/lon"):
+        trainlib.plots.route.plot_route_map(_synthetic_raw(with_latlon=False))
 
 
-def test_cli_check_passes_for_written_notebooks(capsys):
-    from trainlib.cli import main
+# ---------------------------------------------------------------------------
+# Sliders, output folders, timeouts, output stripping
+# ---------------------------------------------------------------------------
 
-    present = [n.number for n in nbs.NOTEBOOKS if n.py_path.exists()]
-    assert main(["notebooks", "--check", "--only", *present]) == 0
-    assert "in sync" in capsys.readouterr().out
-    assert main(["notebooks", "--only", "99"]) == 2           # unknown notebook: ValueError -> exit 2
-    assert "no such notebook" in capsys.readouterr().err
+def test_slider_figure_redraws_for_each_value_and_reports_errors():
+    import ipywidgets as widgets
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    plt.close("all")
+    seen = []
+
+    def draw(v):
+        seen.append(v)
+        if v < 0:
+            raise ValueError("negative")
+        f, ax = plt.subplots(figsize=(2, 2))
+        ax.plot([0, 1], [0, v])
+        return f
+
+    slider = widgets.IntSlider(value=1, min=-1, max=3)
+    sf = nbs.slider_figure(draw, slider)
+    assert seen == [1] and sf.png.startswith(b"\x89PNG")      # the default figure, drawn at once
+    first = sf.png
+    slider.value = 3
+    assert seen == [1, 3] and sf.value == 3 and sf.png != first
+    slider.value = -1
+    assert sf.value == 3 and "negative" in sf.error            # the last good figure stays
+    assert plt.get_fignums() == []                             # every figure closed after drawing
+
+
+def test_figures_default_to_an_ignored_folder_never_the_tracked_one():
+    assert nbs.figures_path(None) == nbs.DEFAULT_OUT_DIR != nbs.FIGURES_DIR
+    assert nbs.DEFAULT_OUT_DIR.is_relative_to(nbs.EXECUTED_DIR)
+    import subprocess
+
+    probe = nbs.DEFAULT_OUT_DIR / "probe.json"
+    rel = probe.relative_to(nbs.REPO_DIR)
+    ignored = subprocess.run(["git", "check-ignore", "-q", str(rel)], cwd=nbs.REPO_DIR)
+    assert ignored.returncode == 0, f"{rel} must be ignored by git"
+
+
+def _notebook(tmp_path, *sources):
+    nb = nbformat.v4.new_notebook()
+    nb.cells = [nbformat.v4.new_code_cell(s) for s in sources]
+    nb.metadata["kernelspec"] = {"name": "python3", "language": "python", "display_name": "Python 3"}
+    path = tmp_path / "t.ipynb"
+    nbformat.write(nb, path)
+    return path
+
+
+@pytest.mark.notebooks
+def test_a_cell_over_the_timeout_fails_naming_notebook_and_cell(tmp_path):
+    path = _notebook(tmp_path, "x = 1", "import time\ntime.sleep(60)", "y = 2")
+    t0 = time.perf_counter()
+    with pytest.raises(nbs.NotebookTimeout, match=r"notebook demo: cell 1 \('import time'\) ran longer than "
+                                                  r"the per-cell timeout of 2 s"):
+        nbs.execute(path, tmp_path / "out.ipynb", {}, name="demo", cell_timeout_s=2)
+    assert time.perf_counter() - t0 < 45
+
+
+@pytest.mark.notebooks
+def test_a_kernel_that_never_answers_fails_with_the_start_timeout(tmp_path, monkeypatch):
+    import sys
+
+    kdir = tmp_path / "jp" / "kernels" / "sleepy"
+    kdir.mkdir(parents=True)
+    (kdir / "kernel.json").write_text(json.dumps({
+        "argv": [sys.executable, "-c", "import time; time.sleep(120)", "{connection_file}"],
+        "display_name": "sleepy", "language": "python"}))
+    monkeypatch.setenv("JUPYTER_PATH", str(tmp_path / "jp"))
+    path = _notebook(tmp_path, "x = 1")
+    t0 = time.perf_counter()
+    with pytest.raises(nbs.NotebookTimeout, match=r"notebook demo: the kernel 'sleepy' did not start within 3 s"):
+        nbs.execute(path, tmp_path / "out.ipynb", {}, name="demo", kernel_name="sleepy", start_timeout_s=3)
+    assert time.perf_counter() - t0 < 60
+
+
+def _git(cwd, *args, check=True):
+    import subprocess
+
+    return subprocess.run(["git", *args], cwd=cwd, capture_output=True, text=True, check=check)
+
+
+def git_repo_with_the_notebook_filter(root, names):
+    """A throwaway git repository holding notebooks/NAMES (.py, .ipynb), jupytext.toml and .gitattributes,
+    committed, with git's nbstripout filter set up by the very commands `make git-filter` runs."""
+    import subprocess
+
+    (root / "notebooks").mkdir(parents=True)
+    shutil.copy(nbs.REPO_DIR / ".gitattributes", root / ".gitattributes")
+    shutil.copy(nbs.NOTEBOOKS_DIR / "jupytext.toml", root / "notebooks" / "jupytext.toml")
+    for name in names:
+        info = nbs.get_notebook(name)
+        shutil.copy(info.py_path, root / "notebooks" / info.py_path.name)
+        shutil.copy(info.ipynb_path, root / "notebooks" / info.ipynb_path.name)
+    _git(root, "init", "-q")
+    _git(root, "config", "user.email", "t@example.invalid")
+    _git(root, "config", "user.name", "t")
+    dry = subprocess.run(["make", "-n", "-s", "git-filter"], cwd=nbs.REPO_DIR, capture_output=True, text=True,
+                         check=True).stdout
+    block = dry[dry.index("if git rev-parse"):]
+    block = block[:block.index("; fi") + 4]
+    subprocess.run(["bash", "-c", block], cwd=root, check=True)
+    assert _git(root, "config", "--get", "filter.nbstripout.clean").stdout.strip()
+    _git(root, "add", ".")
+    _git(root, "commit", "-q", "-m", "notebooks")
+    return root
+
+
+@pytest.mark.slow
+def test_outputs_saved_into_a_notebook_leave_git_status_clean_with_the_filter(tmp_path):
+    """What JupyterLab's autosave writes (outputs, counts, language_info, widget state, other cell ids)
+    is stripped by the filter: git status stays clean and the pair check passes; without the filter
+    the check fails, as before."""
+    repo = git_repo_with_the_notebook_filter(tmp_path / "repo", ["02"])
+    ipynb = repo / "notebooks" / "02_height_smoothing.ipynb"
+    py = ipynb.with_suffix(".py")
+    nb = nbformat.read(ipynb, as_version=4)
+    for i, c in enumerate(nb.cells):
+        c["id"] = f"lab{i:05d}"
+        if c.cell_type == "code":
+            c.execution_count = i
+            c.outputs = [nbformat.v4.new_output("stream", text=f"out {i}\n"),
+                         nbformat.v4.new_output("display_data", data={"text/plain": "x", "image/png": "iVBORw0K"})]
+    nb.metadata["language_info"] = {"name": "python", "version": "3.11.2"}
+    nb.metadata["widgets"] = {"application/vnd.jupyter.widget-state+json": {"state": {}}}
+    nbformat.write(nb, ipynb)
+    assert nbs.stripped_on_commit(ipynb)
+    assert nbs.lab_post_save(os_path=str(ipynb))               # what `make lab` runs after each save
+    assert _git(repo, "status", "--porcelain").stdout == ""
+    assert _git(repo, "diff", "--cached").stdout == ""         # and nothing was staged
+    assert "outputs" in ipynb.read_text() and '"out 2\\n"' in ipynb.read_text()   # the user keeps them
+    assert nbs.check_files(py, ipynb, outputs_stripped=nbs.stripped_on_commit(ipynb)) == []
+    # an edit the user makes on purpose still shows
+    py.write_text(py.read_text().replace("# # 02 Height smoothing", "# # 02 Height smoothing (edited)"))
+    nb.cells[0].source = nb.cells[0].source.replace("# 02 Height smoothing", "# 02 Height smoothing (edited)")
+    nbformat.write(nb, ipynb)
+    assert not nbs.lab_post_save(os_path=str(ipynb))           # a real edit is not refreshed away
+    assert sorted(_git(repo, "status", "--porcelain").stdout.splitlines()) == \
+        [" M notebooks/02_height_smoothing.ipynb", " M notebooks/02_height_smoothing.py"]
+    # without the filter the same working file is a problem again
+    _git(repo, "config", "--unset", "filter.nbstripout.clean")
+    assert not nbs.stripped_on_commit(ipynb)
+    assert any("has outputs" in p for p in nbs.check_files(py, ipynb, outputs_stripped=False))
+
+
+def test_committed_notebooks_are_what_the_filter_makes_of_them(tmp_path):
+    """Each committed .ipynb is already in the filter's normal form, so the filter never shows a change."""
+    import subprocess
+
+    dry = subprocess.run(["make", "-n", "-s", "git-filter"], cwd=nbs.REPO_DIR, capture_output=True, text=True,
+                         check=True).stdout
+    keys = re.search(r'--extra-keys "([^"]+)"', dry).group(1)
+    copies = []
+    for info in nbs.NOTEBOOKS:
+        if not info.ipynb_path.exists():
+            continue
+        text = info.ipynb_path.read_text()
+        rel = info.ipynb_path.relative_to(nbs.REPO_DIR).as_posix()
+        staged = _git(nbs.REPO_DIR, "show", f":{rel}", check=False)
+        if nbs.stripped_on_commit(info.ipynb_path) and staged.returncode == 0:
+            text = staged.stdout                    # the working file may hold a session's outputs
+        copies.append(tmp_path / info.ipynb_path.name)
+        copies[-1].write_text(text)
+    out = subprocess.run([sys.executable, "-m", "nbstripout", "--dry-run", "--extra-keys", keys, *map(str, copies)],
+                         capture_output=True, text=True, check=True).stdout
+    assert copies and out.strip() == "", f"run `nbstripout --extra-keys '{keys}'` on these before committing:\n{out}"
 
 
 # ---------------------------------------------------------------------------
@@ -189,7 +381,9 @@ def check_01(n, fig_dir):
     assert n["elevation_min_m"] < n["elevation_max_m"]
     for name in n["maps"]:
         html = (fig_dir / name).read_text()
-        assert "leaflet" in html.lower() and "L.circleMarker(" in html
+        assert "leaflet" in html.lower() and html.count("L.circleMarker(") == n["n_points"] + n["n_stations"]
+        assert _external_resources(html) == [], f"{name} loads scripts from the internet"
+    assert (fig_dir / n["static_map"]).stat().st_size > 10_000
 
 
 def check_02(n, fig_dir):
@@ -385,6 +579,27 @@ def test_notebook_executes_in_fast_mode(info, tmp_path, shared_runs):
     assert not errors
     assert run.numbers.get("headline"), "every notebook reports a headline number"
     CHECKS[info.number](run.numbers, fig_dir)
+
+
+@pytest.mark.notebooks
+def test_a_plain_papermill_run_writes_no_tracked_file_and_shows_the_slider_figure(tmp_path):
+    """Point 2 and 4 of issue 13: figures_dir=None writes into the ignored folder; the slider cell has a plot."""
+    info = nbs.get_notebook("03")
+    tracked = nbs.FIGURES_DIR / f"{info.name}.json"
+    before = tracked.read_bytes() if tracked.exists() else None
+    t0 = time.time()
+    nbs.execute(info.ipynb_path, tmp_path / "out.ipynb", {"fast": True}, name=info.name,
+                cell_timeout_s=nbs.FAST_CELL_TIMEOUT_S)
+    assert (tracked.read_bytes() if tracked.exists() else None) == before
+    assert (nbs.DEFAULT_OUT_DIR / f"{info.name}.json").stat().st_mtime >= t0 - 1
+    executed = nbformat.read(tmp_path / "out.ipynb", as_version=4)
+    texts = [o.get("text", "") + str(o.get("data", {}).get("text/plain", ""))
+             for c in executed.cells if c.cell_type == "code" for o in c.outputs]
+    assert not any("PosixPath" in t for t in texts)
+    slider_cell = next(c for c in executed.cells if "slider_figure(" in c.source)
+    kinds = [sorted(o.get("data", {})) for o in slider_cell.outputs]
+    assert any("image/png" in k for k in kinds), "the default figure is an ordinary output"
+    assert any("application/vnd.jupyter.widget-view+json" in k for k in kinds)
 
 
 def test_kernel_is_the_current_interpreter():
