@@ -1,0 +1,320 @@
+"""Optuna studies: study files, parallel workers (journal file, PostgreSQL), kill and resume, export, pruning.
+
+Every study here is configs/studies/smoke.toml (the final model on a 12 km toy route, 16 episodes per trial)
+or a variant of it written into the test's folder, so a trial takes about a second.
+"""
+from __future__ import annotations
+
+import glob
+import json
+import math
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import tempfile
+import time
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import optuna
+import pytest
+from optuna.trial import TrialState
+
+from trainlib import optimal, study as st
+from trainlib.cli import main as cli_main
+from trainlib.training import evaluate_run, load_config, load_run, read_history, train
+
+REPO = Path(__file__).resolve().parents[1]
+SMOKE = REPO / "configs" / "studies" / "smoke.toml"
+
+
+def merged(a: dict, b: dict) -> dict:
+    out = dict(a)
+    for k, v in b.items():
+        out[k] = merged(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def smoke_dict(**changes) -> dict:
+    """configs/studies/smoke.toml with ``changes`` merged in (tables merged key by key)."""
+    d = tomllib.loads(SMOKE.read_text())
+    d["base"] = str(REPO / "configs" / "final_shielded.toml")
+    for key in ("pruner", "sampler"):                 # replaced as a whole
+        if key in changes:
+            d[key] = changes.pop(key)
+    return merged(d, changes)
+
+
+def write_study(folder: Path, name: str, **changes) -> Path:
+    path = folder / f"{name}.toml"
+    path.write_text(st.to_toml(smoke_dict(**changes)))
+    return path
+
+
+def journal_study(root: Path, name: str):
+    storage = optuna.storages.JournalStorage(
+        optuna.storages.journal.JournalFileBackend(str(root / name / "journal.log")))
+    return optuna.load_study(study_name=name, storage=storage)
+
+
+def check_bookkeeping(study, n_finished: int, max_extra: int) -> dict:
+    """No trial lost or duplicated: numbers 0..n-1 once each, nothing left running, counts add up."""
+    trials = study.get_trials()
+    numbers = [t.number for t in trials]
+    assert numbers == list(range(len(trials)))
+    assert len({t._trial_id for t in trials}) == len(trials)
+    counts = st.counted_trials(trials)
+    assert counts["running"] == 0 and counts["waiting"] == 0
+    assert n_finished <= counts["finished"] <= n_finished + max_extra
+    assert counts["finished"] + counts["retried"] == len(trials)
+    for t in trials:
+        if t.state not in (TrialState.COMPLETE, TrialState.PRUNED):
+            continue
+        run = Path(t.user_attrs["seeds"][0]["run_dir"])
+        if t.state == TrialState.COMPLETE:               # a completed trial trained to the end ...
+            assert (run / "model.pt").exists()
+            gaps = [r["gap_pct"] for s in t.user_attrs["seeds"] for r in s["masses"]]
+            assert t.value == pytest.approx(np.mean(gaps))
+        elif t.state == TrialState.PRUNED:               # ... a pruned one stopped at a report
+            assert not (run / "model.pt").exists() and t.intermediate_values
+    return counts
+
+
+# ---------------------------------------------------------------------------
+# study files
+# ---------------------------------------------------------------------------
+
+@pytest.mark.parametrize("changes, key", [
+    ({"space": {"learning_rate": {"type": "float", "low": 1e-4, "high": 1e-3}}}, "space.learning_rate"),
+    ({"space": {"env": {"energy_scle": {"type": "float", "low": 0.5, "high": 2.0}}}}, "space.env.energy_scle"),
+    ({"space": {"lr_max": {"type": "gaussian", "low": 1e-4, "high": 1e-3}}}, "space.lr_max.type"),
+    ({"space": {"lr_max": {"type": "float", "low": 1e-3, "high": 1e-4}}}, "space.lr_max"),
+    ({"space": {"lr_max": {"type": "float", "low": 0.0, "high": 1e-3, "log": True}}}, "space.lr_max"),
+    ({"space": {"n_step": {"type": "int", "low": 1, "high": 6, "step": 4}}}, "space.n_step"),
+    ({"space": {"n_step": {"type": "float", "low": 1.0, "high": 6.0}}}, "space.n_step"),
+    ({"space": {"buffer_size": {"type": "int", "low": 8, "high": 512}}}, "space.buffer_size"),   # < batch_size
+    ({"space": {"hidden": {"type": "categorical", "choices": []}}}, "space.hidden.choices"),
+    ({"space": {"lr_max": {"type": "float", "low": 1e-4, "high": 1e-3, "spread": 2}}}, "space.lr_max"),
+    ({"episode": 10}, "'episode'"),
+    ({"overrides": {"env": {"t_max": 900.0}}}, "overrides.env.t_max"),
+    ({"pruner": {"kind": "hyperband"}}, "pruner.kind"),
+    ({"seeds": [0, 0]}, "'seeds'"),
+])
+def test_bad_study_file_refused_naming_file_and_key(tmp_path, changes, key, capsys):
+    path = write_study(tmp_path, "bad", **changes)
+    with pytest.raises(st.StudyFileError) as exc:
+        st.load_study_file(path)
+    assert str(path) in str(exc.value) and key in str(exc.value)
+    # the command: one line naming file and key, exit 2, no traceback
+    assert cli_main(["study", str(path), "--dir", str(tmp_path / "studies")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and str(path) in err and key in err and "Traceback" not in err
+    assert not (tmp_path / "studies").exists()
+
+
+def test_study_file_parsed(tmp_path):
+    spec = st.load_study_file(SMOKE)
+    assert spec.name == "smoke" and spec.trials == 4 and spec.seeds == (0,) and spec.episodes == 16
+    assert [k.name for k in spec.knobs] == ["lr_max", "n_step", "hidden", "env.energy_scale"]
+    assert spec.base.env.t_max_s == 1000.0 and spec.base.env.shield and spec.base.batch_size == 16
+    cfg = spec.trial_config({"lr_max": 1e-3, "env.energy_scale": 1.5, "hidden": 32}, 7, "x")
+    assert (cfg.lr_max, cfg.env.energy_scale, cfg.hidden, cfg.seed) == (1e-3, 1.5, 32, 7)
+    assert cfg.gamma == load_config(REPO / "configs" / "final_shielded.toml").gamma        # from the base
+
+
+# ---------------------------------------------------------------------------
+# one study shared by the export and bookkeeping tests (one worker, in this process)
+# ---------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def smoke_study(tmp_path_factory):
+    root = tmp_path_factory.mktemp("studies")
+    spec = st.load_study_file(SMOKE)
+    t0 = time.perf_counter()
+    summary = st.run_study(spec, trials=4, workers=1, root=root, progress=False)
+    seconds = time.perf_counter() - t0
+    print(f"\nfast study (4 trials x 16 episodes, 1 worker): {seconds:.1f} s wall")
+    return spec, root, summary
+
+
+def test_objective_is_mean_gap_to_exact_optimum(smoke_study):
+    spec, root, summary = smoke_study
+    study = journal_study(root, "smoke")
+    check_bookkeeping(study, 4, 0)
+    best = study.best_trial
+    run = load_run(best.user_attrs["seeds"][0]["run_dir"])
+    gaps = []
+    for f in spec.masses:                  # independent recomputation: the run's trip vs a fresh exact solve
+        m = run.config.params.mass_kg * f
+        ev = evaluate_run(run, m)
+        opt = optimal.solve(run.route, run.boundaries_m, run.config.params, t_max_s=run.config.env.t_max_s,
+                            mass_kg=m, progress=False)
+        assert ev["arrival_s"] <= run.config.env.t_max_s
+        gaps.append(100.0 * (ev["energy_kwh"] / opt.energy_kwh - 1.0))
+    assert best.value == pytest.approx(np.mean(gaps), rel=1e-9)
+    # intermediate reports: every 2nd evaluation (eval_every 2) -> steps 4, 8, 12, 16
+    for t in study.get_trials():
+        assert set(t.intermediate_values) <= {4, 8, 12, 16}
+
+
+def test_exported_best_trains_to_the_trials_first_evaluation(smoke_study, tmp_path, capsys):
+    spec, root, _ = smoke_study
+    out = tmp_path / "best.toml"
+    assert cli_main(["study-report", "smoke", "--dir", str(root), "--out", str(out),
+                     "--figures", str(tmp_path / "fig")]) == 0
+    text = capsys.readouterr().out
+    assert "COMPLETE" in text and "best trial" in text
+    assert sorted(p.name for p in (tmp_path / "fig").iterdir()) == [
+        "study_smoke_history.png", "study_smoke_importances.png", "study_smoke_slices.png"]
+    study = journal_study(root, "smoke")
+    best = study.best_trial
+    cfg = load_config(out)
+    trial_cfg = load_run(best.user_attrs["seeds"][0]["run_dir"]).config
+    assert cfg.replace(name="x") == trial_cfg.replace(name="x")
+    train(cfg.replace(episodes=cfg.eval_every), tmp_path / "again", progress=False, figures=False)
+    h = read_history(tmp_path / "again" / "history.csv")
+    first = best.user_attrs["seeds"][0]["first_eval"]
+    i = int(np.flatnonzero(np.isfinite(h["eval_reward"]))[0])
+    assert (h["eval_energy_kwh"][i], h["eval_arrival_s"][i], h["eval_reward"][i]) == (
+        first["energy_kwh"], first["arrival_s"], first["reward"])
+    # never overwritten without being asked
+    out.write_text("# mine\n")
+    assert cli_main(["study-report", "smoke", "--dir", str(root), "--out", str(out),
+                     "--figures", str(tmp_path / "fig")]) == 2
+    assert out.read_text() == "# mine\n"
+
+
+def test_same_name_other_study_file_refused(smoke_study, tmp_path):
+    spec, root, _ = smoke_study
+    other = st.load_study_file(write_study(tmp_path, "smoke", seeds=[0, 1]))
+    with pytest.raises(ValueError, match="another study file"):
+        st.run_study(other, trials=1, root=root)
+
+
+def test_late_arrival_is_a_failed_trial(tmp_path):
+    # without the shield and with t_max 2 % above the full-power trip, an untrained policy arrives late
+    spec0 = st.load_study_file(SMOKE)
+    from trainlib.training import build_config_route
+    from trainlib.physics import simulate_trip
+
+    route = build_config_route(spec0.base)
+    fast = simulate_trip(route, 1.6e6, spec0.base.params).arrival_s
+    path = write_study(tmp_path, "late", trials=1, episodes=4, masses=[1.0], pruner={"kind": "none"},
+                       overrides={"env": {"shield": False, "t_max_s": 1.02 * fast}})
+    summary = st.run_study(st.load_study_file(path), root=tmp_path / "s", progress=False)
+    t = journal_study(tmp_path / "s", "late").get_trials()[0]
+    run = load_run(t.user_attrs["seeds"][0]["run_dir"])
+    late = [f for f in (1.0,) if evaluate_run(run, run.config.params.mass_kg * f)["arrival_s"]
+            > run.config.env.t_max_s]
+    assert late, "the toy set-up was meant to arrive late"
+    assert t.state == TrialState.FAIL and t.value is None and len(t.user_attrs["late"]) == len(late)
+    assert summary["failed"] == 1 and summary["complete"] == 0 and summary["best_value"] is None
+
+
+# ---------------------------------------------------------------------------
+# parallel workers, kill and resume
+# ---------------------------------------------------------------------------
+
+@pytest.mark.slow
+def test_two_workers_journal_storage(tmp_path):
+    spec = st.load_study_file(write_study(tmp_path, "pair", trials=5))
+    t0 = time.perf_counter()
+    summary = st.run_study(spec, workers=2, root=tmp_path, progress=False)
+    print(f"\ntwo workers, journal file, 5 trials: {time.perf_counter() - t0:.1f} s wall")
+    study = journal_study(tmp_path, "pair")
+    check_bookkeeping(study, 5, 1)
+    pids = {t.user_attrs["worker"].rsplit(":", 2)[1] for t in study.get_trials()}
+    assert len(pids) == 2 and str(os.getpid()) not in pids                # two worker processes ran trials
+    assert summary["finished"] == st.counted_trials(study.get_trials())["finished"]
+
+
+@pytest.mark.slow
+def test_killed_study_continues(tmp_path):
+    path = write_study(tmp_path, "killed", trials=3, episodes=24, pruner={"kind": "none"})
+    spec = st.load_study_file(path)
+    ctx = st._worker_context()                 # a real worker process (the one `study --workers` starts)
+    proc = ctx.Process(target=st._spawned_worker, args=((spec.to_dict(), None, str(tmp_path), 3, 0, False),))
+    proc.start()
+    journal = tmp_path / "killed" / "journal.log"
+    deadline = time.time() + 120
+    before = None
+    try:
+        while time.time() < deadline and proc.is_alive():
+            time.sleep(0.1)
+            if not journal.exists():
+                continue
+            trials = journal_study(tmp_path, "killed").get_trials()
+            done = [t for t in trials if t.state == TrialState.COMPLETE]
+            running = [t for t in trials if t.state == TrialState.RUNNING and "worker" in t.user_attrs]
+            if done and running:
+                os.kill(proc.pid, signal.SIGKILL)                     # mid-trial
+                proc.join()
+                before = trials
+                break
+    finally:
+        if proc.is_alive():
+            os.kill(proc.pid, signal.SIGKILL)
+            proc.join()
+    assert before is not None, "the worker never had a completed and a running trial"
+    killed = next(t for t in before if t.state == TrialState.RUNNING)
+    completed = {t.number: t.value for t in before if t.state == TrialState.COMPLETE}
+    st.run_study(st.load_study_file(path), root=tmp_path, progress=False)          # same name: continue
+    study = journal_study(tmp_path, "killed")
+    counts = check_bookkeeping(study, 3, 0)
+    after = {t.number: t for t in study.get_trials()}
+    assert {n: after[n].value for n in completed} == completed                     # nothing lost
+    assert after[killed.number].state == TrialState.FAIL and "dead_worker" in after[killed.number].user_attrs
+    retry = [t for t in after.values() if t.system_attrs.get("failed_trial") == killed.number]
+    assert len(retry) == 1 and retry[0].params == killed.params and retry[0].state == TrialState.COMPLETE
+    assert counts["retried"] == 1 and counts["complete"] == 3
+
+
+def _pg_bin() -> Path | None:
+    for name in ("pg_ctl", "initdb"):
+        if shutil.which(name) is None and not glob.glob(f"/usr/lib/postgresql/*/bin/{name}"):
+            return None
+    if shutil.which("pg_ctl"):
+        return Path(shutil.which("pg_ctl")).parent
+    return Path(sorted(glob.glob("/usr/lib/postgresql/*/bin/pg_ctl"))[-1]).parent
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(_pg_bin() is None, reason="PostgreSQL server binaries (initdb, pg_ctl) not found: install "
+                    "them to run this test (Debian: apt-get install postgresql; .ci/run does this in CI)")
+def test_two_workers_postgresql(tmp_path):
+    pytest.importorskip("psycopg2", reason="pip install psycopg2-binary (the test extra) to run this test")
+    bin_dir = _pg_bin()
+    tmp = Path(tempfile.mkdtemp(prefix="trainlib-pg-"))
+    run_as = []
+    if os.geteuid() == 0:                      # initdb refuses to run as root
+        shutil.chown(tmp, "postgres")
+        run_as = ["runuser", "-u", "postgres", "--"]
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    data = tmp / "pg"
+    try:
+        subprocess.run(run_as + [str(bin_dir / "initdb"), "-D", str(data), "-U", "postgres", "--auth=trust"],
+                       check=True, capture_output=True)
+        subprocess.run(run_as + [str(bin_dir / "pg_ctl"), "-D", str(data), "-o",
+                                 f"-p {port} -k {tmp} -c listen_addresses=127.0.0.1", "-l", str(tmp / "pg.log"),
+                                 "-w", "start"], check=True, capture_output=True)
+        url = f"postgresql+psycopg2://postgres@127.0.0.1:{port}/postgres"
+        spec = st.load_study_file(write_study(tmp_path, "pg", trials=4))
+        summary = st.run_study(spec, workers=2, storage=url, root=tmp_path, progress=False)
+        study = optuna.load_study(study_name="pg", storage=url)
+        check_bookkeeping(study, 4, 1)
+        pids = {t.user_attrs["worker"].rsplit(":", 2)[1] for t in study.get_trials()}
+        assert len(pids) == 2
+        assert not (tmp_path / "pg" / "journal.log").exists()             # the database held the study
+        assert summary["finished"] >= 4
+        spec_back, _ = st.load_spec_from_study("pg", url, tmp_path)      # what study-report reads
+        assert spec_back.identity_sha() == spec.identity_sha()
+        assert len(st.trials_table(study)) == len(study.get_trials())
+    finally:
+        subprocess.run(run_as + [str(bin_dir / "pg_ctl"), "-D", str(data), "stop", "-m", "immediate"],
+                       capture_output=True)
+        shutil.rmtree(tmp, ignore_errors=True)
