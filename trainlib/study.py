@@ -448,22 +448,26 @@ def load_study_file(path, *, name: str | None = None) -> StudySpec:
                      max_retry=int(d.get("max_retry", 2)))
 
 
-def seed_study_spec(config_path, seeds, *, episodes: int | None = None, name: str | None = None,
+def seed_study_spec(config, seeds, *, episodes: int | None = None, name: str | None = None,
                     masses=(0.9, 1.0, 1.1)) -> StudySpec:
-    """A seed study of one training config: one trial per seed (grid sampler), no pruning."""
+    """A seed study of one training config (a TOML path or a TrainConfig): one trial per seed (grid sampler,
+    no pruning), each assessed like a study trial (gap to the optimum per mass, saving against 800 kW)."""
     from .training import load_config
 
-    base = load_config(config_path)
+    if isinstance(config, TrainConfig):
+        base, source = config, f"config {config.name}"
+    else:
+        base, source = load_config(config), str(config)
     if episodes is not None:
         base = base.replace(episodes=int(episodes))
     seeds = [int(s) for s in seeds]
     if not seeds or len(set(seeds)) != len(seeds):
         raise ValueError(f"seed study: seeds must be distinct and non-empty, got {seeds}")
     knob = Knob("seed", "categorical", choices=tuple(seeds))
-    return StudySpec(name=name or f"{Path(config_path).stem}_seeds", source=str(config_path), base=base,
+    return StudySpec(name=name or f"{base.name}_seeds", source=source, base=base,
                      knobs=(knob,), seeds=(), masses=tuple(float(m) for m in masses), trials=len(seeds),
                      pruner={"kind": "none", "report_every": 1}, sampler={"kind": "grid", "seed": 0},
-                     description=f"seed study of {config_path}")
+                     description=f"seed study of {source}")
 
 
 # ---------------------------------------------------------------------------
@@ -1005,6 +1009,56 @@ def trials_table(study):
     return pd.DataFrame(rows).set_index("number") if rows else pd.DataFrame()
 
 
+def seed_table(study, saving_target_pct: float = 4.7):
+    """One row per finished trial of a seed study (or any study): seed, nominal-mass energy, saving against
+    constant 800 kW (and whether it reaches ``saving_target_pct``, the thesis's 4.7 %), gap to the optimum at
+    each mass, late arrivals.  A late trip never counts as reaching the target."""
+    import pandas as pd
+
+    rows = []
+    for t in study.get_trials(deepcopy=False):
+        for s in t.user_attrs.get("seeds", []):
+            if "masses" not in s:
+                continue
+            nominal = next(r for r in s["masses"] if r["mass_factor"] == 1.0)
+            late = any(r["late"] for r in s["masses"])
+            row = {"trial": t.number, "state": t.state.name, "seed": s["seed"],
+                   "energy_kwh": nominal["energy_kwh"], "arrival_s": nominal["arrival_s"],
+                   "saving_vs_800kw_pct": s["saving_vs_800kw_pct"],
+                   "reaches_target": bool(s["saving_vs_800kw_pct"] >= saving_target_pct and not late),
+                   "late": late, "gap_pct_mean": float(np.mean([r["gap_pct"] for r in s["masses"]]))}
+            for r in s["masses"]:
+                row[f"gap_pct_x{r['mass_factor']:g}"] = r["gap_pct"]
+            rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def plot_seed_gaps(table, ax=None):
+    """Distribution over seeds of the gap to the exact optimum at the nominal mass, and the saving against
+    constant 800 kW with the thesis's 4.7 % marked (``table`` from :func:`seed_table`)."""
+    import matplotlib.pyplot as plt
+
+    if ax is None:
+        fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+    else:
+        axes = np.atleast_1d(ax)
+        fig = axes[0].figure
+        if axes.size < 2:
+            raise ValueError("plot_seed_gaps: needs two axes (gap, saving)")
+    gap, saving = np.asarray(table["gap_pct_x1"], float), np.asarray(table["saving_vs_800kw_pct"], float)
+    bins = max(4, min(12, len(gap)))
+    axes[0].hist(gap, bins=bins, color="tab:blue", edgecolor="white")
+    axes[0].set_xlabel("gap to the exact optimum at 1750 t (%)")
+    axes[0].set_ylabel("seeds")
+    axes[1].hist(saving, bins=bins, color="tab:green", edgecolor="white")
+    axes[1].axvline(4.7, color="k", ls="--", label="thesis: 4.7 %")
+    axes[1].set_xlabel("saving against constant 800 kW (%)")
+    axes[1].legend()
+    fig.suptitle(f"{len(gap)} seeds")
+    fig.tight_layout()
+    return fig
+
+
 def best_config(spec: StudySpec, trial) -> TrainConfig:
     """The configuration of a trial at its first seed (the one an exported TOML reproduces)."""
     params = {k: v for k, v in trial.params.items() if k != "seed"}
@@ -1094,9 +1148,10 @@ def export_best(spec: StudySpec, study, out_path, *, force: bool = False) -> dic
 
 def plot_history(study):
     """Optimisation history (optuna.visualization.matplotlib): each completed trial's gap and the best so far."""
+    import matplotlib
     import optuna.visualization.matplotlib as ovm
 
-    with warnings.catch_warnings():
+    with warnings.catch_warnings(), matplotlib.rc_context():       # optuna sets the ggplot style globally
         warnings.simplefilter("ignore")
         ax = ovm.plot_optimization_history(study, target_name="mean gap to the optimum (%)")
     return ax.figure
@@ -1104,9 +1159,10 @@ def plot_history(study):
 
 def plot_importances(study):
     """Parameter importances (fANOVA, optuna.visualization.matplotlib) over the completed trials."""
+    import matplotlib
     import optuna.visualization.matplotlib as ovm
 
-    with warnings.catch_warnings():
+    with warnings.catch_warnings(), matplotlib.rc_context():       # optuna sets the ggplot style globally
         warnings.simplefilter("ignore")
         ax = ovm.plot_param_importances(study, target_name="mean gap (%)")
     return ax.figure
@@ -1114,9 +1170,10 @@ def plot_importances(study):
 
 def plot_slices(study):
     """Per-parameter slices: each completed trial's gap against each knob's value."""
+    import matplotlib
     import optuna.visualization.matplotlib as ovm
 
-    with warnings.catch_warnings():
+    with warnings.catch_warnings(), matplotlib.rc_context():       # optuna sets the ggplot style globally
         warnings.simplefilter("ignore")
         axes = ovm.plot_slice(study, target_name="mean gap (%)")
     ax = axes.ravel()[0] if hasattr(axes, "ravel") else axes
