@@ -214,6 +214,25 @@ def test_late_arrival_is_a_failed_trial(tmp_path):
     assert summary["failed"] == 1 and summary["complete"] == 0 and summary["best_value"] is None
 
 
+def test_seed_study_one_trial_per_seed(tmp_path):
+    from trainlib.baselines import constant_power
+
+    base = st.load_study_file(SMOKE).base.replace(episodes=4)
+    spec = st.seed_study_spec(base, [3, 5], name="seeds")
+    summary = st.run_study(spec, root=tmp_path, progress=False)
+    study = journal_study(tmp_path, "seeds")
+    assert sorted(t.params["seed"] for t in study.get_trials()) == [3, 5] and summary["finished"] == 2
+    table = st.seed_table(study).set_index("seed")
+    for seed in (3, 5):
+        run = load_run(tmp_path / "seeds" / "trials" / f"{int(table.loc[seed, 'trial']):05d}" / f"seed{seed}")
+        assert run.config.seed == seed
+        e = evaluate_run(run)["energy_kwh"]
+        e800 = constant_power(run.route, 800.0, run.config.params, run.config.env.t_max_s)["energy_kwh"]
+        assert table.loc[seed, "saving_vs_800kw_pct"] == pytest.approx(100.0 * (1.0 - e / e800))
+        assert table.loc[seed, "reaches_target"] == (100.0 * (1.0 - e / e800) >= 4.7
+                                                     and not table.loc[seed, "late"])
+
+
 # ---------------------------------------------------------------------------
 # parallel workers, kill and resume
 # ---------------------------------------------------------------------------
