@@ -30,77 +30,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from trainlib import baselines, generator, optimal  # noqa: E402
-from trainlib.general import Course, drive  # noqa: E402
-from trainlib.general_training import load_policy  # noqa: E402
-from trainlib.physics import TrainParams  # noqa: E402
-from trainlib.route import default_route, load_route  # noqa: E402
-
-TRACKS = REPO / "data" / "ttobench" / "tracks"
-
-
-def suite(n_generated: int, params: TrainParams) -> list[tuple[str, object]]:
-    """(group, instance-maker) pairs; instances are built in the workers."""
-    rng = np.random.default_rng(20261216)
-    items = []
-    for k in range(n_generated):
-        s, m = float(rng.uniform(0.05, 0.8)), float(rng.uniform(0.8, 1.2))
-        items.append(("generated", ("gen", generator.TEST_SEEDS.start + k, s, m)))
-    items.append(("default", ("default", None, None, 1.0)))
-    for path in sorted(TRACKS.glob("*.json")):
-        for s in (0.1, 0.3, 0.6):
-            for m in (0.9, 1.0, 1.1):
-                items.append(("ttobench", ("track", str(path), s, m)))
-    return items
-
-
-def build(spec, params: TrainParams):
-    kind, ref, s, m = spec
-    if kind == "gen":
-        return generator.make_instance(generator.generate_route(ref), s, m, params)
-    if kind == "default":
-        r = default_route()
-        return generator.Instance(r, params.mass_kg, 15000.0, 15000.0 / generator.full_power_time_s(r, params) - 1.0,
-                                  "default route")
-    return generator.make_instance(load_route(ref), s, m, params, label=Path(ref).stem)
-
-
-_POLICY = None
-
-
-def evaluate(task) -> dict:
-    global _POLICY
-    import torch
-
-    torch.set_num_threads(1)
-    group, spec, policy_dir = task
-    if _POLICY is None:
-        _POLICY = load_policy(policy_dir)
-    params = _POLICY.config.params
-    inst = build(spec, params)
-    course = Course.from_instance(inst, params)
-    t0 = time.perf_counter()
-    res = drive(_POLICY, course)
-    t_drive = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    opt = optimal.solve(inst.route, course.boundaries_m, params, inst.t_max_s, mass_kg=inst.mass_kg, progress=False)
-    t_opt = time.perf_counter() - t0
-    best = baselines.best_constant_on_time(inst.route, params, inst.t_max_s, mass_kg=inst.mass_kg)["lowest_fine"]
-    heur = baselines.punctual_heuristic(inst.route, course.boundaries_m, params, inst.t_max_s, mass_kg=inst.mass_kg)
-    best_e = best["energy_kwh"] if best else math.nan
-    return {"group": group, "instance": inst.label, "length_km": inst.route.length_m / 1000.0, "slack": inst.slack,
-            "mass_t": inst.mass_kg / 1000.0, "t_max_s": inst.t_max_s, "n_segments": course.n,
-            "energy_kwh": res["energy_kwh"], "arrival_s": res["arrival_s"], "on_time": bool(res["on_time"]),
-            "shielded": res["shielded"], "optimum_kwh": opt.energy_kwh, "optimum_arrival_s": opt.arrival_s,
-            "gap_pct": 100.0 * (res["energy_kwh"] / opt.energy_kwh - 1.0),
-            "best_constant_kw": best["power_kw"] if best else None, "best_constant_kwh": best_e,
-            "gap_vs_best_constant_pct": 100.0 * (res["energy_kwh"] / best_e - 1.0),
-            "best_constant_gap_pct": 100.0 * (best_e / opt.energy_kwh - 1.0),
-            "heuristic_kwh": heur["energy_kwh"], "heuristic_on_time": bool(heur["arrival_s"] <= inst.t_max_s),
-            "heuristic_gap_pct": 100.0 * (heur["energy_kwh"] / opt.energy_kwh - 1.0),
-            "decision_ms": res["observe_ms"] + res["network_ms"], "network_ms": res["network_ms"],
-            "drive_s": t_drive, "optimum_s": t_opt}
-
+from trainlib.general_training import benchmark_suite, evaluate_instance, load_policy  # noqa: E402
 
 def per_route_model(run_dir: Path) -> dict | None:
     """The per-route final_shielded model on the default route (if a trained run is there)."""
@@ -123,16 +53,15 @@ def main(argv=None) -> int:
     from tqdm.auto import tqdm
 
     t_all = time.perf_counter()
-    policy = load_policy(args.policy)
-    params = policy.config.params
-    tasks = [(g, spec, args.policy) for g, spec in suite(args.generated, params)]
+    load_policy(args.policy)                     # refuse a damaged policy before the suite starts
+    tasks = [(g, spec, args.policy) for g, spec in benchmark_suite(args.generated)]
     if args.workers > 1:
         import multiprocessing as mp
 
         with mp.get_context("spawn").Pool(args.workers) as pool:
-            rows = list(tqdm(pool.imap(evaluate, tasks), total=len(tasks), desc="suite"))
+            rows = list(tqdm(pool.imap(evaluate_instance, tasks), total=len(tasks), desc="suite"))
     else:
-        rows = [evaluate(t) for t in tqdm(tasks, desc="suite")]
+        rows = [evaluate_instance(t) for t in tqdm(tasks, desc="suite")]
     import pandas as pd
 
     df = pd.DataFrame(rows)

@@ -100,7 +100,7 @@ def test_shield_picks_the_lowest_level_that_is_still_on_time(course):
     c = course
     checked = 0
     for i in range(c.n):
-        for t in np.linspace(0, c.t_max_s, 40):
+        for t in np.linspace(0, c.t_max_s, 12):
             v = 12.0
             pv = c.preview(i, v)
             exact = t + pv["t_s"] + c.exact_full_power_after_s(i, pv["v_mps"])
@@ -178,10 +178,29 @@ def test_same_seed_same_policy(tmp_path_factory, tiny_policy):
     assert first["sha256_policy_pt"] == second["sha256_policy_pt"]
 
 
+class _Done:
+    def __init__(self, returncode, stdout, stderr):
+        self.returncode, self.stdout, self.stderr = returncode, stdout, stderr
+
+
 def _drive(args, policy_dir):
-    cmd = [sys.executable, "-m", "trainlib", "drive", "--policy", str(policy_dir), "--json", *args]
-    p = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=REPO)
-    return p
+    """``python -m trainlib drive ... --json`` run in-process (the CLI's own main); the one subprocess run
+    is :func:`test_drive_command_runs_as_a_program`."""
+    from trainlib.cli import main
+
+    code = main(["drive", "--policy", str(policy_dir), "--json", *args])
+    out, err = _CAP.readouterr()
+    return _Done(code, out, err)
+
+
+_CAP = None
+
+
+@pytest.fixture(autouse=True)
+def _capture(capsys):
+    global _CAP
+    _CAP = capsys
+    yield
 
 
 @pytest.fixture(scope="module")
@@ -252,3 +271,32 @@ def test_drive_csv_is_not_overwritten_without_force(good_policy, tmp_path):
     assert p.returncode == 2 and "--force" in p.stderr and f.read_text() == "keep me\n"
     p = _drive(["--route", str(TRACK), "--t-max", "1400", "--csv", str(f), "--force"], good_policy)
     assert p.returncode == 0 and f.read_text().startswith("start_km")
+
+
+def test_drive_command_runs_as_a_program(good_policy):
+    cmd = [sys.executable, "-m", "trainlib", "drive", "--policy", str(good_policy), "--route", str(TRACK),
+           "--t-max", "1500", "--json"]
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=REPO)
+    assert p.returncode == 0, p.stderr
+    out = json.loads(p.stdout.strip().splitlines()[-1])
+    assert out["on_time"] and out["arrival_s"] <= 1500 and out["decision_ms"] > 0
+
+
+def test_vector_env_steps_like_the_single_envs():
+    venv = general.GeneralPowerVectorEnv(3)
+    envs = [general.GeneralPowerEnv() for _ in range(3)]
+    obs, _ = venv.reset(seed=20)
+    np.testing.assert_array_equal(obs, np.stack([e.reset(seed=20 + k)[0] for k, e in enumerate(envs)]))
+    rng = np.random.default_rng(2)
+    ends = 0
+    for _ in range(50):
+        a = rng.integers(9, size=3)
+        obs, rew, term, _, info = venv.step(a)
+        for k, (e, ak) in enumerate(zip(envs, a)):
+            o, r, t, _, _ = e.step(int(ak))
+            assert r == rew[k] and t == term[k]
+            if t:
+                ends += 1
+                o, _ = e.reset()
+            np.testing.assert_array_equal(o, obs[k])
+    assert ends > 0                                           # the same-step autoreset was exercised

@@ -239,8 +239,13 @@ def route_ahead(course: Course, horizon: int) -> np.ndarray:
 
 def observe(course: Course, i: int, v_mps: float, t_s: float, config: ObsConfig) -> tuple[np.ndarray, dict]:
     """Route-agnostic observation at boundary i with speed v and elapsed time t; and the preview."""
+    pv = course.preview(i, v_mps)
+    return observation(course, i, v_mps, t_s, pv, config), pv
+
+
+def observation(course: Course, i: int, v_mps: float, t_s: float, pv: dict, config: ObsConfig) -> np.ndarray:
+    """The observation at boundary i from the level preview ``pv`` of :meth:`Course.preview` there."""
     c = course
-    pv = c.preview(i, v_mps)
     rem_m = c.route.length_m - float(c.boundaries_m[i])
     t_left = c.t_max_s - t_s
     t_seg = pv["t_s"]
@@ -256,7 +261,7 @@ def observe(course: Course, i: int, v_mps: float, t_s: float, config: ObsConfig)
     obs = np.concatenate([head, route_ahead(c, config.horizon)[i], pv["v_mps"] / V_REF_MPS,
                           pv["energy_j"] / (c.p_max_w * seg_t_full), pv["v_min_mps"] / V_REF_MPS,
                           np.clip(slack_after, lo, hi)]).astype(np.float32)
-    return obs, pv
+    return obs
 
 
 # --- the policy ----------------------------------------------------------------------------------------
@@ -426,3 +431,100 @@ def make_env(config: GeneralEnvConfig | None = None, params: TrainParams | None 
 
 if ENV_ID not in gym.registry:
     gym.register(id=ENV_ID, entry_point="trainlib.general:make_env")
+
+
+def preview_batch(courses, segments, speeds_mps) -> list[dict]:
+    """:meth:`Course.preview` of several courses at once: one kernel batch of (courses x levels) lanes.
+
+    The courses' segments have different step counts and routes; the lanes are padded with
+    zero-length steps, which the kernel treats as no-ops (:func:`trainlib.physics.simulate_steps`).
+    """
+    n = len(courses)
+    L = courses[0].n_levels
+    sls = [slice(int(c.edges[i]), int(c.edges[i + 1])) for c, i in zip(courses, segments)]
+    k_max = max(sl.stop - sl.start for sl in sls)
+    ds = np.zeros((n * L, k_max))
+    dh = np.zeros_like(ds)
+    vmax = np.full_like(ds, 1.0)
+    power = np.zeros_like(ds)
+    mass = np.empty(n * L)
+    for e, (c, sl) in enumerate(zip(courses, sls)):
+        k = sl.stop - sl.start
+        rows = slice(e * L, (e + 1) * L)
+        ds[rows, :k] = c.steps.ds_m[sl]
+        dh[rows, :k] = c.steps.dh_m[sl]
+        vmax[rows, :k] = c.vmax[sl]
+        power[rows, :k] = c.levels_w[:, None]
+        mass[rows] = c.mass_kg
+    p = courses[0].params
+    f = simulate_steps_final(np.repeat(np.asarray(speeds_mps, float), L), power, ds, dh, vmax, mass, p.mu, p.cd,
+                             p.area_m2, p.v_floor_mps, p.g_mps2, p.rho_kgm3)
+    out = []
+    for e, (c, i) in enumerate(zip(courses, segments)):
+        r = slice(e * L, (e + 1) * L)
+        v = f.v_mps[r]
+        after = c.full_power_after_s(i + 1, v) if i + 1 < c.n else np.zeros(L)
+        out.append({"i": i, "v_mps": v, "t_s": f.t_s[r], "energy_j": f.energy_j[r], "v_min_mps": f.v_min_mps[r],
+                    "t_full_after_s": after})
+    return out
+
+
+class GeneralPowerVectorEnv(gym.vector.VectorEnv):
+    """``num_envs`` multi-route environments stepping together, their physics in one kernel batch.
+
+    Same transitions, rewards and observations as ``num_envs`` copies of :class:`GeneralPowerEnv`
+    (tested); an episode that ends is reset in the same step (``autoreset_mode`` SAME_STEP: the
+    returned observation is the new episode's first, ``infos["final_energy_j"]`` the finished one's).
+    """
+
+    metadata = {"autoreset_mode": gym.vector.AutoresetMode.SAME_STEP}
+
+    def __init__(self, num_envs: int, config: GeneralEnvConfig | None = None, params: TrainParams | None = None):
+        from gymnasium.vector.utils import batch_space
+
+        self.num_envs = int(num_envs)
+        self.envs = [GeneralPowerEnv(config, params) for _ in range(self.num_envs)]
+        self.single_observation_space = self.envs[0].observation_space
+        self.single_action_space = self.envs[0].action_space
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+        self._obs = np.zeros(self.observation_space.shape, np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        infos = {}
+        for e, env in enumerate(self.envs):
+            s = None if seed is None else (seed + e if isinstance(seed, int) else seed[e])
+            self._obs[e], info = env.reset(seed=s, options=options)
+            infos = self._add_info(infos, info, e)
+        return self._obs.copy(), infos
+
+    def step(self, actions):
+        actions = np.asarray(actions)
+        rewards = np.zeros(self.num_envs)
+        terminated = np.zeros(self.num_envs, bool)
+        infos: dict = {}
+        going = []
+        for e, (env, a) in enumerate(zip(self.envs, actions)):
+            c, s, pv = env.course, env._s, env._pv
+            d = c.shield(int(a), s.t_s, pv)
+            dt, de = float(pv["t_s"][d]), float(pv["energy_j"][d])
+            s.i, s.v_mps, s.t_s, s.energy_j = s.i + 1, float(pv["v_mps"][d]), s.t_s + dt, s.energy_j + de
+            rewards[e] = -de / (c.p_max_w * c.t_max_s)
+            terminated[e] = s.i == c.n
+            if terminated[e] and s.t_s > c.t_max_s:
+                rewards[e] -= env.config.late_penalty
+            infos = self._add_info(infos, {"action_driven": d, "shielded": d != int(a), "time_s": s.t_s,
+                                           "energy_j": s.energy_j}, e)
+            if not terminated[e]:
+                going.append(e)
+        if going:
+            envs = [self.envs[e] for e in going]
+            pvs = preview_batch([v.course for v in envs], [v._s.i for v in envs], [v._s.v_mps for v in envs])
+            for e, env, pv in zip(going, envs, pvs):
+                env._pv = pv
+                self._obs[e] = observation(env.course, env._s.i, env._s.v_mps, env._s.t_s, pv, env.config.obs)
+        for e in np.flatnonzero(terminated):
+            infos = self._add_info(infos, {"final_energy_j": self.envs[e]._s.energy_j,
+                                           "final_time_s": self.envs[e]._s.t_s}, int(e))
+            self._obs[e], info = self.envs[e].reset()
+        return self._obs.copy(), rewards, terminated, np.zeros(self.num_envs, bool), infos

@@ -43,9 +43,10 @@ import numpy as np
 import torch
 from torch import nn
 
-from . import generator, optimal
+from . import baselines, generator, optimal
 from .general import Course, DriveState, ObsConfig, Policy, PolicyConfig, drive, observe
 from .physics import TrainParams
+from .route import default_route, load_route
 
 REPO_DIR = Path(__file__).resolve().parents[1]
 SHIPPED_POLICY_DIR = REPO_DIR / "models" / "general"
@@ -396,6 +397,84 @@ def load_policy(path=None) -> Policy:
     return pol
 
 
+# --- the generalisation benchmark's suite -------------------------------------------------------------
+
+TRACKS_DIR = REPO_DIR / "data" / "ttobench" / "tracks"
+"""The TTOBench tracks of the benchmark suite."""
+
+
+def benchmark_suite(n_generated: int = 50) -> list[tuple[str, tuple]]:
+    """The fixed test suite of bench/generalisation.py as (group, spec) pairs (instances are built from
+    the specs by :func:`build_instance`): ``n_generated`` routes from TEST_SEEDS at slack ~ U(0.05, 0.8)
+    and mass ~ U(0.8, 1.2) x nominal, the default route at 15 000 s, every TTOBench track at slacks
+    0.1 / 0.3 / 0.6 and masses 0.9 / 1.0 / 1.1."""
+    rng = np.random.default_rng(20261216)
+    items = []
+    for k in range(n_generated):
+        s, m = float(rng.uniform(0.05, 0.8)), float(rng.uniform(0.8, 1.2))
+        items.append(("generated", ("gen", generator.TEST_SEEDS.start + k, s, m)))
+    items.append(("default", ("default", None, None, 1.0)))
+    for path in sorted(TRACKS_DIR.glob("*.json")):
+        for s in (0.1, 0.3, 0.6):
+            for m in (0.9, 1.0, 1.1):
+                items.append(("ttobench", ("track", str(path), s, m)))
+    return items
+
+
+def build_instance(spec, params: TrainParams):
+    """The instance of a suite spec."""
+    kind, ref, s, m = spec
+    if kind == "gen":
+        return generator.make_instance(generator.generate_route(ref), s, m, params)
+    if kind == "default":
+        r = default_route()
+        return generator.Instance(r, params.mass_kg, 15000.0, 15000.0 / generator.full_power_time_s(r, params) - 1.0,
+                                  "default route")
+    return generator.make_instance(load_route(ref), s, m, params, label=Path(ref).stem)
+
+
+_POLICIES: dict[str, Policy] = {}
+
+
+def evaluate_instance(task) -> dict:
+    """One suite instance (a worker task): the policy, the exact optimum, best constant, heuristic.
+
+    ``task`` = (group, spec, policy): a :class:`Policy` or a policy folder (None: the shipped one),
+    loaded once per process."""
+    torch.set_num_threads(1)
+    group, spec, policy = task
+    if not isinstance(policy, Policy):
+        key = str(policy)
+        if key not in _POLICIES:
+            _POLICIES[key] = load_policy(policy)
+        policy = _POLICIES[key]
+    params = policy.config.params
+    inst = build_instance(spec, params)
+    course = Course.from_instance(inst, params)
+    t0 = time.perf_counter()
+    res = drive(policy, course)
+    t_drive = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    opt = optimal.solve(inst.route, course.boundaries_m, params, inst.t_max_s, mass_kg=inst.mass_kg, progress=False)
+    t_opt = time.perf_counter() - t0
+    best = baselines.best_constant_on_time(inst.route, params, inst.t_max_s, mass_kg=inst.mass_kg)["lowest_fine"]
+    heur = baselines.punctual_heuristic(inst.route, course.boundaries_m, params, inst.t_max_s, mass_kg=inst.mass_kg)
+    best_e = best["energy_kwh"] if best else math.nan
+    return {"group": group, "instance": inst.label, "length_km": inst.route.length_m / 1000.0, "slack": inst.slack,
+            "mass_t": inst.mass_kg / 1000.0, "t_max_s": inst.t_max_s, "n_segments": course.n,
+            "energy_kwh": res["energy_kwh"], "arrival_s": res["arrival_s"], "on_time": bool(res["on_time"]),
+            "shielded": res["shielded"], "optimum_kwh": opt.energy_kwh, "optimum_arrival_s": opt.arrival_s,
+            "gap_pct": 100.0 * (res["energy_kwh"] / opt.energy_kwh - 1.0),
+            "best_constant_kw": best["power_kw"] if best else None, "best_constant_kwh": best_e,
+            "gap_vs_best_constant_pct": 100.0 * (res["energy_kwh"] / best_e - 1.0),
+            "best_constant_gap_pct": 100.0 * (best_e / opt.energy_kwh - 1.0),
+            "heuristic_kwh": heur["energy_kwh"], "heuristic_on_time": bool(heur["arrival_s"] <= inst.t_max_s),
+            "heuristic_gap_pct": 100.0 * (heur["energy_kwh"] / opt.energy_kwh - 1.0),
+            "decision_ms": res["observe_ms"] + res["network_ms"], "network_ms": res["network_ms"],
+            "drive_s": t_drive, "optimum_s": t_opt}
+
+
+
 # --- command line: train-general, drive ------------------------------------------------------------
 
 def replan_course(route, t_max_s: float, mass_kg: float, params: TrainParams, from_m: float) -> tuple[Course, int]:
@@ -434,8 +513,6 @@ def _finite(name: str, value, lo: float, hi: float, unit: str) -> float:
 
 def drive_command(args) -> dict:
     """What ``python -m trainlib drive`` computes (a dict; printing is the caller's)."""
-    from .route import load_route
-
     policy = load_policy(args.policy)
     params = policy.config.params
     route = load_route(args.route)
