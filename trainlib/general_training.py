@@ -579,6 +579,7 @@ def format_drive(out: dict) -> str:
 
 
 def _cmd_drive(args) -> int:
+    torch.set_num_threads(1)                 # a batch of one: no thread-pool wake-ups per decision
     out = drive_command(args)
     if args.csv is not None:
         import pandas as pd
