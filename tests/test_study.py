@@ -321,10 +321,10 @@ def test_two_workers_postgresql(tmp_path):
         subprocess.run(run_as + [str(bin_dir / "pg_ctl"), "-D", str(data), "-o",
                                  f"-p {port} -k {tmp} -c listen_addresses=127.0.0.1", "-l", str(tmp / "pg.log"),
                                  "-w", "start"], check=True, capture_output=True)
-        url = f"postgresql+psycopg2://postgres@127.0.0.1:{port}/postgres"
+        url = f"postgresql://postgres@127.0.0.1:{port}/postgres"             # as a user types it
         spec = st.load_study_file(write_study(tmp_path, "pg", trials=4))
         summary = st.run_study(spec, workers=2, storage=url, root=tmp_path, progress=False)
-        study = optuna.load_study(study_name="pg", storage=url)
+        study = optuna.load_study(study_name="pg", storage=st.make_storage(url, tmp_path / "pg"))
         check_bookkeeping(study, 4, 1)
         pids = {t.user_attrs["worker"].rsplit(":", 2)[1] for t in study.get_trials()}
         assert len(pids) == 2

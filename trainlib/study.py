@@ -512,8 +512,13 @@ def make_storage(url: str | None, folder: Path, *, heartbeat_s: int = 60, max_re
     scheme = url.split(":", 1)[0].split("+", 1)[0]
     if scheme not in ("postgresql", "mysql", "sqlite"):
         raise ValueError(f"--storage {url!r}: expected a postgresql:// (or mysql://, sqlite://) URL")
+    import importlib.util
     import inspect
 
+    given = url
+    if url.startswith("postgresql://") and importlib.util.find_spec("psycopg") is None \
+            and importlib.util.find_spec("psycopg2") is not None:
+        url = "postgresql+psycopg2://" + url[len("postgresql://"):]   # SQLAlchemy >= 2.1 defaults to psycopg 3
     kw = {"heartbeat_interval": int(heartbeat_s), "grace_period": 2 * int(heartbeat_s)}
     cb = _retry_callback(max_retry)
     names = inspect.signature(optuna.storages.RDBStorage).parameters
@@ -523,7 +528,7 @@ def make_storage(url: str | None, folder: Path, *, heartbeat_s: int = 60, max_re
             warnings.simplefilter("ignore")
             return optuna.storages.RDBStorage(url, **kw)
     except Exception as exc:  # sqlalchemy raises its own errors: one line, not a traceback
-        raise ValueError(f"--storage {url}: cannot connect: {str(exc).splitlines()[0]}") from None
+        raise ValueError(f"--storage {given}: cannot connect: {str(exc).splitlines()[0]}") from None
 
 
 def _worker_seed(spec: StudySpec, index: int, n_trials_before: int) -> int:
