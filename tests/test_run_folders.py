@@ -259,3 +259,18 @@ def test_main_from_run_leaves_the_run_and_figures_alone(finished, tmp_path, caps
     one_line_error(capsys, ["main", "--from-run", str(run), "--out", str(out)], "already holds comparison.json",
                    "--overwrite")
     one_line_error(capsys, ["main", "--from-run", str(run), "--out", str(run)], "never writes into the run")
+
+
+@pytest.mark.parametrize("line, part", [
+    ('gamma = "x"', "TrainConfig.gamma must be a finite number, got 'x'"),
+    ("eps_max = [1]", "TrainConfig.eps_max must be a finite number, got [1]"),
+    ('batch_size = "sixteen"', "TrainConfig.batch_size must be a positive integer"),
+    ("seed = -1", "TrainConfig.seed must be an integer in [0, 2^32)"),
+])
+def test_config_values_of_the_wrong_type_name_the_key(tmp_path, capsys, line, part):
+    cfg = tiny_toml(tmp_path)
+    text = cfg.read_text().replace("episodes = 8\n", f"episodes = 8\n{line}\n")
+    if line.startswith("batch_size"):
+        text = text.replace("batch_size = 16\n", "")
+    cfg.write_text(text)
+    one_line_error(capsys, ["train", str(cfg), "--out", str(tmp_path / "r")], cfg, part)

@@ -130,6 +130,14 @@ class TrainConfig:
     """Train parameters (thesis 3.3)."""
 
     def __post_init__(self) -> None:
+        for name in ("gamma", "eps_max", "eps_halflives", "lr_max", "lr_halflives", "tau", "dropout",
+                     "reward_scale", "eps_min", "lr_min"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise ValueError(f"TrainConfig.{name} must be a finite number, got {v!r}")
+        if self.route_sigma_m is not None and (isinstance(self.route_sigma_m, bool) or not isinstance(
+                self.route_sigma_m, (int, float)) or not (math.isfinite(self.route_sigma_m) and self.route_sigma_m >= 0)):
+            raise ValueError(f"TrainConfig.route_sigma_m must be a number >= 0 (0: no smoothing), got {self.route_sigma_m!r}")
         ints = ("episodes", "buffer_size", "batch_size", "target_every", "hidden", "eval_every",
                 "selection_window", "checkpoint_every", "torch_threads", "n_step")
         for name in ints:
