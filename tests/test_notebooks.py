@@ -280,12 +280,13 @@ def _git(cwd, *args, check=True):
 
 
 def git_repo_with_the_notebook_filter(root, names):
-    """A throwaway git repository holding notebooks/NAMES (.py, .ipynb), jupytext.toml and .gitattributes,
+    """A throwaway git repository holding notebooks/NAMES (.py, .ipynb), jupytext.toml, .gitattributes, .gitignore,
     committed, with git's nbstripout filter set up by the very commands `make git-filter` runs."""
     import subprocess
 
     (root / "notebooks").mkdir(parents=True)
     shutil.copy(nbs.REPO_DIR / ".gitattributes", root / ".gitattributes")
+    shutil.copy(nbs.REPO_DIR / ".gitignore", root / ".gitignore")
     shutil.copy(nbs.NOTEBOOKS_DIR / "jupytext.toml", root / "notebooks" / "jupytext.toml")
     for name in names:
         info = nbs.get_notebook(name)
