@@ -523,17 +523,26 @@ def make_storage(url: str | None, folder: Path, *, heartbeat_s: int = 60, max_re
     cb = _retry_callback(max_retry)
     names = inspect.signature(optuna.storages.RDBStorage).parameters
     kw["heartbeat_stale_trial_callback" if "heartbeat_stale_trial_callback" in names else "failed_trial_callback"] = cb
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            return optuna.storages.RDBStorage(url, **kw)
-    except Exception as exc:  # sqlalchemy raises its own errors: one line, not a traceback
-        raise ValueError(f"--storage {given}: cannot connect: {str(exc).splitlines()[0]}") from None
+    for attempt in range(4):
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                return optuna.storages.RDBStorage(url, **kw)
+        except Exception as exc:  # sqlalchemy raises its own errors: one line, not a traceback
+            # workers starting together on an empty database race to create Optuna's tables; the loser
+            # finds them made on the next attempt
+            if attempt == 3:
+                raise ValueError(f"--storage {given}: cannot connect: {str(exc).splitlines()[0]}") from None
+            time.sleep(1.0 + attempt)
 
 
 def _worker_seed(spec: StudySpec, index: int, n_trials_before: int) -> int:
+    """The sampler seed of one worker: the study file's seed mixed with host, worker index, process id and
+    the trials the study held when it started, so that workers (here or on other machines) never draw
+    the same parameters; each trial records it (``user_attrs["sampler_seed"]``)."""
     host = int(hashlib.sha1(socket.gethostname().encode()).hexdigest()[:8], 16)
-    ss = np.random.SeedSequence([int(spec.sampler.get("seed", 0)), host, int(index), int(n_trials_before)])
+    ss = np.random.SeedSequence([int(spec.sampler.get("seed", 0)), host, int(index), os.getpid(),
+                                 int(n_trials_before)])
     return int(ss.generate_state(1)[0])
 
 
@@ -780,6 +789,7 @@ class Objective:
         self.token = token or worker_token()
         self.cache = OptimumCache(self.folder)
         self.current = None            # the trial being run (for a clean Ctrl-C)
+        self.sampler_seed = None
 
     def suggest(self, trial) -> dict:
         params = {}
@@ -802,6 +812,8 @@ class Objective:
 
         self.current = trial
         trial.set_user_attr("worker", self.token)
+        if self.sampler_seed is not None:
+            trial.set_user_attr("sampler_seed", self.sampler_seed)
         params = self.suggest(trial)
         spec = self.spec
         seeds = spec.trial_seeds(params)
@@ -879,7 +891,8 @@ def run_worker(spec_dict: dict, storage_url: str | None, root, trials: int, inde
     study = open_study(spec, storage_url, root)
     objective = Objective(spec, folder)
     n0 = len(study.get_trials(deepcopy=False))
-    study.sampler = make_sampler(spec, _worker_seed(spec, index, n0))
+    objective.sampler_seed = _worker_seed(spec, index, n0)
+    study.sampler = make_sampler(spec, objective.sampler_seed)
     counts = counted_trials(study.get_trials(deepcopy=False))
     bar = tqdm(total=trials, initial=min(counts["finished"], trials), desc=f"{spec.name} worker {index}",
                unit="trial", position=index, disable=None if progress is None else not progress, leave=True)
