@@ -256,10 +256,9 @@ def test_notebooks_in_jupyterlab_offline(lab, browser_page):
         timings[f"{number}_run_all_s"] = round(run_s, 1)
         timings[f"{number}_total_s"] = round(time.perf_counter() - t0, 1)
         (SHOTS_DIR / "timings.json").write_text(json.dumps(timings, indent=1) + "\n")
-        _menu(page, "File", "Close and Shut Down Notebook")
-        dialog = page.locator(".jp-Dialog button.jp-mod-accept")
-        if dialog.count():
-            dialog.first.click()
+        _menu(page, "File", "Close and Shut Down Notebook")          # frees the kernel's CPU for the next
+        page.locator(".jp-Dialog button.jp-mod-accept").first.click(timeout=10_000)
+        page.locator(".lm-TabBar-tab", has_text=f"{info.name}.ipynb").wait_for(state="detached", timeout=30_000)
     # a whole session with outputs saved leaves nothing to commit and nothing in `git status`
     time.sleep(1.0)
     assert _git(repo, "status", "--porcelain") == ""

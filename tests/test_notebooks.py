@@ -295,14 +295,17 @@ def git_repo_with_the_notebook_filter(root, names):
     _git(root, "init", "-q")
     _git(root, "config", "user.email", "t@example.invalid")
     _git(root, "config", "user.name", "t")
+    # committed as they are: they are already what the filter makes of them (checked by
+    # test_committed_notebooks_are_what_the_filter_makes_of_them), and each filter run costs seconds
+    _git(root, "add", ".")
+    _git(root, "commit", "-q", "-m", "notebooks")
     dry = subprocess.run(["make", "-n", "-s", "git-filter"], cwd=nbs.REPO_DIR, capture_output=True, text=True,
                          check=True).stdout
     block = dry[dry.index("if git rev-parse"):]
     block = block[:block.index("; fi") + 4]
     subprocess.run(["bash", "-c", block], cwd=root, check=True)
     assert _git(root, "config", "--get", "filter.nbstripout.clean").stdout.strip()
-    _git(root, "add", ".")
-    _git(root, "commit", "-q", "-m", "notebooks")
+    assert _git(root, "status", "--porcelain").stdout == ""
     return root
 
 
