@@ -63,7 +63,10 @@ def read_tile(path) -> np.ndarray:
     if not p.is_file():
         raise ValueError(f"{p}: SRTM tile not found")
     st = p.stat()
-    return _open_tile(str(p.resolve()), st.st_mtime_ns, st.st_size)
+    try:
+        return _open_tile(str(p.resolve()), st.st_mtime_ns, st.st_size)
+    except OSError as exc:          # unreadable tile: one line naming it
+        raise ValueError(f"{p}: cannot read the SRTM tile ({exc.strerror or type(exc).__name__})") from None
 
 
 def elevation_at(lat_deg, lon_deg, tile_dir) -> np.ndarray:
