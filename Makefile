@@ -17,7 +17,7 @@ $(STAMP): $(PY) pyproject.toml
 	touch $(STAMP)
 
 run: $(STAMP)
-	$(PY) -m trainlib main $(if $(EPISODES),--episodes $(EPISODES),)
+	$(PY) -m trainlib main --resume $(if $(EPISODES),--episodes $(EPISODES),)
 
 test: $(STAMP)
 	$(PY) -m pytest
