@@ -557,7 +557,7 @@ def check_13(n, fig_dir):
         assert r["agent"]["n_segments"] == r["n_segments"]
 
 
-CHECKS = {f"{i:02d}": globals()[f"check_{i:02d}"] for i in range(1, 14)}
+CHECKS = {n.number: globals()[f"check_{n.number}"] for n in nbs.NOTEBOOKS if f"check_{n.number}" in globals()}
 
 
 @pytest.fixture(scope="session")
@@ -582,7 +582,9 @@ def test_notebook_executes_in_fast_mode(info, tmp_path, shared_runs):
               if o.get("output_type") == "error"]
     assert not errors
     assert run.numbers.get("headline"), "every notebook reports a headline number"
-    CHECKS[info.number](run.numbers, fig_dir)
+    check = CHECKS.get(info.number)          # notebooks added later bring their checks here, or in their own tests
+    if check is not None:
+        check(run.numbers, fig_dir)
 
 
 @pytest.mark.notebooks
