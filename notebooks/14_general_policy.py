@@ -174,7 +174,7 @@ nb.show(widgets.VBox([mass_factor, slack]))
 # %%
 numbers = {"summary": summary, "worst": {"instance": worst["instance"], "gap_pct": float(worst["gap_pct"])},
            "training": {k: training.get(k) for k in ("wall_s", "labels", "selected_round", "selected_val_mean_gap_pct")},
-           "headlines": [nb.headline("median gap to the exact optimum on unseen instances", None,
-                                     round(summary["median_gap_pct"], 3), "%"),
-                         nb.headline("95th-percentile gap on unseen instances", None, round(summary["p95_gap_pct"], 3), "%")]}
+           "headline": [nb.headline("median gap to the exact optimum on unseen instances", "-",
+                                    round(summary["median_gap_pct"], 3), "%"),
+                        nb.headline("95th-percentile gap on unseen instances", "-", round(summary["p95_gap_pct"], 3), "%")]}
 nb.save_numbers("14_general_policy", numbers, figures_dir);
