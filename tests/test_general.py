@@ -300,3 +300,15 @@ def test_vector_env_steps_like_the_single_envs():
                 o, _ = e.reset()
             np.testing.assert_array_equal(o, obs[k])
     assert ends > 0                                           # the same-step autoreset was exercised
+
+
+def test_frozen_numpy_policy_decides_like_the_torch_network(tiny_policy):
+    import torch
+
+    pol = tiny_policy[1]["policy"]
+    fast = pol.frozen()
+    X = np.random.default_rng(0).normal(0, 1, (500, fast.layers[0][0].shape[0])).astype(np.float32)
+    with torch.no_grad():
+        ref = pol.net(torch.as_tensor(X)).numpy()
+    np.testing.assert_allclose(np.stack([fast.scores(x) for x in X]), ref, rtol=1e-4, atol=1e-5)
+    assert [fast.act(x) for x in X] == list(ref.argmax(axis=1))

@@ -302,6 +302,36 @@ class Policy:
         with torch.no_grad():
             return self.net(torch.as_tensor(np.asarray(obs), dtype=torch.float32)).argmax(dim=1).numpy()
 
+    def frozen(self) -> "FrozenPolicy":
+        """A numpy copy of the current weights for fast batch-of-one decisions (inference only)."""
+        return FrozenPolicy(self)
+
+
+class FrozenPolicy:
+    """The same network evaluated with numpy (three matrix products), for one decision at a time.
+
+    A torch call costs far more than the ~90 000 multiply-adds of one decision; this fast path is
+    checked against the torch network (tests).  The weights are a snapshot: retrain, then freeze anew.
+    """
+
+    def __init__(self, policy: Policy):
+        if policy.net.dueling:
+            raise ValueError("FrozenPolicy: dueling heads are not supported")
+        sd = {k: v.detach().numpy().astype(np.float32) for k, v in policy.net.state_dict().items()}
+        self.layers = [(sd["net.0.weight"].T.copy(), sd["net.0.bias"]), (sd["net.3.weight"].T.copy(), sd["net.3.bias"]),
+                       (sd["net.5.weight"].T.copy(), sd["net.5.bias"])]
+        self.config = policy.config
+
+    def scores(self, obs: np.ndarray) -> np.ndarray:
+        h = np.asarray(obs, np.float32)
+        (w0, b0), (w1, b1), (w2, b2) = self.layers
+        h = np.maximum(h @ w0 + b0, 0.0)
+        h = np.maximum(h @ w1 + b1, 0.0)
+        return h @ w2 + b2
+
+    def act(self, obs: np.ndarray) -> int:
+        return int(np.argmax(self.scores(obs)))
+
 
 @dataclass
 class DriveState:

@@ -452,7 +452,7 @@ def evaluate_instance(task) -> dict:
     inst = build_instance(spec, params)
     course = Course.from_instance(inst, params)
     t0 = time.perf_counter()
-    res = drive(policy, course)
+    res = drive(policy.frozen(), course)
     t_drive = time.perf_counter() - t0
     t0 = time.perf_counter()
     opt = optimal.solve(inst.route, course.boundaries_m, params, inst.t_max_s, mass_kg=inst.mass_kg, progress=False)
@@ -535,7 +535,7 @@ def drive_command(args) -> dict:
         state = DriveState(i, v, t0, 0.0)
     else:
         state = DriveState(0, params.v_floor_mps, 0.0, 0.0)
-    res = drive(policy, course, state)
+    res = drive(policy.frozen(), course, state)
     opt = optimum_from(course, state)
     fastest = course.full_power_time_s(state.i, state.v_mps) + state.t_s
     feasible = fastest <= t_max
