@@ -1176,13 +1176,17 @@ def plot_history(study):
 
 
 def plot_importances(study):
-    """Parameter importances (fANOVA, optuna.visualization.matplotlib) over the completed trials."""
+    """Parameter importances (fANOVA with a seeded forest, optuna.visualization.matplotlib) over the completed
+    trials."""
     import matplotlib
     import optuna.visualization.matplotlib as ovm
 
     with warnings.catch_warnings(), matplotlib.rc_context():       # optuna sets the ggplot style globally
         warnings.simplefilter("ignore")
-        ax = ovm.plot_param_importances(study, target_name="mean gap (%)")
+        import optuna
+
+        ax = ovm.plot_param_importances(study, target_name="mean gap (%)",
+                                        evaluator=optuna.importance.FanovaImportanceEvaluator(seed=0))
     return ax.figure
 
 
