@@ -91,8 +91,8 @@ table.round(4)
 
 # %% [markdown]
 # ## Optimisation history, parameter importances, per-parameter slices
-# Optuna's matplotlib figures (no browser needed).  Importances (fANOVA) need at least two completed
-# trials and mean little with few.
+# Optuna's matplotlib figures (no browser needed).  Importances (Optuna's PED-ANOVA) need at least two
+# completed trials and mean little with few.
 
 # %%
 drawn = {}

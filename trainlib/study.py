@@ -1176,17 +1176,14 @@ def plot_history(study):
 
 
 def plot_importances(study):
-    """Parameter importances (fANOVA with a seeded forest, optuna.visualization.matplotlib) over the completed
-    trials."""
+    """Parameter importances over the completed trials (optuna.visualization.matplotlib with Optuna's default,
+    deterministic PED-ANOVA evaluator)."""
     import matplotlib
     import optuna.visualization.matplotlib as ovm
 
     with warnings.catch_warnings(), matplotlib.rc_context():       # optuna sets the ggplot style globally
         warnings.simplefilter("ignore")
-        import optuna
-
-        ax = ovm.plot_param_importances(study, target_name="mean gap (%)",
-                                        evaluator=optuna.importance.FanovaImportanceEvaluator(seed=0))
+        ax = ovm.plot_param_importances(study, target_name="mean gap (%)")
     return ax.figure
 
 
