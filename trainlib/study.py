@@ -550,9 +550,7 @@ def make_sampler(spec: StudySpec, seed: int):
     import optuna
 
     kind = spec.sampler["kind"]
-    if kind == "grid":
-        return optuna.samplers.GridSampler({k.name: k.grid() for k in spec.knobs}, seed=seed)
-    if kind == "random":
+    if kind in ("grid", "random"):        # a grid's points are queued trials (open_study), never sampled
         return optuna.samplers.RandomSampler(seed=seed)
     kw = {"n_startup_trials": spec.sampler["n_startup_trials"]} if "n_startup_trials" in spec.sampler else {}
     with warnings.catch_warnings():
@@ -587,6 +585,12 @@ def open_study(spec: StudySpec, storage_url: str | None = None, root=None, *, cr
     if sha is None and create:
         study.set_user_attr("spec_sha", spec.identity_sha())
         study.set_user_attr("spec", json.loads(json.dumps(spec.to_dict(), default=float)))
+        if spec.sampler["kind"] == "grid":      # every grid point queued once: workers pop them atomically
+            import itertools
+
+            names = [k.name for k in spec.knobs]
+            for combo in itertools.product(*(k.grid() for k in spec.knobs)):
+                study.enqueue_trial(dict(zip(names, combo)))
     elif sha is not None and sha != spec.identity_sha():
         raise ValueError(f"{spec.source}: study {spec.name!r} already exists in "
                          f"{storage_url or folder / 'journal.log'} with another study file (search space, base "
