@@ -195,6 +195,16 @@ class Course:
         ok = ok[ok >= level]
         return int(ok[0]) if ok.size else self.n_levels - 1
 
+    def is_standing_start(self, i: int, v_mps: float, t_s: float) -> bool:
+        """True at the trip's own start: boundary 0, the floor speed, no time elapsed."""
+        return i == 0 and t_s == 0.0 and abs(v_mps - self.params.v_floor_mps) < 1e-12
+
+    def rest(self, i: int) -> tuple[Route, np.ndarray]:
+        """The route from boundary i on and its boundaries, positions from 0 (the course itself at i = 0)."""
+        if i == 0:
+            return self.route, self.boundaries_m
+        return self.subroute(i), self.boundaries_m[i:] - self.boundaries_m[i]
+
     def subroute(self, i: int) -> Route:
         """The route from boundary i to the end as a route of its own (positions from 0)."""
         x0 = float(self.boundaries_m[i])

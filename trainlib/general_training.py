@@ -44,7 +44,7 @@ import torch
 from torch import nn
 
 from . import baselines, generator, optimal
-from .general import Course, DriveState, ObsConfig, Policy, PolicyConfig, drive, observe
+from .general import Course, DriveState, ObsConfig, Policy, PolicyConfig, drive, obs_dim, observe
 from .physics import TrainParams
 from .route import default_route, load_route
 
@@ -143,12 +143,10 @@ class Expert:
         power is on time from there."""
         c = self.course
         i = state.i
-        if i == 0 and abs(state.v_mps - c.params.v_floor_mps) < 1e-12 and state.t_s == 0.0:
+        if c.is_standing_start(i, state.v_mps, state.t_s):
             prob = self.problem
         else:
-            sub = c.subroute(i)
-            prob = optimal.Problem(sub, c.boundaries_m[i:] - c.boundaries_m[i], c.params, state.v_mps,
-                                   c.mass_kg, self.config)
+            prob = optimal.Problem(*c.rest(i), c.params, state.v_mps, c.mass_kg, self.config)
             prob._tables = tuple(a[i:] for a in self.problem.tables)       # same segments, same speed grid
         try:
             res = optimal.solve(prob.route, prob.boundaries_m, c.params, c.t_max_s - state.t_s, state.v_mps,
@@ -213,8 +211,6 @@ def collect(task: tuple) -> dict:
 
 
 def _obs_len(cfg: GeneralTrainConfig) -> int:
-    from .general import obs_dim
-
     return obs_dim(cfg.policy.params.n_levels, cfg.policy.obs)
 
 
@@ -493,10 +489,7 @@ def replan_course(route, t_max_s: float, mass_kg: float, params: TrainParams, fr
 def optimum_from(course: Course, state: DriveState, config: optimal.SolverConfig | None = None):
     """The exact optimum of the rest of the trip from ``state`` (None if not even full power is on time)."""
     c = course
-    if state.i == 0 and state.t_s == 0.0 and abs(state.v_mps - c.params.v_floor_mps) < 1e-12:
-        route, b = c.route, c.boundaries_m
-    else:
-        route, b = c.subroute(state.i), c.boundaries_m[state.i:] - c.boundaries_m[state.i]
+    route, b = c.rest(state.i)
     try:
         return optimal.solve(route, b, c.params, c.t_max_s - state.t_s, state.v_mps, mass_kg=c.mass_kg,
                              config=config, progress=False)
