@@ -21,7 +21,6 @@
 """
 from __future__ import annotations
 
-import math
 import time
 
 import numpy as np
@@ -170,57 +169,6 @@ def punctual_heuristic(route, boundaries_m, params: TrainParams | None = None, t
                seconds=time.perf_counter() - t0, n_segments=steps.n_segments)
     out["shielded"] = shielded
     return out
-
-
-# ---------------------------------------------------------------------------
-# command line
-# ---------------------------------------------------------------------------
-
-def _cli(args) -> int:
-    from .cli import print_json
-    from .physics_cli import check_t_max, load_args_route
-    from .segmentation import STRATEGIES, segment
-
-    params = TrainParams()
-    if args.segmentation not in STRATEGIES:
-        raise ValueError(f"--segmentation must be one of {', '.join(STRATEGIES)}, got {args.segmentation!r}")
-    p_max = params.power_levels_kw[-1]
-    if not (math.isfinite(args.fine_kw) and 0.001 <= args.fine_kw <= p_max):
-        raise ValueError(f"--fine-kw must lie in [0.001, {p_max:g}] kW, got {args.fine_kw:g}")
-    check_t_max(args.t_max)
-    route = load_args_route(args)
-    check_t_max(args.t_max, route, params)
-    best = best_constant_on_time(route, params, args.t_max, fine_kw=args.fine_kw)
-    seg = segment(route, args.segmentation)
-    heur = punctual_heuristic(route, seg.boundaries_m, params, args.t_max)
-    out = {"route": route.name, "t_max_s": args.t_max, "constant_levels": best["levels"],
-           "lowest_level_on_time": best["lowest_level"], "lowest_fine_on_time": best["lowest_fine"],
-           "crossing_kw": best["crossing_kw"], "fine_kw": best["fine_kw"], "monotone": best["monotone"],
-           "heuristic": {"segmentation": args.segmentation, **heur}}
-    if args.json:
-        print_json(out)
-    else:
-        for s in best["levels"]:
-            print(f"{s['power_kw']:6.0f} kW  arrival {s['arrival_s']:9.1f} s  {s['energy_kwh']:8.1f} kWh"
-                  f"  {'on time' if s['on_time'] else 'late'}")
-        if best["lowest_fine"] is None:
-            print(f"lowest constant on time: none: no power up to {p_max:g} kW arrives by t_max {args.t_max:g} s")
-        else:
-            print(f"lowest constant on time: {best['lowest_fine']} (crossing {best['crossing_kw']} kW)")
-        print(f"heuristic: arrival {heur['arrival_s']:.1f} s, {heur['energy_kwh']:.1f} kWh")
-    return 0
-
-
-def register_cli(subparsers) -> None:
-    from .physics_cli import add_route_args
-
-    p = subparsers.add_parser("baselines", help="constant-power and heuristic baselines")
-    add_route_args(p)
-    p.add_argument("--t-max", type=float, default=15000.0)
-    p.add_argument("--fine-kw", type=float, default=1.0)
-    p.add_argument("--segmentation", default="combined")
-    p.add_argument("--json", action="store_true")
-    p.set_defaults(func=_cli)
 
 
 __all__ = ["constant_power", "constant_levels", "best_constant_on_time", "punctual_heuristic", "KMH"]

@@ -44,7 +44,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -890,63 +889,3 @@ def synthesize_recording(route, mu: float, cd: float, *, seed: int = 0, noise_mp
     }
     rec = Recording(x, v_rec, power_kw, braking, source=source, meta=meta)
     return rec, v_true, meta
-
-
-# ---------------------------------------------------------------------------
-# Command line
-# ---------------------------------------------------------------------------
-
-def register_cli(subparsers) -> None:
-    p = subparsers.add_parser("calibrate", help="fit mu and C_d to a recorded trip by the thesis grid search",
-                              description=__doc__.splitlines()[0])
-    from .physics_cli import add_route_args
-
-    p.add_argument("--recording", default=None, help=f"recording CSV (default {DEFAULT_RECORDING})")
-    add_route_args(p, sigma=False)
-    p.add_argument("--criterion", choices=("reset", "accumulated"), default="reset",
-                   help="error that picks the optimum (default: reset, the thesis's Eq. 18)")
-    p.add_argument("--refine", action="store_true", help="continue from the grid optimum with scipy")
-    p.add_argument("--save", default=None, help="write the result with both error surfaces as JSON")
-    p.add_argument("--figures", action="store_true", help="write figures/calibration_*.png")
-    p.add_argument("--force", action="store_true", help="overwrite an existing --save file or figures")
-    p.add_argument("--json", action="store_true", help="print JSON")
-    p.set_defaults(func=_cli)
-
-
-def _cli(args) -> int:
-    from .cli import print_json
-    from .physics_cli import check_new_file
-    from .route import default_route, load_route
-
-    if args.save:
-        check_new_file(args.save, args.force, "--save")
-    if args.figures:
-        from .plots import FIGURES_DIR
-
-        for name in ("calibration_surface.png", "calibration_reset.png", "calibration_accumulated.png"):
-            check_new_file(FIGURES_DIR / name, args.force, "--figures")
-    if args.srtm is not None and not Path(args.srtm).is_dir():
-        raise ValueError(f"--srtm {args.srtm}: not a folder")
-    route = default_route() if args.route is None and args.srtm is None else load_route(args.route, srtm_dir=args.srtm)
-    rec = load_recording(args.recording, route=route)
-    res = grid_search(route, rec, criterion=args.criterion)
-    out = res.summary()
-    if args.refine:
-        ref = refine(route, rec, (res.mu, res.cd), mode=args.criterion)
-        out["refined"] = {"mu": ref.mu, "cd": ref.cd, f"rmse_{args.criterion}_mps": ref.rmse_mps,
-                          "nfev": ref.nfev, "success": ref.success}
-    if args.save:
-        out["saved"] = str(res.save(args.save))
-    if args.figures:
-        from .plots.calibration import write_figures
-
-        out["figures"] = [str(p) for p in write_figures(route, rec, res)]
-    if args.json:
-        print_json(out)
-    else:
-        for k, v in out.items():
-            print(f"{k}: {v}")
-    if res.on_grid_edge:
-        print(f"warning: the best fit lies on the grid's edge ({'; '.join(res.on_grid_edge)}); the true value may "
-              f"lie outside the grid, or the recording cannot pin it", file=sys.stderr)
-    return 0

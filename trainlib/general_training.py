@@ -26,7 +26,6 @@ so the result does not depend on the scheduling.  The policy is saved as a folde
 """
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import hashlib
 import json
@@ -569,60 +568,3 @@ def format_drive(out: dict) -> str:
                      f"gap {out['gap_pct']:+.2f} %")
     lines.append(f"one decision: {out['decision_ms']:.3f} ms (network {out['network_ms']:.3f} ms)")
     return "\n".join(lines)
-
-
-def _cmd_drive(args) -> int:
-    torch.set_num_threads(1)                 # a batch of one: no thread-pool wake-ups per decision
-    out = drive_command(args)
-    if args.csv is not None:
-        import pandas as pd
-
-        p = Path(args.csv)
-        if p.exists() and not args.force:
-            raise ValueError(f"{p}: exists; pass --force to overwrite it")
-        if p.is_dir():
-            raise ValueError(f"{p}: is a folder, not a file")
-        pd.DataFrame(out["segments"]).to_csv(p, index=False)
-    if args.json:
-        print(format_drive(out), file=sys.stderr)
-        print(json.dumps({k: out[k] for k in ("energy_kwh", "arrival_s", "on_time", "optimum_energy_kwh", "gap_pct",
-                                              "levels_kw", "boundaries_m", "decision_ms", "feasible")},
-                         allow_nan=False))
-    else:
-        print(format_drive(out))
-    return 0
-
-
-def _cmd_train_general(args) -> int:
-    cfg = load_config(args.config)
-    if args.seed is not None:
-        cfg = dataclasses.replace(cfg, seed=int(args.seed))
-    out = Path(args.out) if args.out else REPO_DIR / "runs" / cfg.name
-    if (out / "policy.pt").exists() and not args.overwrite:
-        raise ValueError(f"{out}: a policy is already there (pass --overwrite to replace it)")
-    res = train_general(cfg, None, progress=True)
-    save_policy(res["policy"], out, cfg, {k: v for k, v in res.items() if k != "policy"}, overwrite=args.overwrite)
-    print(json.dumps({k: res[k] for k in ("selected_round", "selected_val_mean_gap_pct", "labels", "env_steps",
-                                          "expert_calls", "wall_s")} | {"out": str(out)}, allow_nan=False))
-    return 0
-
-
-def register_cli(subparsers) -> None:
-    p = subparsers.add_parser("drive", help="advice of the route-general policy for any route, beside the exact optimum")
-    p.add_argument("--policy", default=None, help="policy folder (default: the shipped models/general)")
-    p.add_argument("--route", default=None, help="route CSV, GPX, TTOBench JSON or folder (default: the default route)")
-    p.add_argument("--t-max", type=float, default=None, help="time target in seconds")
-    p.add_argument("--mass-t", type=float, default=None, help="train mass in tonnes (default 1750)")
-    p.add_argument("--from-km", type=float, default=0.0, help="replan from this position (km)")
-    p.add_argument("--speed-kmh", type=float, default=None, help="speed at --from-km (km/h)")
-    p.add_argument("--elapsed-s", type=float, default=None, help="time already elapsed at --from-km (s)")
-    p.add_argument("--json", action="store_true", help="last line JSON (the table goes to stderr)")
-    p.add_argument("--csv", default=None, help="write the per-segment advice to this CSV")
-    p.add_argument("--force", action="store_true", help="overwrite --csv")
-    p.set_defaults(func=_cmd_drive)
-    q = subparsers.add_parser("train-general", help="train the route-general policy (DAgger on the exact optimum)")
-    q.add_argument("config", help="TOML file, e.g. configs/general.toml")
-    q.add_argument("--out", default=None, help="policy folder to write (default runs/NAME)")
-    q.add_argument("--seed", type=int, default=None)
-    q.add_argument("--overwrite", action="store_true", help="replace a policy already in --out")
-    q.set_defaults(func=_cmd_train_general)

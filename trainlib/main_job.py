@@ -95,7 +95,7 @@ def recommend_with_optimum(run, mass_kg=None) -> dict:
     """:func:`trainlib.training.recommend`; if the optimum cannot be computed, say why and go on."""
     try:
         return recommend(run, mass_kg, with_optimum=True)
-    except (ValueError, ImportError) as exc:
+    except ValueError as exc:
         rec = recommend(run, mass_kg, with_optimum=False)
         rec["optimum_error"] = str(exc)
         return rec
@@ -161,42 +161,3 @@ def main_job(episodes: int | None = None, out_dir=None, figures_dir=None, seed: 
     plot_comparison(cmp, figs / "main_comparison.png")
     print(format_recommendation(rec))
     return cmp
-
-
-def _cmd_main(args) -> int:
-    from .cli import print_json
-
-    cmp = main_job(args.episodes, args.out, figures_dir=args.figures, seed=args.seed, from_run=args.from_run,
-                   config=args.config, resume=args.resume, overwrite=args.overwrite)
-    if args.json:
-        print_json(cmp)
-    else:
-        for key in ("constant_800kw", "best_constant_on_time", "optimum"):
-            d = cmp.get(key, {})
-            if "energy_kwh" in d:
-                print(f"{key:>22}: {d['energy_kwh']:8.1f} kWh, arrival {d['arrival_s']:7.0f} s; "
-                      f"model saves {d.get('model_saving_pct', float('nan')):+.2f} %")
-            elif "error" in d:
-                print(f"{key:>22}: not available ({d['error']})")
-        m = cmp["model"]
-        print(f"{'model':>22}: {m['energy_kwh']:8.1f} kWh, arrival {m['arrival_s']:7.0f} s, "
-              f"punishments {m['punishments']}, in window {m['in_window']}; total {cmp['wall_s']:.0f} s")
-        if not m["in_window"]:
-            print("note: the model does not arrive inside [0.9 t_max, t_max]; its energy savings are not "
-                  "comparable (train longer, e.g. the default 5000 episodes)")
-    return 0
-
-
-def register_cli(subparsers) -> None:
-    p = subparsers.add_parser("main", help="train the final model on the default route and compare it (make run)")
-    p.add_argument("--episodes", type=int, default=None, help="episodes (default 5000; e.g. 300 for a demo)")
-    p.add_argument("--seed", type=int, default=None)
-    p.add_argument("--config", default=None, help="experiment file (default configs/final_shielded.toml)")
-    p.add_argument("--out", default=None, help="run directory (default runs/main)")
-    p.add_argument("--figures", default=None, help="figure folder (default figures/)")
-    p.add_argument("--from-run", default=None, help="skip training: compare this finished run directory "
-                   "(read only; output into --out, default runs/main_from_<name>)")
-    p.add_argument("--resume", action="store_true", help="continue the run folder's checkpoint (after a kill)")
-    p.add_argument("--overwrite", action="store_true", help="replace the run the folder already holds")
-    p.add_argument("--json", action="store_true")
-    p.set_defaults(func=_cmd_main)

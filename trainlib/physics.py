@@ -793,3 +793,22 @@ def simulate_batch(route, schedules_w, params: TrainParams | None = None, v0_mps
     return simulate_steps(v0, power, steps.ds_m, steps.dh_m, vmax,
                           params.mass_kg if mass_kg is None else mass_kg, params.mu, params.cd,
                           params.area_m2, params.v_floor_mps, params.g_mps2, params.rho_kgm3)
+
+
+def check_t_max(t_max_s: float, route=None, params: TrainParams | None = None, mass_kg: float | None = None,
+                boundaries_m=None, what: str = "--t-max") -> float:
+    """t_max must be positive and finite and (with a route) not below the fastest trip: full power throughout.
+
+    A ``ValueError`` naming ``what`` (the option or config field) otherwise; returns ``t_max_s`` as a float.
+    """
+    if not (isinstance(t_max_s, (int, float)) and math.isfinite(t_max_s) and t_max_s > 0):
+        raise ValueError(f"{what} must be a positive finite number of seconds, got {t_max_s!r}")
+    if route is not None:
+        params = params or TrainParams()
+        fast = simulate_trip(route, params.power_levels_w[-1], params, t_max_s=t_max_s, mass_kg=mass_kg,
+                             boundaries_m=boundaries_m)
+        if fast.arrival_s > t_max_s:
+            raise ValueError(f"{what} {t_max_s:g} s is below the fastest trip on {route.name}: full power "
+                             f"({params.power_levels_kw[-1]:g} kW) throughout arrives at {fast.arrival_s:.1f} s; "
+                             f"no schedule can be on time")
+    return float(t_max_s)

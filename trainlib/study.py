@@ -32,14 +32,12 @@ study; a different study file under the same name is refused.
 """
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import hashlib
 import json
 import math
 import os
 import socket
-import sys
 import time
 import tomllib
 import warnings
@@ -1245,85 +1243,3 @@ def report(name: str, *, storage: str | None = None, root=None, out=None, figure
         best = export_best(spec, study, out or study_dir(name, root) / "best.toml", force=force)
     figs = write_figures(study, FIGURES_DIR if figures_dir in (None, "") else figures_dir, f"study_{name}")
     return {"summary": summary, "table": table, "best": best, "figures": figs, "spec": spec}
-
-
-# ---------------------------------------------------------------------------
-# command line
-# ---------------------------------------------------------------------------
-
-def _cmd_study(args) -> int:
-    from .cli import print_json
-
-    if args.seeds is not None:
-        spec = seed_study_spec(args.config, args.seeds, episodes=args.episodes, name=args.name)
-    else:
-        if args.episodes is not None:
-            raise ValueError("--episodes goes with --seeds (a study file sets its own budget)")
-        spec = load_study_file(args.config, name=args.name)
-    summary = run_study(spec, trials=args.trials, workers=args.workers, storage=args.storage, root=args.dir)
-    if args.json:
-        print_json(summary)
-    else:
-        best = (f"best trial {summary['best_number']}: {summary['best_value']:.3f} % above the optimum, "
-                f"{json.dumps(summary['best_params'], default=float)}" if summary["best_number"] is not None
-                else "no completed trial")
-        print(f"study {summary['name']}: {summary['trials']} trials ({summary['complete']} complete, "
-              f"{summary['pruned']} pruned, {summary['failed']} failed, {summary['retried']} re-queued after a "
-              f"dead worker) in {summary['wall_s']:.0f} s with {args.workers} worker(s); {best}")
-    return 0
-
-
-def _cmd_report(args) -> int:
-    import pandas as pd
-
-    from .cli import print_json
-
-    res = report(args.name, storage=args.storage, root=args.dir, out=args.out, figures_dir=args.figures,
-                 force=args.force)
-    if args.json:
-        print_json({"summary": res["summary"], "best": res["best"], "figures": res["figures"],
-                    "table": json.loads(res["table"].reset_index().to_json(orient="records"))})
-        return 0
-    s = res["summary"]
-    with pd.option_context("display.max_columns", None, "display.width", 200, "display.max_colwidth", 60):
-        print(res["table"].to_string(float_format=lambda x: f"{x:.4g}"))
-    print(f"\n{s['trials']} trials: {s['complete']} complete, {s['pruned']} pruned, {s['failed']} failed, "
-          f"{s['retried']} re-queued, {s['running']} running, {s['waiting']} waiting")
-    if res["best"]:
-        b = res["best"]
-        print(f"best trial {b['trial']}: {b['value']:.3f} % -> {b['path']} "
-              f"(python -m trainlib train {b['path']})")
-    for path in res["figures"]["written"]:
-        print(f"figure {path}")
-    for name, why in res["figures"]["skipped"].items():
-        print(f"figure {name}: not drawn ({why})")
-    return 0
-
-
-def register_cli(subparsers) -> None:
-    p = subparsers.add_parser("study", help="run or continue an Optuna hyper-parameter (or seed) study",
-                              description="Run a study file (configs/studies/*.toml) with W worker processes; the "
-                                          "same name continues the study. --storage postgresql://... shares it "
-                                          "between machines. With --seeds, CONFIG is a training config and the "
-                                          "study trains it once per seed.")
-    p.add_argument("config", help="study file (configs/studies/*.toml), or a training config with --seeds")
-    p.add_argument("--trials", type=int, default=None, help="finished trials the study should hold (default: the file's)")
-    p.add_argument("--workers", type=int, default=1, help="worker processes on this machine")
-    p.add_argument("--storage", default=None, help="database URL (postgresql://USER@HOST:PORT/DB); "
-                                                  "default: journal file runs/studies/NAME/journal.log")
-    p.add_argument("--name", default=None, help="study name (default: the file's name key or stem)")
-    p.add_argument("--seeds", type=int, nargs="+", default=None, help="seed study of a training config")
-    p.add_argument("--episodes", type=int, default=None, help="with --seeds: override the config's episodes")
-    p.add_argument("--dir", default=None, help="root of the study folders (default runs/studies)")
-    p.add_argument("--json", action="store_true")
-    p.set_defaults(func=_cmd_study)
-
-    p = subparsers.add_parser("study-report", help="trials table, best configuration (TOML) and figures of a study")
-    p.add_argument("name", help="study name")
-    p.add_argument("--storage", default=None, help="database URL of a study run with --storage")
-    p.add_argument("--dir", default=None, help="root of the study folders (default runs/studies)")
-    p.add_argument("--out", default=None, help="best configuration TOML (default runs/studies/NAME/best.toml)")
-    p.add_argument("--figures", default=None, help="folder for the figures (default figures/)")
-    p.add_argument("--force", action="store_true", help="overwrite an existing best TOML with other content")
-    p.add_argument("--json", action="store_true")
-    p.set_defaults(func=_cmd_report)

@@ -29,7 +29,6 @@ file that changed since training, or a boundaries file that does not match the m
 """
 from __future__ import annotations
 
-import argparse
 import csv
 import dataclasses
 import hashlib
@@ -47,9 +46,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from . import optimal
 from .dqn import NStepAccumulator, QNetwork, ReplayBuffer, greedy_action, halflife_decay, learn_step, soft_update
 from .env import EnvConfig, TrainPowerEnv
-from .physics import TrainParams, simulate_trip
+from .physics import TrainParams, check_t_max, simulate_trip
 from .route import RawRoute, Route, SpeedZone, build_route
 
 REPO_DIR = Path(__file__).resolve().parents[1]
@@ -494,8 +494,6 @@ def _train_locked(cfg: TrainConfig, out: Path, route: Route, boundaries_m, resum
     env = TrainPowerEnv(route, cfg.env, cfg.params, boundaries_m=boundaries_m)   # reset(seed) below
     eval_env = TrainPowerEnv(route, cfg.env, cfg.params, boundaries_m=env.nominal_boundaries_m)
 
-    from .physics_cli import check_t_max
-
     check_t_max(cfg.env.t_max_s, route, cfg.params, boundaries_m=env.nominal_boundaries_m,
                 what=f"run {cfg.name}: env.t_max_s")
     fingerprint = route_fingerprint(route)
@@ -807,18 +805,13 @@ def recommend(run: TrainedRun, mass_kg: float | None = None, with_optimum: bool 
            "punishments": int(ev["not_on_schedule"] + ev["already_late"] + ev["speed_violated"]),
            "rows": rows, "optimum": None}
     if with_optimum:
-        try:
-            from . import optimal
-        except ImportError:
-            optimal = None
-        if optimal is not None:
-            res = optimal.solve(run.route, b, params=run.config.params, t_max_s=run.config.env.t_max_s,
-                                mass_kg=out["mass_kg"])
-            levels = np.asarray(res.levels_kw, float)
-            for r, lv in zip(rows, levels):
-                r["optimal_power_kw"] = float(lv)
-            out["optimum"] = {"energy_kwh": float(res.energy_kwh), "arrival_s": float(res.arrival_s),
-                              "gap_pct": 100.0 * (ev["energy_kwh"] / float(res.energy_kwh) - 1.0)}
+        res = optimal.solve(run.route, b, params=run.config.params, t_max_s=run.config.env.t_max_s,
+                            mass_kg=out["mass_kg"])
+        levels = np.asarray(res.levels_kw, float)
+        for r, lv in zip(rows, levels):
+            r["optimal_power_kw"] = float(lv)
+        out["optimum"] = {"energy_kwh": float(res.energy_kwh), "arrival_s": float(res.arrival_s),
+                          "gap_pct": 100.0 * (ev["energy_kwh"] / float(res.energy_kwh) - 1.0)}
     return out
 
 
@@ -854,130 +847,3 @@ def format_recommendation(rec: dict) -> str:
         lines.append(f"exact optimum: arrival {opt['arrival_s']:.0f} s, energy {opt['energy_kwh']:.1f} kWh; "
                      f"agent uses {opt['gap_pct']:+.2f} %")
     return "\n".join(lines)
-
-
-# ---------------------------------------------------------------------------
-# command line
-# ---------------------------------------------------------------------------
-
-def _mass_kg(args) -> float | None:
-    if getattr(args, "mass_t", None) is None:
-        return None
-    from .physics_cli import check_mass_kg
-
-    return check_mass_kg(float(args.mass_t) * 1000.0, "--mass-t (x 1000 kg)")
-
-
-def apply_overrides(cfg: TrainConfig, args) -> TrainConfig:
-    """``--episodes --seed --route --srtm --t-max --mass-t`` of ``train``/``main`` applied to a config."""
-    from .physics_cli import check_t_max
-
-    changes = {}
-    if getattr(args, "episodes", None) is not None:
-        if args.episodes < 1:
-            raise ValueError(f"--episodes must be a positive integer, got {args.episodes}")
-        changes["episodes"] = args.episodes
-    if getattr(args, "seed", None) is not None:
-        if not (0 <= args.seed < 2 ** 32):
-            raise ValueError(f"--seed must be an integer in [0, 2^32), got {args.seed}")
-        changes["seed"] = args.seed
-    if getattr(args, "route", None) is not None:
-        changes["route"] = str(Path(args.route).resolve())
-    if getattr(args, "srtm", None) is not None:
-        if not Path(args.srtm).is_dir():
-            raise ValueError(f"--srtm {args.srtm}: not a folder")
-        changes["route_srtm_dir"] = str(Path(args.srtm).resolve())
-    if getattr(args, "t_max", None) is not None:
-        changes["env"] = cfg.env.replace(t_max_s=check_t_max(args.t_max))
-    mass = _mass_kg(args)
-    if mass is not None:
-        changes["params"] = cfg.params.replace(mass_kg=mass)
-    return cfg.replace(**changes) if changes else cfg
-
-
-def _cmd_train(args) -> int:
-    from .cli import print_json
-
-    if args.resume and args.overwrite:
-        raise ValueError("--resume and --overwrite exclude each other")
-    cfg = apply_overrides(load_config(args.config), args)
-    if cfg.episodes < cfg.eval_every:
-        raise ValueError(f"--episodes {cfg.episodes} gives no evaluation: {args.config} evaluates every "
-                         f"{cfg.eval_every} episodes (eval_every); train at least {cfg.eval_every}")
-    out = Path(args.out) if args.out else RUNS_DIR / cfg.name
-    summary = train(cfg, out, resume=args.resume, reference_dir=args.reference, overwrite=args.overwrite)
-    if args.json:
-        print_json(summary)
-    else:
-        e = summary["eval"]
-        print(f"{cfg.name}: {summary['episodes']} episodes in {summary['wall_s']:.0f} s; selected episode "
-              f"{summary['selected_episode']} (R = {summary['selected_eval_reward']:.3f}): arrival "
-              f"{e['arrival_s']:.0f} s, {e['energy_kwh']:.1f} kWh -> {out}")
-    return 0
-
-
-def _cmd_evaluate(args) -> int:
-    from .cli import print_json
-
-    res = evaluate_run(load_run(args.run_dir), _mass_kg(args))
-    if args.json:
-        print_json(res)
-    else:
-        print(f"reward {res['reward']:.4f}, arrival {res['arrival_s']:.0f} s (t_max {res['t_max_s']:.0f}), "
-              f"energy {res['energy_kwh']:.1f} kWh, punishments {res['punishments']}, in window {res['in_window']}")
-    return 0
-
-
-def _cmd_recommend(args) -> int:
-    from .cli import print_json
-
-    from .physics_cli import check_new_file
-
-    mass = _mass_kg(args)
-    if args.csv:
-        check_new_file(args.csv, args.force, "--csv")
-        target = Path(args.csv).resolve()
-        run_dir = Path(args.run_dir).resolve()
-        if target.parent == run_dir and target.name in RUN_FILES[:-2] + (_LOCK,):
-            raise ValueError(f"--csv {args.csv}: is one of the run's own files; write the table elsewhere")
-    rec = recommend(load_run(args.run_dir), mass, with_optimum=not args.no_optimum)
-    if args.csv:
-        write_recommendation_csv(rec, args.csv)
-    if args.json:
-        print_json(rec)
-    else:
-        print(format_recommendation(rec))
-    return 0
-
-
-def register_cli(subparsers) -> None:
-    from .physics_cli import add_route_args
-
-    p = subparsers.add_parser("train", help="train a DQN agent from a TOML experiment config")
-    p.add_argument("config", help="configs/*.toml")
-    p.add_argument("--episodes", type=int, default=None, help="override the number of episodes")
-    p.add_argument("--seed", type=int, default=None, help="override the seed (0 <= seed < 2^32)")
-    add_route_args(p, sigma=False)
-    p.add_argument("--t-max", type=float, default=None, help="override the time target env.t_max_s in s")
-    p.add_argument("--mass-t", type=float, default=None, help="override the nominal train mass in tonnes")
-    p.add_argument("--out", default=None, help="run directory (default runs/<name>)")
-    p.add_argument("--resume", action="store_true", help="continue from the run directory's checkpoint")
-    p.add_argument("--overwrite", action="store_true", help="replace the run the directory already holds")
-    p.add_argument("--reference", default=None, help="run directory whose curves are overlaid")
-    p.add_argument("--json", action="store_true")
-    p.set_defaults(func=_cmd_train)
-
-    p = subparsers.add_parser("evaluate", help="greedy trip of a trained run's selected model")
-    p.add_argument("run_dir")
-    p.add_argument("--mass-t", type=float, default=None, help="train mass in tonnes (default nominal)")
-    p.add_argument("--json", action="store_true")
-    p.set_defaults(func=_cmd_evaluate)
-
-    p = subparsers.add_parser("recommend", help="per-segment power advice of a trained run, beside the optimum")
-    p.add_argument("run_dir")
-    p.add_argument("--mass-t", type=float, default=None, help="train mass in tonnes (default nominal)")
-    p.add_argument("--csv", default=None, help="write the table to this CSV file (a new file, or --force)")
-    p.add_argument("--force", action="store_true", help="overwrite an existing --csv file")
-    p.add_argument("--no-optimum", action="store_true", help="skip the exact optimum")
-    p.add_argument("--json", action="store_true")
-    p.set_defaults(func=_cmd_recommend)
