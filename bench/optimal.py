@@ -120,13 +120,16 @@ def main(argv=None) -> int:
     print(f"curve: {len(curve['target_s'])} points in {out['curve_seconds']:.2f} s", flush=True)
 
     if not args.no_plots:
+        from trainlib.plots import FIGURES_DIR, save
         from trainlib.plots.optimal import plot_energy_time, plot_optimal_trip
         from trainlib.plots.segmentation import plot_segmentation
 
-        figs = [str(plot_segmentation(segs[s])) for s in ("speed", "slope", "combined", "fixed")]
-        figs.append(str(plot_optimal_trip(res, route)))
-        figs.append(str(plot_energy_time(curve, best["levels"], heur, args.t_max,
-                                         {"arrival_s": res.arrival_s, "energy_kwh": res.energy_kwh})))
+        figs = [str(save(plot_segmentation(segs[s]), FIGURES_DIR / f"segmentation_{s}.png"))
+                for s in ("speed", "slope", "combined", "fixed")]
+        figs.append(str(save(plot_optimal_trip(res, route), FIGURES_DIR / "optimal_trip.png")))
+        figs.append(str(save(plot_energy_time(curve, best["levels"], heur, args.t_max,
+                                              {"arrival_s": res.arrival_s, "energy_kwh": res.energy_kwh}),
+                             FIGURES_DIR / "energy_time_curve.png")))
         out["figures"] = figs
     out["targets"] = {"optimum_le_10s": out["optimum_seconds"] <= 10.0,
                       "optimum_61_le_10s": out["optimum_61_equal"]["seconds"] <= 10.0,

@@ -312,7 +312,9 @@ def test_cli_in_process_text_plot_and_errors(tmp_path, capsys):
     assert main(["simulate", "--power-kw", "1600", "--t-max", "12000", "--plot", str(png)]) == 0
     out = capsys.readouterr().out
     assert "arrival" in out and "kWh" in out
-    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    import matplotlib.image as mpimg
+
+    assert mpimg.imread(png).shape[:2] == (1080, 1320)                # the 11 x 9 in Fig. 14 at 120 dpi
     assert main(["route", "--sigma", "200"]) == 0
     assert "434 points" in capsys.readouterr().out
     assert main(["simulate", "--power-kw", "-5"]) == 2
@@ -320,21 +322,46 @@ def test_cli_in_process_text_plot_and_errors(tmp_path, capsys):
     assert main(["route", "--route", str(tmp_path / "missing.csv")]) == 2
 
 
-def test_plot_trip_draws_the_trip(tmp_path, route, reference_trip):
+def test_plot_trip_draws_the_trip(route, reference_trip):
     import matplotlib.pyplot as plt
 
     from trainlib.plots.trip import plot_trip
 
-    path = tmp_path / "sub" / "trip.png"
-    fig = plot_trip(reference_trip, route=route, path=path)
-    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    fig = plot_trip(reference_trip, route=route)
     ax_t, ax_p, ax_h, ax_v = fig.axes
     speed = [ln for ln in ax_v.get_lines() if ln.get_label() == "speed"][0]
     assert np.allclose(speed.get_ydata(), reference_trip.v_mps * 3.6)
     target = [ln for ln in ax_t.get_lines() if ln.get_label() == "time target"][0]
     assert target.get_ydata()[0] == 15_000.0
     assert np.allclose(ax_t.get_lines()[0].get_ydata(), reference_trip.t_s)
+    power = ax_p.get_lines()[0]
+    assert np.allclose(power.get_xdata(), reference_trip.x_m / 1000)
+    assert np.allclose(power.get_ydata()[:-1], reference_trip.power_w / 1000) and power.get_drawstyle() == "steps-post"
+    height = [ln for ln in ax_h.get_lines() if ln.get_label().startswith("smoothed height")][0]
+    assert np.allclose(height.get_ydata(), reference_trip.elevation_m)
+    raw = [ln for ln in ax_h.get_lines() if ln.get_label() == "raw points"][0]
+    assert len(raw.get_xdata()) == route.raw.distance_m.size
     plt.close(fig)
-    fig = plot_trip(reference_trip)                                  # without a route or a path
+    fig = plot_trip(reference_trip)                                  # without a route: no raw points
     assert len(fig.axes) == 4
+    assert [ln.get_label() for ln in fig.axes[2].get_lines()] == ["smoothed height"]
     plt.close(fig)
+
+
+def test_plot_trips_draws_every_trip_with_its_energy_and_arrival(route, reference_trip):
+    import matplotlib.pyplot as plt
+
+    from trainlib.plots.trip import plot_trips
+
+    fast = simulate_trip(route, 1200e3, TrainParams(), t_max_s=15_000.0)
+    fig = plot_trips({"800 kW": reference_trip, "1200 kW": fast})
+    ax_p, ax_v = fig.axes
+    assert [ln.get_label() for ln in ax_p.get_lines()] == \
+        [f"800 kW: {reference_trip.energy_kwh:.0f} kWh, {reference_trip.arrival_s:.0f} s",
+         f"1200 kW: {fast.energy_kwh:.0f} kWh, {fast.arrival_s:.0f} s"]
+    for ln, trip in zip(ax_v.get_lines(), (reference_trip, fast)):
+        assert np.allclose(ln.get_ydata(), trip.v_mps * 3.6)
+    assert np.allclose(ax_p.get_lines()[1].get_ydata()[:-1], 1200.0)
+    plt.close(fig)
+    with pytest.raises(ValueError, match="no trips"):
+        plot_trips({})

@@ -169,15 +169,36 @@ def test_refinement_and_bounds_on_medium_instance():
             assert fine.energy_kwh <= trip.energy_kwh
 
 
-def test_energy_time_plot(tmp_path, hill):
+def test_energy_time_plot_draws_the_curve_and_the_points_given(hill):
+    import matplotlib.pyplot as plt
+
     from trainlib.baselines import constant_levels
     from trainlib.plots.optimal import plot_energy_time, plot_optimal_trip
 
     params = TrainParams()
     b = np.linspace(0, hill.length_m, 5)
     curve = tradeoff_curve(hill, b, params, t_max_s=2500.0, n_points=4, progress=False)
-    p = plot_energy_time(curve, constant_levels(hill, params, 2500.0), None, 2500.0, path=tmp_path / "c.png")
-    assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    levels = constant_levels(hill, params, 2500.0)
     res = solve(hill, b, params, 2500.0, progress=False)
-    q = plot_optimal_trip(res, hill, path=tmp_path / "t.png")
-    assert q.stat().st_size > 10_000
+    model = {"arrival_s": 2400.0, "energy_kwh": 1.1 * res.energy_kwh}
+    fig = plot_energy_time(curve, levels, None, 2500.0, {"arrival_s": res.arrival_s, "energy_kwh": res.energy_kwh},
+                           points={"model": model})
+    ax = fig.axes[0]
+    line = next(ln for ln in ax.lines if ln.get_label() == "least energy, arrival <= target")
+    np.testing.assert_allclose(line.get_xydata(), np.column_stack([curve["target_s"], curve["energy_kwh"]]))
+    lo, hi = ax.get_xlim()
+    shown = [s for s in levels if lo <= s["arrival_s"] <= hi]
+    assert sorted(t.get_text() for t in ax.texts) == sorted(f"{s['power_kw']:.0f} kW" for s in shown)
+    by_label = {c.get_label(): c for c in ax.collections}
+    assert tuple(by_label["optimum at t_max"].get_offsets()[0]) == pytest.approx((res.arrival_s, res.energy_kwh))
+    assert tuple(by_label["model"].get_offsets()[0]) == pytest.approx((model["arrival_s"], model["energy_kwh"]))
+    assert [ln.get_xdata()[0] for ln in ax.lines if ln.get_label() == "t_max"] == [2500.0]
+    plt.close(fig)
+    fig = plot_optimal_trip(res, hill)
+    power = fig.axes[1]
+    marks = [ln.get_xdata()[0] for ln in power.lines if ln.get_linestyle() == "-" and ln.get_color() == "0.8"]
+    np.testing.assert_allclose(sorted(marks), b[1:-1] / 1000)             # one line per inner boundary
+    speed = next(ln for ln in fig.axes[3].lines if ln.get_label() == "speed")
+    np.testing.assert_allclose(speed.get_ydata(), res.trip.v_mps * 3.6)
+    assert f"{res.energy_kwh:.1f} kWh" in fig._suptitle.get_text()
+    plt.close(fig)

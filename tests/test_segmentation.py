@@ -175,8 +175,40 @@ def test_cli_segment_json(capsys):
     assert np.all(np.diff(b[:-1]) == 6000.0)
 
 
-def test_segmentation_plot(tmp_path, synth):
-    from trainlib.plots.segmentation import plot_segmentation
+def test_segmentation_plot_puts_one_dot_per_boundary_on_the_profile_coloured_by_stage(synth):
+    import matplotlib.pyplot as plt
+    from matplotlib.colors import to_rgba
 
-    p = plot_segmentation(segment(synth, "combined"), tmp_path / "s.png")
-    assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    from trainlib.plots.segmentation import STAGE_COLOURS, plot_segmentation, plot_slope_crossings
+    from trainlib.segmentation import slope_crossings
+
+    seg = segment(synth, "combined")
+    fig = plot_segmentation(seg)
+    ax = fig.axes[0]
+    np.testing.assert_allclose(ax.lines[0].get_xydata(), np.column_stack([synth.x_m / 1000, synth.elevation_m]))
+    stages = np.array(seg.stage)
+    dots = ax.collections
+    assert sum(len(c.get_offsets()) for c in dots) == seg.n_segments - 1 == len(seg.interior_m)
+    for c in dots:
+        stage, count = c.get_label().split(" (")
+        m = stages == stage
+        assert int(count.rstrip(")")) == m.sum() == len(c.get_offsets())
+        np.testing.assert_allclose(c.get_offsets(), np.column_stack([seg.interior_m[m] / 1000,
+                                                                     synth.height_at(seg.interior_m[m])]))
+        assert tuple(c.get_facecolor()[0]) == pytest.approx(to_rgba(STAGE_COLOURS[stage]))
+    limits = fig.axes[1].lines[0]                              # the speed limit on the twin axis
+    np.testing.assert_allclose(limits.get_ydata(), synth.speed_limit_mps * 3.6)
+    plt.close(fig)
+    fig = plot_segmentation(seg, show_limits=False)
+    assert len(fig.axes) == 1
+    plt.close(fig)
+    x_c, d_c = slope_crossings(synth, 0.002)
+    fig = plot_slope_crossings(synth, 0.002, (x_c, d_c))
+    ax = fig.axes[0]
+    assert [ln.get_label() for ln in ax.lines if not ln.get_label().startswith("_")] == \
+        ["slope h' (Eq. 19)", "crossing, dir +1", "crossing, dir -1"]
+    up, down = ax.lines[-2], ax.lines[-1]
+    np.testing.assert_allclose(up.get_xdata(), x_c[d_c > 0] / 1000)
+    np.testing.assert_allclose(down.get_xdata(), x_c[d_c < 0] / 1000)
+    assert len(up.get_xdata()) + len(down.get_xdata()) == len(x_c)
+    plt.close(fig)

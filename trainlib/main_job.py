@@ -25,6 +25,8 @@ import sys
 import time
 from pathlib import Path
 
+from .plots import FIGURES_DIR, save
+from .plots.training import plot_comparison
 from .training import CONFIG_DIR, RUNS_DIR, atomic_write_text, format_recommendation, load_config, load_run, \
     recommend, train, write_recommendation_csv, write_run_figures
 
@@ -66,31 +68,6 @@ def compare(run, rec: dict) -> dict:
     return out
 
 
-def plot_comparison(cmp: dict, path) -> Path:
-    from .plots import save_and_close, use_agg_if_headless
-
-    use_agg_if_headless()
-    import matplotlib.pyplot as plt
-
-    labels, energy, arrival = [], [], []
-    for key, name in (("constant_800kw", "constant 800 kW"), ("best_constant_on_time", "best constant on time"),
-                      ("model", "DQN (selected)"), ("optimum", "exact optimum")):
-        d = cmp.get(key, {})
-        if "energy_kwh" in d:
-            labels.append(name)
-            energy.append(d["energy_kwh"])
-            arrival.append(d["arrival_s"])
-    fig, ax = plt.subplots(figsize=(8, 4))
-    bars = ax.bar(labels, energy, color=["0.6", "0.75", "C0", "C2"][:len(labels)])
-    for b, e, t in zip(bars, energy, arrival):
-        ax.text(b.get_x() + b.get_width() / 2, e, f"{e:.0f} kWh\n{t:.0f} s", ha="center", va="bottom", fontsize=8)
-    ax.set_ylabel("trip energy (kWh)")
-    ax.set_ylim(0, max(energy) * 1.2)
-    ax.set_title("default route, nominal mass")
-    fig.tight_layout()
-    return save_and_close(fig, path)
-
-
 def recommend_with_optimum(run, mass_kg=None) -> dict:
     """:func:`trainlib.training.recommend`; if the optimum cannot be computed, say why and go on."""
     try:
@@ -108,8 +85,6 @@ def main_job(episodes: int | None = None, out_dir=None, figures_dir=None, seed: 
     ``resume``: continue the checkpoint in the run folder (start fresh if it holds no run);
     ``overwrite``: replace the run it holds.  Without either, a folder holding a run is refused.
     """
-    from .plots import FIGURES_DIR
-
     if resume and overwrite:
         raise ValueError("--resume and --overwrite exclude each other")
     config_path = Path(config) if config is not None else FINAL_CONFIG
@@ -158,6 +133,6 @@ def main_job(episodes: int | None = None, out_dir=None, figures_dir=None, seed: 
     write_run_figures(out, run.route, run.config, run.boundaries_m, {"levels_kw": [r["power_kw"] for r in rec["rows"]]})
     shutil.copyfile(out / "figures" / "trip.png", figs / "main_trip.png")
     shutil.copyfile(out / "figures" / "loss_reward.png", figs / "main_loss_reward.png")
-    plot_comparison(cmp, figs / "main_comparison.png")
+    save(plot_comparison(cmp), figs / "main_comparison.png")
     print(format_recommendation(rec))
     return cmp

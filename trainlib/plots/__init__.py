@@ -1,21 +1,30 @@
-"""Figures of the thesis and beyond; one submodule per topic, each writing PNGs into figures/.
+"""Figures of the thesis and beyond; one submodule per topic.
 
-Import matplotlib lazily with the Agg backend when no display is present.
+Every figure is a pure function ``(results, ax=None) -> Figure`` (``axes=None`` for several
+panels): it draws what it is given, computes no science, and neither saves nor closes the
+figure.  Writing a file is the caller's choice, through :func:`save`.
+
+:func:`use_agg_if_headless` picks matplotlib's Agg backend when no display is present.
 """
 from __future__ import annotations
 
 from pathlib import Path
 
 FIGURES_DIR = Path(__file__).resolve().parents[2] / "figures"
+"""The repository's tracked figures folder (the CLI's default for ``--plot``/``--figures``)."""
 
 
-def save_and_close(fig, path) -> Path:
-    """Write ``fig`` as a PNG at 120 dpi to ``path`` (parent folders created), close it, return the path."""
+def save(fig, path, dpi: int = 120, **savefig_kw) -> Path:
+    """Write ``fig`` to ``path`` (PNG unless the suffix says otherwise; parent folders created), close it.
+
+    ``savefig_kw`` go to :meth:`matplotlib.figure.Figure.savefig` (e.g. ``bbox_inches="tight"``).
+    Returns the path written.
+    """
     import matplotlib.pyplot as plt
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
+    fig.savefig(path, dpi=dpi, **savefig_kw)
     plt.close(fig)
     return path
 
@@ -28,3 +37,11 @@ def use_agg_if_headless() -> None:
     if not os.environ.get("DISPLAY") and "ipykernel" not in str(matplotlib.get_backend()).lower() \
             and "inline" not in str(matplotlib.get_backend()).lower():
         matplotlib.use("Agg")
+
+
+def pyplot():
+    """matplotlib.pyplot, with the Agg backend when headless."""
+    use_agg_if_headless()
+    import matplotlib.pyplot as plt
+
+    return plt

@@ -4,41 +4,38 @@
   reset and accumulated mode, with the optima, the true pair of a synthetic
   recording and the thesis's published pair marked;
 * :func:`plot_speed_comparison` - recorded vs simulated speed along the route, with the
-  simulation reset at every segment (Fig. 15) or carrying its own speed (Fig. 16);
-* :func:`write_figures` - the three PNGs in ``figures/`` from the default recording.
+  simulation reset at every segment (Fig. 15) or carrying its own speed (Fig. 16).
+
+Both draw results computed by :mod:`trainlib.calibration` (:func:`~trainlib.calibration.grid_search`,
+:func:`~trainlib.calibration.reset_end_speeds`, :func:`~trainlib.calibration.accumulated_speeds`).
 """
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
+from matplotlib.colors import LogNorm
 
-from . import FIGURES_DIR, use_agg_if_headless
+from ..calibration import rmse_mps
+from ..physics import TrainParams
+from . import pyplot
 
 THESIS_PUBLISHED = (0.0032, 0.8)
 """The (mu, C_d) the thesis publishes (close to, not equal to, its fitted values, thesis 3.3)."""
 
 
-def _pyplot():
-    use_agg_if_headless()
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
-def plot_error_surface(result, path=None, truth=None):
+def plot_error_surface(result, truth=None, axes=None):
     """Heat maps of the reset- and accumulated-mode errors over the grid (log colour scale).
 
     Marks each mode's optimum, the true pair (``truth`` or the recording's metadata)
     and the thesis's published pair; a third panel shows both errors along C_d at
-    each mode's optimal mu (how sharply each mode determines C_d).  Returns the figure; saves a PNG when ``path``.
+    each mode's optimal mu (how sharply each mode determines C_d).  ``result``: a
+    :class:`trainlib.calibration.CalibrationResult`; ``axes``: three axes to draw into.  Returns the Figure.
     """
-    plt = _pyplot()
-    from matplotlib.colors import LogNorm
-
     truth = truth if truth is not None else result.truth()
     mu, cd = result.mu_grid, result.cd_grid
-    fig, axes = plt.subplots(1, 3, figsize=(17, 4.8), constrained_layout=True, width_ratios=(1, 1, 0.8))
+    if axes is None:
+        fig, axes = pyplot().subplots(1, 3, figsize=(17, 4.8), constrained_layout=True, width_ratios=(1, 1, 0.8))
+    else:
+        fig = axes[0].figure
     def grid_min(surf):
         i, j = np.unravel_index(int(np.argmin(surf)), surf.shape)
         return float(mu[i]), float(cd[j])
@@ -76,36 +73,36 @@ def plot_error_surface(result, path=None, truth=None):
     axp.set_title("C_d profile at the optimal mu")
     axp.legend(fontsize=8)
     fig.suptitle(f"Grid search, {mu.size} x {cd.size} = {mu.size * cd.size} pairs, {result.grid_seconds:.2f} s")
-    if path is not None:
-        fig.savefig(path, dpi=120)
     return fig
 
 
-def plot_speed_comparison(route, recording, mu: float, cd: float, mode: str = "reset", params=None, path=None):
+def plot_speed_comparison(route, recording, v_sim_mps, mu: float, cd: float, mode: str = "reset", params=None,
+                          axes=None):
     """Recorded vs simulated speed along the route (thesis Fig. 15 for "reset", Fig. 16 for "accumulated").
 
-    Reset: the end speed of every segment simulated from its recorded start.
-    Accumulated: the simulation's own speed, restarted after braking segments.
-    Braking segments (excluded from the error) are shaded.
+    ``v_sim_mps``: the simulated speed at the end of every segment of ``recording`` (n_segments,):
+    ``reset_end_speeds(route, recording, mu, cd, params, segments=np.arange(recording.n_segments))[0]``
+    (reset: each segment from its recorded start) or ``accumulated_speeds(route, recording, mu, cd,
+    params)[0][1:]`` (the simulation's own speed, restarted after braking segments).  ``mu``, ``cd``
+    label the figure; ``params`` gives the train's top speed.  Braking segments (excluded from the
+    Eq. (18) error) are shaded.  ``axes``: the speed and residual axes.  Returns the Figure.
     """
-    from ..calibration import accumulated_speeds, reset_end_speeds, rmse_mps
-    from ..physics import TrainParams
-
     if mode not in ("reset", "accumulated"):
         raise ValueError(f"mode must be 'reset' or 'accumulated', got {mode!r}")
-    plt = _pyplot()
     params = params or TrainParams()
+    v_sim = np.asarray(v_sim_mps, float)
+    if v_sim.shape != (recording.n_segments,):
+        raise ValueError(f"v_sim_mps: one speed per segment ({recording.n_segments}) expected, got shape {v_sim.shape}")
     x_km = recording.distance_m / 1000.0
     scored = recording.scored_segments
-    all_seg = np.arange(recording.n_segments)
-    if mode == "reset":
-        v_sim = reset_end_speeds(route, recording, mu, cd, params, segments=all_seg)[0]
-    else:
-        v_sim = accumulated_speeds(route, recording, mu, cd, params)[0][1:]
     v_rec = recording.speed_mps[1:]
     err = rmse_mps(v_rec[scored], v_sim[scored])
-    fig, (ax, axr) = plt.subplots(2, 1, figsize=(13, 6.5), sharex=True, height_ratios=(3, 1),
-                                  constrained_layout=True)
+    if axes is None:
+        fig, axes = pyplot().subplots(2, 1, figsize=(13, 6.5), sharex=True, height_ratios=(3, 1),
+                                      constrained_layout=True)
+    else:
+        fig = axes[0].figure
+    ax, axr = axes
     for i in np.flatnonzero(~scored):
         for a in (ax, axr):
             a.axvspan(x_km[i], x_km[i + 1], color="tab:red", alpha=0.18, lw=0)
@@ -126,30 +123,4 @@ def plot_speed_comparison(route, recording, mu: float, cd: float, mode: str = "r
     axr.set_xlabel("distance along the route (km)")
     lim = max(1.0, float(np.percentile(np.abs(res[scored]), 99.5)) * 1.2) if scored.any() else 1.0
     axr.set_ylim(-lim, lim)
-    if path is not None:
-        fig.savefig(path, dpi=120)
     return fig
-
-
-def write_figures(route=None, recording=None, result=None, out_dir=None) -> list[Path]:
-    """Write calibration_surface.png, calibration_reset.png, calibration_accumulated.png.
-
-    Defaults: the default route, its recorded trip, and a fresh grid search.  The speed
-    plots use the reset-mode optimum (as the thesis's Figs. 15-16 use its optimum).
-    """
-    from ..calibration import grid_search, load_recording
-    from ..route import default_route
-
-    plt = _pyplot()
-    route = route or default_route()
-    recording = recording or load_recording(None, route=route)
-    result = result or grid_search(route, recording)
-    out = Path(out_dir) if out_dir is not None else FIGURES_DIR
-    out.mkdir(parents=True, exist_ok=True)
-    paths = [out / "calibration_surface.png", out / "calibration_reset.png", out / "calibration_accumulated.png"]
-    figs = [plot_error_surface(result, paths[0]),
-            plot_speed_comparison(route, recording, result.mu, result.cd, "reset", result.params, paths[1]),
-            plot_speed_comparison(route, recording, result.mu, result.cd, "accumulated", result.params, paths[2])]
-    for f in figs:
-        plt.close(f)
-    return paths

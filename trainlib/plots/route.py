@@ -44,6 +44,27 @@ def plot_smoothing(raw, routes, ax=None, highlight_sigma_m: float | None = 1000.
     return fig
 
 
+def plot_smoothing_tradeoff(study: dict, chosen_sigma_m: float | None = 1000.0, ax=None):
+    """Roughness (left axis) and RMS deviation from the points (right axis) against sigma, from
+    :func:`trainlib.route.smoothing_study`; a vertical line at the chosen sigma.  Returns the Figure."""
+    from . import pyplot
+
+    if ax is None:
+        fig, ax = pyplot().subplots(figsize=(7, 3.5))
+    else:
+        fig = ax.figure
+    ax.plot(study["sigma_m"], study["roughness_m"], "o-", color="tab:blue", label="roughness")
+    ax.set_xlabel("sigma, m")
+    ax.set_ylabel("roughness (RMS 2nd difference), m", color="tab:blue")
+    ax2 = ax.twinx()
+    ax2.plot(study["sigma_m"], study["deviation_m"], "s--", color="tab:red", label="deviation")
+    ax2.set_ylabel("RMS deviation from the points, m", color="tab:red")
+    if chosen_sigma_m is not None:
+        ax.axvline(chosen_sigma_m, color="0.5", lw=0.8)
+    ax.set_title("Smoothing trade-off")
+    return fig
+
+
 def _raw_of(route):
     raw = getattr(route, "raw", None)
     return route if raw is None else raw

@@ -1,30 +1,29 @@
-"""Segmentation on the height profile (thesis Figs. 17-19): boundaries coloured by stage."""
+"""Segmentation on the height profile (thesis Figs. 17-19): boundaries coloured by stage, and the slope
+with its threshold crossings (the lower panel of Fig. 18)."""
 from __future__ import annotations
-
-from pathlib import Path
 
 import numpy as np
 
-from . import FIGURES_DIR, save_and_close, use_agg_if_headless
+from . import pyplot
 
 STAGE_COLOURS = {"speed": "tab:blue", "slope": "tab:green", "split": "tab:red",
                  "fixed": "tab:purple", "equal": "tab:orange"}
 """Thesis colours: speed-limit changes blue, slope changes green, added splits red."""
 
 
-def plot_segmentation(seg, path=None, title: str | None = None, show_limits: bool = True):
-    """Draw the smoothed height profile with the boundaries of ``seg`` as dots on it; save a PNG.
+def plot_segmentation(seg, title: str | None = None, show_limits: bool = True, ax=None):
+    """The smoothed height profile with the boundaries of ``seg`` (a :class:`trainlib.segmentation.Segmentation`)
+    as dots on it, one colour per stage (:data:`STAGE_COLOURS`), the count of each in the legend.
 
-    ``path`` defaults to ``figures/segmentation_<strategy>.png``.  Returns the path written.
+    ``show_limits`` adds the speed limit on a twin axis.  Returns the Figure.
     """
-    use_agg_if_headless()
-    import matplotlib.pyplot as plt
-
     route = seg.route
-    fig, ax = plt.subplots(figsize=(11, 4.2))
+    if ax is None:
+        fig, ax = pyplot().subplots(figsize=(11, 4.2))
+    else:
+        fig = ax.figure
     km = route.x_m / 1000.0
-    ax.plot(km, route.elevation_m, color="tab:red" if seg.strategy.startswith("combined") else "tab:red",
-            lw=1.2, label="smoothed height")
+    ax.plot(km, route.elevation_m, color="tab:red", lw=1.2, label="smoothed height")
     x = seg.interior_m
     st = np.array(seg.stage)
     for s, c in STAGE_COLOURS.items():
@@ -43,13 +42,26 @@ def plot_segmentation(seg, path=None, title: str | None = None, show_limits: boo
     ax.legend(loc="upper left", fontsize=8)
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    return save_and_close(fig, path if path else FIGURES_DIR / f"segmentation_{seg.strategy.replace('+', '_')}.png")
+    return fig
 
 
-def plot_all(route, path_dir=None) -> list[Path]:
-    """Figs. 17-19 analogues: speed, slope and combined segmentations (plus fixed)."""
-    from ..segmentation import segment
-
-    d = Path(path_dir) if path_dir else FIGURES_DIR
-    return [plot_segmentation(segment(route, s), d / f"segmentation_{s}.png")
-            for s in ("speed", "slope", "combined", "fixed")]
+def plot_slope_crossings(route, slope_thresh: float, crossings, ax=None):
+    """The slope h' (thesis Eq. 19) along ``route``, the thresholds +-``slope_thresh`` dashed, and
+    ``crossings`` = (x_m, direction) as from :func:`trainlib.segmentation.slope_crossings`
+    (direction +1: up through +thresh, -1: down through -thresh).  Returns the Figure."""
+    if ax is None:
+        fig, ax = pyplot().subplots(figsize=(11, 2.8))
+    else:
+        fig = ax.figure
+    x_c, d_c = (np.asarray(a) for a in crossings)
+    ax.plot(route.x_m[1:] / 1000, route.slope, color="0.3", lw=0.8, label="slope h' (Eq. 19)")
+    for s in (slope_thresh, -slope_thresh):
+        ax.axhline(s, color="tab:green", ls="--", lw=0.8)
+    ax.plot(x_c[d_c > 0] / 1000, np.full(int((d_c > 0).sum()), slope_thresh), "^", color="tab:green", ms=4,
+            label="crossing, dir +1")
+    ax.plot(x_c[d_c < 0] / 1000, np.full(int((d_c < 0).sum()), -slope_thresh), "v", color="tab:purple", ms=4,
+            label="crossing, dir -1")
+    ax.set_ylabel("slope")
+    ax.set_xlabel("distance, km")
+    ax.legend(fontsize=8, ncol=3)
+    return fig

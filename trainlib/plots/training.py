@@ -1,11 +1,10 @@
 """Training figures: loss and reward curves with a reference run (thesis Figs. 20, 22-39) and trip profiles."""
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 
-from . import save_and_close
+from . import pyplot
+from .trip import plot_trip
 
 
 def _smooth(y: np.ndarray, window: int) -> np.ndarray:
@@ -21,15 +20,18 @@ def _smooth(y: np.ndarray, window: int) -> np.ndarray:
         return np.where(cnt > 0, (c[idx + 1] - c[lo]) / cnt, np.nan)
 
 
-def plot_learning_curves(history: dict, path, reference: dict | None = None, title: str = "",
-                         window: int = 50) -> Path:
-    """Loss (log scale) and reward per episode, smoothed, with evaluation rewards; a reference run in grey."""
-    from . import use_agg_if_headless
+def plot_learning_curves(history: dict, reference: dict | None = None, title: str = "", window: int = 50,
+                         axes=None):
+    """Loss (log scale, left) and reward per episode (right), smoothed over ``window`` episodes, with the
+    greedy evaluation rewards and the episode Eq. (32) selected; a reference run in grey.
 
-    use_agg_if_headless()
-    import matplotlib.pyplot as plt
-
-    fig, (ax_l, ax_r) = plt.subplots(1, 2, figsize=(12, 4.2))
+    ``history`` and ``reference``: columns as from :func:`trainlib.training.read_history`.  Returns the Figure.
+    """
+    if axes is None:
+        fig, axes = pyplot().subplots(1, 2, figsize=(12, 4.2))
+    else:
+        fig = axes[0].figure
+    ax_l, ax_r = axes
     runs = [(reference, "reference", "0.6")] if reference is not None else []
     runs.append((history, "this run", "C0"))
     for h, label, color in runs:
@@ -54,58 +56,43 @@ def plot_learning_curves(history: dict, path, reference: dict | None = None, tit
     ax_r.legend(fontsize=7, loc="lower right")
     fig.suptitle(title or "training")
     fig.tight_layout()
-    return save_and_close(fig, path)
+    return fig
 
 
-def plot_trip_profile(trip, path, boundaries_m=None, t_max_s: float = 15000.0, title: str = "",
-                      tolerance: float = 0.1, route=None) -> Path:
-    """Trip profile like thesis Figs. 21, 40: time with the +-10 % schedule band, power, speed, height.
+def plot_trip_profile(trip, route=None, t_max_s: float = 15000.0, title: str = "", tolerance: float = 0.1):
+    """Trip profile like thesis Figs. 21, 40: :func:`trainlib.plots.trip.plot_trip` (thesis Fig. 14 layout)
+    with the schedule band +-``tolerance`` around the linear schedule on the time panel.  Returns the Figure."""
+    fig = plot_trip(trip, route=route, title=title, t_max_s=t_max_s)
+    ax = fig.axes[0]                                    # the time panel: add the schedule band
+    xk = np.asarray(trip.x_m, float)
+    sched = t_max_s * xk / xk[-1]
+    ax.fill_between(xk / 1000.0, (1 - tolerance) * sched, (1 + tolerance) * sched, color="C0", alpha=0.12,
+                    label=f"schedule band +-{100 * tolerance:.0f} %")
+    ax.legend(fontsize=8, loc="upper left")
+    return fig
 
-    Uses :func:`trainlib.plots.trip.plot_trip` (thesis Fig. 14 layout) when that module exists;
-    otherwise draws one panel with twin axes.
-    """
-    try:
-        from .trip import plot_trip  # default-route helper's figure, if present
-    except ImportError:
-        plot_trip = None
-    if plot_trip is not None:
-        fig = plot_trip(trip, route=route, path=None, title=title, t_max_s=t_max_s)
-        ax = fig.axes[0]                                    # the time panel: add the schedule band
-        xk = np.asarray(trip.x_m, float)
-        sched = t_max_s * xk / xk[-1]
-        ax.fill_between(xk / 1000.0, (1 - tolerance) * sched, (1 + tolerance) * sched, color="C0", alpha=0.12,
-                        label=f"schedule band +-{100 * tolerance:.0f} %")
-        ax.legend(fontsize=8, loc="upper left")
-        return save_and_close(fig, path)
-    from . import use_agg_if_headless
 
-    use_agg_if_headless()
-    import matplotlib.pyplot as plt
+COMPARISON_BARS = (("constant_800kw", "constant 800 kW", "0.6"), ("best_constant_on_time", "best constant on time", "0.75"),
+                   ("model", "DQN (selected)", "C0"), ("optimum", "exact optimum", "C2"))
+"""The bars of :func:`plot_comparison`: key of the comparison, label, colour."""
 
-    x_km = trip.x_m / 1000.0
-    L = trip.x_m[-1]
-    fig, ax_t = plt.subplots(figsize=(12, 5))
-    sched = t_max_s * trip.x_m / L
-    ax_t.fill_between(x_km, (1 - tolerance) * sched, (1 + tolerance) * sched, color="C0", alpha=0.15,
-                      label="schedule band +-10 %")
-    ax_t.plot(x_km, trip.t_s, color="C0", label="time")
-    ax_t.plot([x_km[-1]], [t_max_s], "o", color="C0")
-    ax_t.set_xlabel("distance (km)")
-    ax_t.set_ylabel("time (s)")
-    ax_p = ax_t.twinx()
-    ax_p.step(x_km[:-1], trip.power_w / 1000.0, where="post", color="C2", label="power (kW)")
-    ax_p.plot(x_km, trip.v_mps * 3.6 * 10, color="C1", lw=0.8, label="speed (km/h x10)")
-    ax_p.fill_between(x_km[:-1], 0, trip.speed_limit_mps * 3.6 * 10, color="C1", alpha=0.08, step="post",
-                      label="speed limit (km/h x10)")
-    h = trip.elevation_m
-    ax_p.plot(x_km, (h - h.min()) / max(np.ptp(h), 1e-9) * 400.0, color="C3", lw=0.8, label="height (scaled)")
-    ax_p.set_ylabel("power kW / speed km/h x10")
-    if boundaries_m is not None:
-        for b in np.asarray(boundaries_m)[1:-1]:
-            ax_t.axvline(b / 1000.0, color="0.85", lw=0.5, zorder=0)
-    lines = ax_t.get_legend_handles_labels()
-    lines2 = ax_p.get_legend_handles_labels()
-    ax_t.legend(lines[0] + lines2[0], lines[1] + lines2[1], fontsize=8, loc="upper left")
-    ax_t.set_title(title or f"arrival {trip.arrival_s:.0f} s, energy {trip.energy_kwh:.1f} kWh")
+
+def plot_comparison(cmp: dict, ax=None):
+    """Trip energy of the selected model beside constant 800 kW, the best on-time constant and the exact
+    optimum (a :func:`trainlib.main_job.compare` result; entries without ``energy_kwh`` are left out),
+    each bar labelled with its energy and arrival.  Returns the Figure."""
+    if ax is None:
+        fig, ax = pyplot().subplots(figsize=(8, 4))
+    else:
+        fig = ax.figure
+    shown = [(name, color, cmp[key]) for key, name, color in COMPARISON_BARS if "energy_kwh" in cmp.get(key, {})]
+    energy = [d["energy_kwh"] for _, _, d in shown]
+    bars = ax.bar([n for n, _, _ in shown], energy, color=[c for _, c, _ in shown])
+    for b, (_, _, d) in zip(bars, shown):
+        ax.text(b.get_x() + b.get_width() / 2, d["energy_kwh"], f"{d['energy_kwh']:.0f} kWh\n{d['arrival_s']:.0f} s",
+                ha="center", va="bottom", fontsize=8)
+    ax.set_ylabel("trip energy (kWh)")
+    ax.set_ylim(0, max(energy) * 1.2)
+    ax.set_title("default route, nominal mass")
     fig.tight_layout()
-    return save_and_close(fig, path)
+    return fig

@@ -8,14 +8,15 @@ the exact optimum, a DQN policy) as four panels over the distance in km:
 2. engine power in kW (green);
 3. the smoothed height profile (red), with the raw points in grey when a route is given;
 4. speed in km/h (orange line) under the speed limit (orange region).
+
+:func:`plot_trips` draws several trips' power and speed over each other (a model beside the
+exact optimum and a constant power).
 """
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 
-from . import use_agg_if_headless
+from . import pyplot
 
 BLUE, GREEN, RED, ORANGE = "tab:blue", "tab:green", "tab:red", "tab:orange"
 
@@ -25,19 +26,20 @@ def _step_xy(x_edges: np.ndarray, per_step: np.ndarray):
     return x_edges, np.append(per_step, per_step[-1])
 
 
-def plot_trip(trip, route=None, path=None, title: str | None = None, t_max_s: float | None = None):
-    """Draw thesis Fig. 14 for ``trip``; save a PNG when ``path`` is given; return the figure.
+def plot_trip(trip, route=None, title: str | None = None, t_max_s: float | None = None, axes=None):
+    """Thesis Fig. 14 for ``trip`` (a :class:`trainlib.physics.Trip`): four panels, returns the Figure.
 
     ``route`` (a :class:`trainlib.route.Route`) adds the raw elevation points and the stops.
-    ``t_max_s`` defaults to ``trip.t_max_s``; without a target no marker is drawn.
+    ``t_max_s`` defaults to ``trip.t_max_s``; without a target no marker is drawn.  ``axes``:
+    four axes sharing x to draw into (time, power, height, speed); default a new figure.
     """
-    use_agg_if_headless()
-    import matplotlib.pyplot as plt
-
     x_km = np.asarray(trip.x_m, float) / 1000.0
     t_max = trip.t_max_s if t_max_s is None else float(t_max_s)
-    fig, axes = plt.subplots(4, 1, figsize=(11, 9), sharex=True,
-                             gridspec_kw={"height_ratios": [1.2, 0.8, 1.0, 1.3]})
+    if axes is None:
+        fig, axes = pyplot().subplots(4, 1, figsize=(11, 9), sharex=True,
+                                      gridspec_kw={"height_ratios": [1.2, 0.8, 1.0, 1.3]})
+    else:
+        fig = axes[0].figure
     ax_t, ax_p, ax_h, ax_v = axes
 
     # 1. time against the target
@@ -91,8 +93,32 @@ def plot_trip(trip, route=None, path=None, title: str | None = None, t_max_s: fl
     for ax in axes:
         ax.grid(alpha=0.25)
     fig.tight_layout()
-    if path is not None:
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fig.savefig(path, dpi=120)
+    return fig
+
+
+def plot_trips(trips: dict, axes=None):
+    """Power (top) and speed (bottom) along the route of several trips, the speed limit shaded.
+
+    ``trips`` maps a label to a :class:`trainlib.physics.Trip` (e.g. "DQN model", "exact optimum",
+    "constant 800 kW"); each label in the legend carries the trip's energy and arrival.  The limit
+    shaded is the last trip's (every trip of one route has the same).  Returns the Figure.
+    """
+    if not trips:
+        raise ValueError("plot_trips: no trips to draw")
+    if axes is None:
+        fig, axes = pyplot().subplots(2, 1, figsize=(12, 6), sharex=True)
+    else:
+        fig = axes[0].figure
+    ax_p, ax_v = axes
+    colors = ("tab:blue", "tab:green", "0.5", "tab:purple", "tab:brown")
+    for (name, trip), color in zip(trips.items(), colors):
+        ax_p.step(trip.x_m[:-1] / 1000, trip.power_w / 1000, where="post", color=color, lw=1.2,
+                  label=f"{name}: {trip.energy_kwh:.0f} kWh, {trip.arrival_s:.0f} s")
+        ax_v.plot(trip.x_m / 1000, trip.v_mps * 3.6, color=color, lw=1.0)
+    ax_v.fill_between(trip.x_m[:-1] / 1000, 0, trip.speed_limit_mps * 3.6, step="post", color=ORANGE, alpha=0.15)
+    ax_p.set_ylabel("power, kW")
+    ax_v.set_ylabel("speed, km/h")
+    ax_v.set_xlabel("distance, km")
+    ax_p.legend(fontsize=8)
+    fig.tight_layout()
     return fig
