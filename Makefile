@@ -37,11 +37,11 @@ git-filter: $(STAMP)
 	  git config diff.ipynb.textconv '"$(abspath $(PY))" -m nbstripout -t --extra-keys "$(NBSTRIP_KEYS)"'; fi
 
 lab: git-filter
-	$(VENV)/bin/jupyter lab $(if $(filter 0,$(shell id -u)),--allow-root,) \
-	  --FileContentsManager.post_save_hook=trainlib.notebooks.lab_post_save notebooks/
+	PYTHONPATH="$(CURDIR)" $(VENV)/bin/jupyter lab $(if $(filter 0,$(shell id -u)),--allow-root,) \
+	  --FileContentsManager.post_save_hook=tools.notebooks.lab_post_save notebooks/
 
 notebooks: git-filter
-	$(PY) -m trainlib notebooks --full
+	$(PY) tools/notebooks.py --full
 
 clean:
 	rm -rf $(VENV) build *.egg-info

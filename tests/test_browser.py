@@ -29,6 +29,7 @@ from urllib.parse import urlparse
 import pytest
 
 from trainlib import notebooks as nbs
+from tools import notebooks as runner
 
 CHROMIUM = shutil.which("chromium") or ("/usr/bin/chromium" if Path("/usr/bin/chromium").exists() else None)
 try:
@@ -77,11 +78,12 @@ def lab(tmp_path_factory):
         path.write_text(json.dumps(values))
     env = dict(os.environ, JUPYTER_CONFIG_DIR=str(tmp / "config"), JUPYTER_RUNTIME_DIR=str(tmp / "runtime"),
                JUPYTERLAB_SETTINGS_DIR=str(settings), JUPYTERLAB_WORKSPACES_DIR=str(tmp / "workspaces"),
-               MPLBACKEND="module://matplotlib_inline.backend_inline")
+               MPLBACKEND="module://matplotlib_inline.backend_inline",
+               PYTHONPATH=os.pathsep.join(filter(None, (str(nbs.REPO_DIR), os.environ.get("PYTHONPATH")))))  # tools/
     port, token = _free_port(), "trainlib-browser-test"
     cmd = [sys.executable, "-m", "jupyter", "lab", "--no-browser", "--ip=127.0.0.1", f"--port={port}",
            f"--IdentityProvider.token={token}", f"--ServerApp.root_dir={repo / 'notebooks'}",
-           f"--FileContentsManager.post_save_hook={nbs.LAB_POST_SAVE_HOOK}",
+           f"--FileContentsManager.post_save_hook={runner.LAB_POST_SAVE_HOOK}",
            "--LabApp.check_for_updates_class=jupyterlab.NeverCheckForUpdate"]
     if os.geteuid() == 0:
         cmd.append("--allow-root")                      # as `make lab` does for root
@@ -189,7 +191,7 @@ def test_notebooks_in_jupyterlab_offline(lab, browser_page):
     t_start = time.perf_counter()
     timings = {}
     for number in NOTEBOOKS:
-        info = nbs.get_notebook(number)
+        info = runner.get_notebook(number)
         t0 = time.perf_counter()
         panel = _open_and_run_all(page, url, token, info.name)
         run_s = time.perf_counter() - t0

@@ -14,6 +14,7 @@ import importlib.util
 import io
 import json
 import math
+import sys
 from contextlib import redirect_stdout
 from pathlib import Path
 
@@ -28,6 +29,18 @@ ROOT = Path(__file__).resolve().parents[1]
 RECORDING = ROOT / "data" / "kybartai_paneriai" / "recorded_trip.csv"
 MU_STEP, CD_STEP = 0.00025, 0.05
 SIGMA = 0.2                      # speed-sensor noise of the shipped recording (its metadata says so too)
+
+
+def _load_generator():
+    """``data/kybartai_paneriai/make_recorded_trip.py``: the synthetic-recording generator, beside its data."""
+    spec = importlib.util.spec_from_file_location("make_recorded_trip", RECORDING.parent / "make_recorded_trip.py")
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod                  # its dataclasses look their module up there
+    spec.loader.exec_module(mod)
+    return mod
+
+
+GEN = _load_generator()
 
 
 def synthetic_route(n: int = 160, length_m: float = 64_000.0, seed: int = 11):
@@ -50,7 +63,7 @@ def route():
 @pytest.fixture(scope="module")
 def noise_free(route):
     """Parameters ON the grid, no noise: the grid must find them exactly."""
-    rec, v_true, meta = C.synthesize_recording(route, 0.003, 0.7, seed=5, noise_mps=0.0)
+    rec, v_true, meta = GEN.synthesize_recording(route, 0.003, 0.7, seed=5, noise_mps=0.0)
     return rec, v_true, C.grid_search(route, rec, progress=False)
 
 
@@ -110,9 +123,9 @@ def test_driver_is_realistic(route, noise_free):
 
 
 def test_synthesis_is_seeded(route):
-    a = C.synthesize_recording(route, 0.0025, 0.9, seed=1)[0]
-    b = C.synthesize_recording(route, 0.0025, 0.9, seed=1)[0]
-    c = C.synthesize_recording(route, 0.0025, 0.9, seed=2)[0]
+    a = GEN.synthesize_recording(route, 0.0025, 0.9, seed=1)[0]
+    b = GEN.synthesize_recording(route, 0.0025, 0.9, seed=1)[0]
+    c = GEN.synthesize_recording(route, 0.0025, 0.9, seed=2)[0]
     np.testing.assert_array_equal(a.speed_mps, b.speed_mps)
     np.testing.assert_array_equal(a.power_kw, b.power_kw)
     assert not np.array_equal(a.speed_mps, c.speed_mps)
@@ -157,7 +170,7 @@ def _reference_rmse(route, rec, mu, cd):
 
 def test_batched_grid_equals_plain_loop():
     r = synthetic_route(n=60, length_m=24_000.0, seed=3)
-    rec = C.synthesize_recording(r, 0.0025, 0.9, seed=4, driver=C.DriverConfig(n_signal_stops=2,
+    rec = GEN.synthesize_recording(r, 0.0025, 0.9, seed=4, driver=GEN.DriverConfig(n_signal_stops=2,
                                                                              first_event_m=3000.0))[0]
     assert rec.braking_segments.sum() >= 1
     mu_grid, cd_grid = np.array([0.0015, 0.0025, 0.004]), np.array([0.3, 1.2])
@@ -215,11 +228,8 @@ def test_reset_error_is_the_noise_level(default):
 
 def test_shipped_recording_matches_its_script():
     """The CSV is what the seeded script makes on the current default route (and has its format)."""
-    spec = importlib.util.spec_from_file_location("make_recorded_trip", RECORDING.parent / "make_recorded_trip.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
     r = default_route()
-    rec, _, meta = mod.make(r)
+    rec, _, meta = GEN.make(r)
     shipped = C.load_recording(RECORDING, route=r)
     assert shipped.n_points == r.raw.distance_m.size == 434
     np.testing.assert_allclose(shipped.distance_m, r.raw.distance_m, atol=1e-5)
@@ -236,7 +246,7 @@ def test_shipped_recording_matches_its_script():
 
 def test_refine_recovers_off_grid_truth(route):
     """Off-grid truth, no noise: the grid cannot hit it, the continuous refinement does."""
-    rec = C.synthesize_recording(route, 0.0029, 0.65, seed=6, noise_mps=0.0)[0]
+    rec = GEN.synthesize_recording(route, 0.0029, 0.65, seed=6, noise_mps=0.0)[0]
     res = C.grid_search(route, rec, progress=False)
     assert res.rmse_accumulated_min_mps > 1e-3
     ref = C.refine(route, rec, res, mode="accumulated")
@@ -322,7 +332,7 @@ def test_loader_refuses_distance_beyond_route(tmp_path, route):
 
 def test_recording_inside_the_route(route):
     """A recording that starts after 0 and ends before the route's end uses only its own stretch."""
-    rec, v_true, _ = C.synthesize_recording(route, 0.003, 0.7, seed=5, noise_mps=0.0)
+    rec, v_true, _ = GEN.synthesize_recording(route, 0.003, 0.7, seed=5, noise_mps=0.0)
     sub = C.Recording(rec.distance_m[20:90], rec.speed_mps[20:90], rec.power_kw[20:90], rec.braking[20:90])
     res = C.grid_search(route, sub, mu_grid=[0.0025, 0.003, 0.0035], cd_grid=[0.6, 0.7, 0.8], progress=False)
     assert (res.mu, res.cd) == (pytest.approx(0.003), pytest.approx(0.7))
@@ -367,7 +377,7 @@ def test_figures(tmp_path, default):
 
 def test_standard_errors_match_monte_carlo(route):
     """The Gauss-Newton se of C_d (mu known) matches the spread of C_d fits over noise draws."""
-    rec0, v_true, _ = C.synthesize_recording(route, 0.003, 0.7, seed=5, noise_mps=0.0)
+    rec0, v_true, _ = GEN.synthesize_recording(route, 0.003, 0.7, seed=5, noise_mps=0.0)
     rng = np.random.default_rng(99)
     cd_grid = np.round(np.arange(0.2, 1.2001, 0.01), 6)
     fits, ses = [], []

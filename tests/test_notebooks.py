@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 
 from trainlib import notebooks as nbs
+from tools import notebooks as runner
 import trainlib.plots.route
 import trainlib.route
 from trainlib.route import RawRoute, SpeedZone, build_route
@@ -29,50 +30,50 @@ from trainlib.route import RawRoute, SpeedZone, build_route
 
 
 def test_list_is_ordered_and_matches_the_folder():
-    numbers = [int(n.number) for n in nbs.NOTEBOOKS]
+    numbers = [int(n.number) for n in runner.NOTEBOOKS]
     assert numbers == list(range(1, len(numbers) + 1))
-    assert len(nbs.NOTEBOOKS) == 15
-    listed = {n.name for n in nbs.NOTEBOOKS}
+    assert len(runner.NOTEBOOKS) == 15
+    listed = {n.name for n in runner.NOTEBOOKS}
     on_disk = {p.stem for p in nbs.NOTEBOOKS_DIR.glob("[0-9][0-9]_*.py")}
     assert on_disk <= listed, f"notebooks not in trainlib.notebooks.NOTEBOOKS: {on_disk - listed}"
-    assert nbs.get_notebook("3").name == "03_train_simulation"
-    assert nbs.get_notebook("03_train_simulation.ipynb").number == "03"
+    assert runner.get_notebook("3").name == "03_train_simulation"
+    assert runner.get_notebook("03_train_simulation.ipynb").number == "03"
     with pytest.raises(ValueError, match="no such notebook"):
-        nbs.get_notebook("99")
+        runner.get_notebook("99")
 
 
 def test_every_notebook_is_written():
-    missing = [n.name for n in nbs.NOTEBOOKS if not (n.py_path.exists() and n.ipynb_path.exists())]
+    missing = [n.name for n in runner.NOTEBOOKS if not (n.py_path.exists() and n.ipynb_path.exists())]
     assert not missing, f"notebooks not written yet: {missing}"
 
 
 def test_pairs_in_sync_and_without_outputs():
-    present = [n.name for n in nbs.NOTEBOOKS if n.py_path.exists() or n.ipynb_path.exists()]
+    present = [n.name for n in runner.NOTEBOOKS if n.py_path.exists() or n.ipynb_path.exists()]
     assert present
-    assert nbs.sync_check(present) == []
+    assert runner.sync_check(present) == []
 
 
 @pytest.fixture
 def pair(tmp_path):
-    info = nbs.get_notebook("02")
+    info = runner.get_notebook("02")
     py, ipynb = tmp_path / info.py_path.name, tmp_path / info.ipynb_path.name
     shutil.copy(info.py_path, py)
     shutil.copy(info.ipynb_path, ipynb)
-    assert nbs.check_files(py, ipynb) == []
+    assert runner.check_files(py, ipynb) == []
     return py, ipynb
 
 
 def test_sync_check_fails_when_the_script_drifts(pair):
     py, ipynb = pair
     py.write_text(py.read_text().replace("import numpy as np", "import numpy as np  # edited", 1))
-    problems = nbs.check_files(py, ipynb)
+    problems = runner.check_files(py, ipynb)
     assert problems and "differs" in problems[0]
 
 
 def test_sync_check_fails_on_an_added_cell(pair):
     py, ipynb = pair
     py.write_text(py.read_text() + "\n# %%\nprint('new cell')\n")
-    assert any("cells" in p for p in nbs.check_files(py, ipynb))
+    assert any("cells" in p for p in runner.check_files(py, ipynb))
 
 
 def test_sync_check_fails_on_outputs(pair):
@@ -82,18 +83,18 @@ def test_sync_check_fails_on_outputs(pair):
     code.outputs = [nbformat.v4.new_output("stream", text="hello")]
     code.execution_count = 1
     nbformat.write(nb, ipynb)
-    assert any("outputs" in p for p in nbs.check_files(py, ipynb))
+    assert any("outputs" in p for p in runner.check_files(py, ipynb))
 
 
 def test_sync_check_needs_a_parameters_cell(pair):
     py, ipynb = pair
     for path in (py, ipynb):
         path.write_text(path.read_text().replace('tags=["parameters"]', "").replace('"parameters"', '"x"'))
-    assert any("parameters" in p for p in nbs.check_files(py, ipynb))
+    assert any("parameters" in p for p in runner.check_files(py, ipynb))
 
 
 def test_missing_file_is_reported(tmp_path):
-    assert nbs.check_files(tmp_path / "x.py", tmp_path / "x.ipynb") == ["x.py: missing", "x.ipynb: missing"]
+    assert runner.check_files(tmp_path / "x.py", tmp_path / "x.ipynb") == ["x.py: missing", "x.ipynb: missing"]
 
 
 # ---------------------------------------------------------------------------
@@ -250,9 +251,9 @@ def _notebook(tmp_path, *sources):
 def test_a_cell_over_the_timeout_fails_naming_notebook_and_cell(tmp_path):
     path = _notebook(tmp_path, "x = 1", "import time\ntime.sleep(60)", "y = 2")
     t0 = time.perf_counter()
-    with pytest.raises(nbs.NotebookTimeout, match=r"notebook demo: cell 1 \('import time'\) ran longer than "
+    with pytest.raises(runner.NotebookTimeout, match=r"notebook demo: cell 1 \('import time'\) ran longer than "
                                                   r"the per-cell timeout of 2 s"):
-        nbs.execute(path, tmp_path / "out.ipynb", {}, name="demo", cell_timeout_s=2)
+        runner.execute(path, tmp_path / "out.ipynb", {}, name="demo", cell_timeout_s=2)
     assert time.perf_counter() - t0 < 45
 
 
@@ -268,8 +269,8 @@ def test_a_kernel_that_never_answers_fails_with_the_start_timeout(tmp_path, monk
     monkeypatch.setenv("JUPYTER_PATH", str(tmp_path / "jp"))
     path = _notebook(tmp_path, "x = 1")
     t0 = time.perf_counter()
-    with pytest.raises(nbs.NotebookTimeout, match=r"notebook demo: the kernel 'sleepy' did not start within 3 s"):
-        nbs.execute(path, tmp_path / "out.ipynb", {}, name="demo", kernel_name="sleepy", start_timeout_s=3)
+    with pytest.raises(runner.NotebookTimeout, match=r"notebook demo: the kernel 'sleepy' did not start within 3 s"):
+        runner.execute(path, tmp_path / "out.ipynb", {}, name="demo", kernel_name="sleepy", start_timeout_s=3)
     assert time.perf_counter() - t0 < 60
 
 
@@ -289,7 +290,7 @@ def git_repo_with_the_notebook_filter(root, names):
     shutil.copy(nbs.REPO_DIR / ".gitignore", root / ".gitignore")
     shutil.copy(nbs.NOTEBOOKS_DIR / "jupytext.toml", root / "notebooks" / "jupytext.toml")
     for name in names:
-        info = nbs.get_notebook(name)
+        info = runner.get_notebook(name)
         shutil.copy(info.py_path, root / "notebooks" / info.py_path.name)
         shutil.copy(info.ipynb_path, root / "notebooks" / info.ipynb_path.name)
     _git(root, "init", "-q")
@@ -327,23 +328,23 @@ def test_outputs_saved_into_a_notebook_leave_git_status_clean_with_the_filter(tm
     nb.metadata["language_info"] = {"name": "python", "version": "3.11.2"}
     nb.metadata["widgets"] = {"application/vnd.jupyter.widget-state+json": {"state": {}}}
     nbformat.write(nb, ipynb)
-    assert nbs.stripped_on_commit(ipynb)
-    assert nbs.lab_post_save(os_path=str(ipynb))               # what `make lab` runs after each save
+    assert runner.stripped_on_commit(ipynb)
+    assert runner.lab_post_save(os_path=str(ipynb))               # what `make lab` runs after each save
     assert _git(repo, "status", "--porcelain").stdout == ""
     assert _git(repo, "diff", "--cached").stdout == ""         # and nothing was staged
     assert "outputs" in ipynb.read_text() and '"out 2\\n"' in ipynb.read_text()   # the user keeps them
-    assert nbs.check_files(py, ipynb, outputs_stripped=nbs.stripped_on_commit(ipynb)) == []
+    assert runner.check_files(py, ipynb, outputs_stripped=runner.stripped_on_commit(ipynb)) == []
     # an edit the user makes on purpose still shows
     py.write_text(py.read_text().replace("# # 02 Height smoothing", "# # 02 Height smoothing (edited)"))
     nb.cells[0].source = nb.cells[0].source.replace("# 02 Height smoothing", "# 02 Height smoothing (edited)")
     nbformat.write(nb, ipynb)
-    assert not nbs.lab_post_save(os_path=str(ipynb))           # a real edit is not refreshed away
+    assert not runner.lab_post_save(os_path=str(ipynb))           # a real edit is not refreshed away
     assert sorted(_git(repo, "status", "--porcelain").stdout.splitlines()) == \
         [" M notebooks/02_height_smoothing.ipynb", " M notebooks/02_height_smoothing.py"]
     # without the filter the same working file is a problem again
     _git(repo, "config", "--unset", "filter.nbstripout.clean")
-    assert not nbs.stripped_on_commit(ipynb)
-    assert any("has outputs" in p for p in nbs.check_files(py, ipynb, outputs_stripped=False))
+    assert not runner.stripped_on_commit(ipynb)
+    assert any("has outputs" in p for p in runner.check_files(py, ipynb, outputs_stripped=False))
 
 
 def test_committed_notebooks_are_what_the_filter_makes_of_them(tmp_path):
@@ -354,13 +355,13 @@ def test_committed_notebooks_are_what_the_filter_makes_of_them(tmp_path):
                          check=True).stdout
     keys = re.search(r'--extra-keys "([^"]+)"', dry).group(1)
     copies = []
-    for info in nbs.NOTEBOOKS:
+    for info in runner.NOTEBOOKS:
         if not info.ipynb_path.exists():
             continue
         text = info.ipynb_path.read_text()
         rel = info.ipynb_path.relative_to(nbs.REPO_DIR).as_posix()
         staged = _git(nbs.REPO_DIR, "show", f":{rel}", check=False)
-        if nbs.stripped_on_commit(info.ipynb_path) and staged.returncode == 0:
+        if runner.stripped_on_commit(info.ipynb_path) and staged.returncode == 0:
             text = staged.stdout                    # the working file may hold a session's outputs
         copies.append(tmp_path / info.ipynb_path.name)
         copies[-1].write_text(text)
@@ -557,7 +558,7 @@ def check_13(n, fig_dir):
         assert r["agent"]["n_segments"] == r["n_segments"]
 
 
-CHECKS = {n.number: globals()[f"check_{n.number}"] for n in nbs.NOTEBOOKS if f"check_{n.number}" in globals()}
+CHECKS = {n.number: globals()[f"check_{n.number}"] for n in runner.NOTEBOOKS if f"check_{n.number}" in globals()}
 
 
 @pytest.fixture(scope="session")
@@ -567,16 +568,11 @@ def shared_runs(tmp_path_factory):
 
 
 @pytest.mark.notebooks
-@pytest.mark.parametrize("info", nbs.NOTEBOOKS, ids=[n.name for n in nbs.NOTEBOOKS])
+@pytest.mark.parametrize("info", runner.NOTEBOOKS, ids=[n.name for n in runner.NOTEBOOKS])
 def test_notebook_executes_in_fast_mode(info, tmp_path, shared_runs):
-    if not info.py_path.exists():
-        pytest.skip(f"{info.name} not written yet")
-    missing = info.missing_modules()
-    if missing:
-        pytest.skip(f"{info.name} needs {', '.join(missing)}, not written yet")
     fig_dir = tmp_path / "figures"
     params = {"runs_dir": str(shared_runs)} if int(info.number) >= 7 else {}
-    run = nbs.run_notebook(info.name, tmp_path, params, figures_dir=fig_dir, fast=True)
+    run = runner.run_notebook(info.name, tmp_path, params, figures_dir=fig_dir, fast=True)
     executed = nbformat.read(run.output_path, as_version=4)
     errors = [o for c in executed.cells if c.cell_type == "code" for o in c.get("outputs", [])
               if o.get("output_type") == "error"]
@@ -590,12 +586,12 @@ def test_notebook_executes_in_fast_mode(info, tmp_path, shared_runs):
 @pytest.mark.notebooks
 def test_a_plain_papermill_run_writes_no_tracked_file_and_shows_the_slider_figure(tmp_path):
     """Point 2 and 4 of issue 13: figures_dir=None writes into the ignored folder; the slider cell has a plot."""
-    info = nbs.get_notebook("03")
+    info = runner.get_notebook("03")
     tracked = nbs.FIGURES_DIR / f"{info.name}.json"
     before = tracked.read_bytes() if tracked.exists() else None
     t0 = time.time()
-    nbs.execute(info.ipynb_path, tmp_path / "out.ipynb", {"fast": True}, name=info.name,
-                cell_timeout_s=nbs.FAST_CELL_TIMEOUT_S)
+    runner.execute(info.ipynb_path, tmp_path / "out.ipynb", {"fast": True}, name=info.name,
+                cell_timeout_s=runner.FAST_CELL_TIMEOUT_S)
     assert (tracked.read_bytes() if tracked.exists() else None) == before
     assert (nbs.DEFAULT_OUT_DIR / f"{info.name}.json").stat().st_mtime >= t0 - 1
     executed = nbformat.read(tmp_path / "out.ipynb", as_version=4)
@@ -613,7 +609,7 @@ def test_kernel_is_the_current_interpreter():
 
     from jupyter_client.kernelspec import KernelSpecManager
 
-    with nbs._kernel(None) as name:
+    with runner._kernel(None) as name:
         spec = KernelSpecManager().get_kernel_spec(name)
         exe = spec.argv[0]
         assert exe in ("python", "python3") or exe == sys.executable
@@ -628,14 +624,14 @@ def test_kernel_falls_back_to_a_private_spec_when_python3_is_missing(monkeypatch
     real = KernelSpecManager.get_kernel_spec
 
     def fake(self, name):
-        if name == nbs.KERNEL_NAME:
+        if name == runner.KERNEL_NAME:
             raise NoSuchKernel(name)
         return real(self, name)
 
     monkeypatch.setattr(KernelSpecManager, "get_kernel_spec", fake)
     before = os.environ.get("JUPYTER_PATH")
-    with nbs._kernel(None) as name:
-        assert name != nbs.KERNEL_NAME
+    with runner._kernel(None) as name:
+        assert name != runner.KERNEL_NAME
         assert KernelSpecManager().get_kernel_spec(name).argv[0] == sys.executable
     assert os.environ.get("JUPYTER_PATH") == before
 

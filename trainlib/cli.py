@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from . import baselines, calibration, general_training, main_job, notebooks, optimal, segmentation, study, training
+from . import baselines, calibration, general_training, main_job, optimal, segmentation, study, training
 from .physics import TrainParams, check_t_max, simulate_trip
 from .plots import FIGURES_DIR
 from .route import DEFAULT_STEP_M, default_route, load_route
@@ -731,72 +731,12 @@ def _add_study_commands(subparsers) -> None:
 
 
 # ---------------------------------------------------------------------------
-# notebooks
-# ---------------------------------------------------------------------------
-
-def _cmd_notebooks(args) -> int:
-    if args.check:
-        problems = notebooks.sync_check(args.only)
-        if args.json:
-            print_json({"problems": problems})
-        else:
-            print("\n".join(problems) if problems else "all notebook pairs in sync and without outputs")
-        return 1 if problems else 0
-    if args.table:
-        print(notebooks.readme_table(args.figures))
-        return 0
-    infos = notebooks.NOTEBOOKS if not args.only else [notebooks.get_notebook(k) for k in args.only]
-    out = Path(args.out) if args.out else notebooks.EXECUTED_DIR
-    figures = args.figures if args.figures else (notebooks.FIGURES_DIR if args.full else out / "figures")
-    results, failed = [], 0
-    for info in infos:
-        print(f"[notebooks] {info.name} ({'full' if args.full else 'fast'}) ...", file=sys.stderr, flush=True)
-        try:
-            run = notebooks.run_notebook(info.name, out, figures_dir=figures, fast=not args.full,
-                                         log_output=args.verbose)
-            results.append({"name": info.name, "seconds": round(run.seconds, 1),
-                            "output": str(run.output_path), "json": str(run.json_path),
-                            "headline": run.numbers.get("headline")})
-            print(f"[notebooks] {info.name} done in {run.seconds:.1f} s", file=sys.stderr, flush=True)
-        except Exception as exc:  # report every notebook, then fail at the end
-            failed += 1
-            results.append({"name": info.name, "error": f"{type(exc).__name__}: {str(exc)[:2000]}"})
-            print(f"[notebooks] {info.name} FAILED: {type(exc).__name__}: {str(exc)[:2000]}",
-                  file=sys.stderr, flush=True)
-    if args.json:
-        print_json({"figures_dir": str(figures), "results": results, "failed": failed})
-    else:
-        for r in results:
-            print(f"{r['name']}: " + (f"{r['seconds']} s -> {r['output']}" if "error" not in r
-                                      else f"FAILED {r['error'].splitlines()[0]}"))
-    return 1 if failed else 0
-
-
-def _add_notebooks_command(subparsers) -> None:
-    """``notebooks [--full] [--only NN ...] [--out DIR] [--figures DIR] [--check] [--table]``."""
-    p = subparsers.add_parser("notebooks", help="execute the thesis notebooks with papermill",
-                              description="Execute notebooks/NN_*.ipynb in order with papermill into "
-                                          "notebooks/_executed/ (fast parameters unless --full; --full "
-                                          "refreshes figures/).")
-    p.add_argument("--full", action="store_true", help="thesis-sized parameters; figures go to figures/")
-    p.add_argument("--only", nargs="+", metavar="NN", help="only these notebooks (numbers or names)")
-    p.add_argument("--out", metavar="DIR", help="folder for executed notebooks (default notebooks/_executed)")
-    p.add_argument("--figures", metavar="DIR",
-                   help="folder for figures and JSON (default: figures/ with --full, else OUT/figures)")
-    p.add_argument("--check", action="store_true", help="only check that .py/.ipynb pairs are in sync")
-    p.add_argument("--table", action="store_true", help="print the README table from the JSON numbers")
-    p.add_argument("--verbose", action="store_true", help="stream the notebooks' output")
-    p.add_argument("--json", action="store_true", help="print a JSON summary")
-    p.set_defaults(func=_cmd_notebooks)
-
-
-# ---------------------------------------------------------------------------
 # parser, output, main
 # ---------------------------------------------------------------------------
 
 _COMMANDS = (_add_route_commands, _add_calibrate_command, _add_segment_command, _add_baselines_command,
              _add_optimum_command, _add_training_commands, _add_main_command, _add_general_commands,
-             _add_study_commands, _add_notebooks_command)
+             _add_study_commands)
 """The subcommand groups, in the order they appear in --help."""
 
 
