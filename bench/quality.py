@@ -31,7 +31,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from trainlib import baselines, optimal  # noqa: E402
-from trainlib.env import unavoidable_schedule_punishments  # noqa: E402
+from trainlib.env import rollout, unavoidable_schedule_punishments  # noqa: E402
 from trainlib.training import evaluate_run, load_config, load_run, train  # noqa: E402
 
 MASS_FACTORS = (0.9, 1.0, 1.1)
@@ -39,15 +39,13 @@ MASS_FACTORS = (0.9, 1.0, 1.1)
 
 def optimum_replay(run, levels_kw, mass_kg: float) -> dict:
     """The exact optimum's levels driven through the run's environment: its reward and punishments."""
-    env = run.env()
-    env.reset(options={"mass_kg": mass_kg, "noise": False})
-    levels = [float(x) for x in run.config.params.power_levels_kw]
-    total, pun = 0.0, 0
-    for p in levels_kw:
-        _, r, _, _, info = env.step(levels.index(float(p)))
-        total += r
-        pun += int(info["not_on_schedule"] + info["already_late"] + info["speed_violated"])
-    return {"optimum_reward": total, "optimum_punishments": pun}
+    trip = rollout(run.env(), levels_to_actions(run.config.params, levels_kw), mass_kg)
+    return {"optimum_reward": trip.reward, "optimum_punishments": trip.punishments}
+
+
+def levels_to_actions(params, levels_kw) -> list[int]:
+    levels = [float(x) for x in params.power_levels_kw]
+    return [levels.index(float(p)) for p in levels_kw]
 
 
 def assess(run_dir) -> dict:

@@ -1,4 +1,4 @@
-"""DQN pieces against independent references; SB3's DQN on the environment."""
+"""DQN pieces against independent references; SB3 driving the environment."""
 from __future__ import annotations
 
 import numpy as np
@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from trainlib.dqn import QNetwork, ReplayBuffer, halflife_decay, huber, learn_step, soft_update
-from trainlib.env import EnvConfig, TrainPowerEnv
+from trainlib.env import EnvConfig
 from trainlib.route import RawRoute, build_route
 from trainlib.training import selection_scores
 
@@ -91,19 +91,49 @@ def test_selection_scores_match_pandas_centred_window():
     assert s[15] == pytest.approx(1.1) and s[12] == pytest.approx(0.1)
 
 
-def test_sb3_dqn_trains_on_the_env():
+@pytest.mark.filterwarnings("ignore:.*different from the unwrapped version:UserWarning")
+def test_sb3_drives_the_wrapped_env_as_our_rollout_does():
+    """Stable-Baselines3 as an independent user of the env: its own env checker passes on the fully
+    wrapped env, and the trip its DQN drives through its VecEnv/Monitor machinery pays, step by step,
+    the rewards our rollout pays for the same actions (and the same trip when it drives the SB3 policy)."""
     sb3 = pytest.importorskip("stable_baselines3")
+    from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+    from trainlib.env import rollout
+    from trainlib.wrappers import make_env
+
     x = np.linspace(0.0, 12000.0, 25)
     route = build_route(RawRoute("hills", "test", x, 10.0 * np.sin(x / 2000.0)), sigma_m=None)
-    env = TrainPowerEnv(route, EnvConfig(t_max_s=1000.0, lookahead="fractional", reward="energy"),
-                        boundaries_m=np.arange(0.0, 12001.0, 2000.0))
+    b = np.arange(0.0, 12001.0, 2000.0)
+    cfg = EnvConfig(t_max_s=1000.0, lookahead="fractional", reward="energy", shield=True, time_slack=True,
+                    action_preview=True, energy_scale=1.5)
+    env = make_env(route, cfg, boundaries_m=b)
+    sb3_check_env(env, warn=False)
     model = sb3.DQN("MlpPolicy", env, learning_starts=50, buffer_size=500, batch_size=32,
                     policy_kwargs={"net_arch": [128, 128]}, seed=0, device="cpu", verbose=0)
     model.learn(total_timesteps=200)
-    obs, _ = env.reset(seed=0)
-    action, _ = model.predict(obs, deterministic=True)
-    assert env.action_space.contains(int(action))
-    assert model.num_timesteps == 200
+    venv = model.get_env()                           # SB3's DummyVecEnv around a Monitor around our env
+    obs = venv.reset()
+    actions, rewards, done = [], [], [False]
+    while not done[0]:
+        a, _ = model.predict(obs, deterministic=True)
+        obs, r, done, infos = venv.step(a)
+        actions.append(int(a[0]))
+        rewards.append(float(r[0]))
+    assert len(actions) == b.size - 1
+    trip = rollout(make_env(route, cfg, boundaries_m=b), actions)
+    ours = [_reward(i, cfg) for i in trip.infos]
+    assert rewards == pytest.approx(ours, rel=1e-6, abs=1e-7)         # SB3 stores float32 rewards
+    assert infos[0]["episode"]["r"] == pytest.approx(trip.reward, abs=1e-5)   # Monitor rounds to 6 digits
+    assert infos[0]["episode"]["l"] == len(actions)
+    greedy = rollout(make_env(route, cfg, boundaries_m=b), lambda o: int(model.predict(o, deterministic=True)[0]))
+    assert greedy.actions == actions and greedy.reward == trip.reward
+
+
+def _reward(info, cfg):
+    """Eq. (33) of one step from its info, the energy base weighed by energy_scale (independent of the env)."""
+    base = 1.0 - cfg.energy_scale * info["segment_energy_j"] / (1.6e6 * cfg.t_max_s * info["c_frac"])
+    return info["c_frac"] * (base + info["r_punish"]) + info["r_goal"]
 
 
 # ---------------------------------------------------------------------------

@@ -7,6 +7,11 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 from trainlib.env import ENV_ID, SLOPE_SCALE, EnvConfig, TrainPowerEnv
+from trainlib.segmentation import SegmentationConfig
+from trainlib.wrappers import ActionPreview, EnergyScale, TimeSlack, TimeTargetShield, make_env
+
+# check_env of a wrapped env is what is meant here (the wrappers are the options under test)
+pytestmark = pytest.mark.filterwarnings("ignore:.*different from the unwrapped version:UserWarning")
 from trainlib.physics import TrainParams
 from trainlib.route import RawRoute, SpeedZone, build_route
 
@@ -226,8 +231,9 @@ def test_time_slack_feature_by_hand():
     """Beyond the thesis: (t - t_max S / L) / t_max appended; off by default (the thesis's state)."""
     cfg = EnvConfig(t_max_s=660.0, lookahead="metadata")
     plain = TrainPowerEnv(flat_route(), cfg, PINNED, boundaries_m=B3)
-    env = TrainPowerEnv(flat_route(), cfg.replace(time_slack=True), PINNED, boundaries_m=B3)
-    assert env.obs_dim == plain.obs_dim + 1 == 11
+    env = make_env(flat_route(), cfg.replace(time_slack=True), PINNED, boundaries_m=B3)
+    assert isinstance(env, TimeSlack)
+    assert env.observation_space.shape == (plain.obs_dim + 1,) == (11,)
     obs, _ = env.reset(seed=0)
     assert obs.shape == (11,) and obs[-1] == 0.0                       # t = 0 at S = 0
     o1, *_ = env.step(4)
@@ -237,9 +243,9 @@ def test_time_slack_feature_by_hand():
     assert o2[-1] == pytest.approx((400.0 - 440.0) / 660.0, rel=1e-6)
     p0, _ = plain.reset(seed=0)
     assert np.array_equal(obs[:-1], p0)                                 # the thesis's features unchanged
-    check_env(TrainPowerEnv(hilly_route(), EnvConfig(t_max_s=1500.0, lookahead="metadata", time_slack=True,
-                                                      boundary_noise_m=5.0, mass_sigma=0.05),
-                            boundaries_m=np.arange(0.0, 20001.0, 4000.0)), skip_render_check=True)
+    check_env(make_env(hilly_route(), EnvConfig(t_max_s=1500.0, lookahead="metadata", time_slack=True,
+                                                boundary_noise_m=5.0, mass_sigma=0.05),
+                       boundaries_m=np.arange(0.0, 20001.0, 4000.0)), skip_render_check=True)
     with pytest.raises(ValueError, match="time_slack"):
         EnvConfig(time_slack=1)
 
@@ -264,12 +270,19 @@ def test_check_env_passes_without_boundary_noise():
 
 def test_energy_scale_weighs_the_energy_base_by_hand():
     """Beyond the thesis: r_base = 1 - k E / E_max,segment; k = 1 is Eq. (37)."""
-    env = TrainPowerEnv(flat_route(), EnvConfig(t_max_s=660.0, reward="energy", energy_scale=5.0), PINNED,
-                        boundaries_m=B3)
+    env = make_env(flat_route(), EnvConfig(t_max_s=660.0, reward="energy", energy_scale=5.0), PINNED,
+                   boundaries_m=B3)
+    assert isinstance(env, EnergyScale)
     steps = run(env, [4, 0, 8])
     e_max_seg = 1.6e6 * 660.0 / 3
     for (obs, r, term, trunc, info), p_w in zip(steps, [8e5, 0.0, 1.6e6]):
         assert info["r_base"] == pytest.approx(1 - 5.0 * p_w * 200.0 / e_max_seg, rel=1e-12)
+        # Eq. (33) with the weighed base: c_frac = 1/3, no punishment; the goal on the last segment
+        assert r == pytest.approx((1 - 5.0 * p_w * 200.0 / e_max_seg) / 3 + info["r_goal"], rel=1e-12)
+    assert steps[-1][4]["r_goal"] == 1.0
+    # the punctual reward has no energy term: k leaves it alone (no wrapper)
+    assert isinstance(make_env(flat_route(), EnvConfig(t_max_s=660.0, energy_scale=5.0), PINNED, boundaries_m=B3),
+                      TrainPowerEnv)
     with pytest.raises(ValueError, match="energy_scale"):
         EnvConfig(energy_scale=0.0)
 
@@ -306,9 +319,9 @@ def test_action_preview_matches_stepping_each_level():
     cfg = EnvConfig(t_max_s=1500.0, lookahead="metadata", reward="energy", action_preview=True,
                     boundary_noise_m=5.0, mass_sigma=0.05)
     b = np.arange(0.0, 20001.0, 4000.0)
-    env = TrainPowerEnv(hilly_route(), cfg, boundaries_m=b)
+    env = make_env(hilly_route(), cfg, boundaries_m=b)
     plain = TrainPowerEnv(hilly_route(), cfg.replace(action_preview=False), boundaries_m=b)
-    assert env.obs_dim == plain.obs_dim + 36
+    assert isinstance(env, ActionPreview) and env.observation_space.shape == (plain.obs_dim + 36,)
     check_env(env, skip_render_check=True)
     prefix = [3, 5]
     obs, _ = env.reset(seed=4)
@@ -320,10 +333,11 @@ def test_action_preview_matches_stepping_each_level():
         for a0 in prefix:
             env.step(a0)
         _, _, _, _, info = env.step(a)
-        assert pv[0, a] == pytest.approx(info["speed_mps"] / env.v_cap_mps, rel=1e-5)
+        u = env.unwrapped
+        assert pv[0, a] == pytest.approx(info["speed_mps"] / u.v_cap_mps, rel=1e-5)
         assert pv[1, a] == pytest.approx(info["time_s"] / 1500.0, rel=1e-5)
-        assert pv[2, a] == pytest.approx(info["segment_energy_j"] / (env.e_max_j * info["c_frac"]), rel=1e-5, abs=1e-7)
-        assert pv[3, a] * env.v_cap_mps <= info["min_speed_mps"] + 1e-5
+        assert pv[2, a] == pytest.approx(info["segment_energy_j"] / (u.e_max_j * info["c_frac"]), rel=1e-5, abs=1e-7)
+        assert pv[3, a] * u.v_cap_mps <= info["min_speed_mps"] + 1e-5
     plain_obs, _ = plain.reset(seed=4)
     env_obs, _ = env.reset(seed=4)
     assert np.array_equal(env_obs[:plain.obs_dim], plain_obs)
@@ -339,12 +353,14 @@ def test_shield_keeps_every_schedule_on_time_and_drives_the_lowest_safe_level():
     p = TrainParams()
     fast = simulate_trip(route, np.full(b.size - 1, 1.6e6), p, boundaries_m=b).arrival_s
     t_max = fast * 1.08                                              # tight: the shield has to act
-    env = TrainPowerEnv(route, EnvConfig(t_max_s=t_max, shield=True, mass_sigma=0.05), boundaries_m=b)
+    env = make_env(route, EnvConfig(t_max_s=t_max, shield=True, mass_sigma=0.05), boundaries_m=b)
+    assert isinstance(env, TimeTargetShield)
     plain = TrainPowerEnv(route, EnvConfig(t_max_s=t_max, mass_sigma=0.05), boundaries_m=b)
+    n_seg = env.unwrapped.n_segments
     rng = np.random.default_rng(0)
     n_shielded = 0
     for ep in range(15):
-        actions = rng.integers(0, 9, env.n_segments)
+        actions = rng.integers(0, 9, n_seg)
         _, info0 = env.reset(seed=ep)
         driven = []
         for a in actions:
@@ -355,7 +371,7 @@ def test_shield_keeps_every_schedule_on_time_and_drives_the_lowest_safe_level():
         m = info0["mass_kg"]
         for i, (a, d) in enumerate(zip(actions, driven)):
             def arrival(level):
-                lv = np.array(driven[:i] + [level] + [8] * (env.n_segments - i - 1), float) * 200e3
+                lv = np.array(driven[:i] + [level] + [8] * (n_seg - i - 1), float) * 200e3
                 return simulate_trip(route, lv, p, boundaries_m=b, mass_kg=m).arrival_s
             if d == a:
                 continue
@@ -365,8 +381,49 @@ def test_shield_keeps_every_schedule_on_time_and_drives_the_lowest_safe_level():
     late = 0
     for ep in range(15):
         plain.reset(seed=ep)
-        for a in np.random.default_rng(ep).integers(0, 9, env.n_segments):
+        for a in np.random.default_rng(ep).integers(0, 9, n_seg):
             _, _, _, _, info = plain.step(int(a))
         late += info["time_s"] > t_max
     assert late > 0
     check_env(env, skip_render_check=True)
+
+
+def test_fully_wrapped_env_passes_check_env_and_draws_what_the_thesis_env_draws():
+    """All four wrappers: check_env passes, the stack is in the documented order, the thesis's features
+    lead the observation, and the wrappers draw nothing (same masses and boundaries as the plain env)."""
+    b = np.arange(0.0, 20001.0, 4000.0)
+    cfg = EnvConfig(t_max_s=1500.0, lookahead="metadata", reward="energy", boundary_noise_m=5.0, mass_sigma=0.05,
+                    shield=True, time_slack=True, action_preview=True, energy_scale=2.0)
+    env = make_env(hilly_route(), cfg, boundaries_m=b)
+    stack, e = [], env
+    while e is not e.unwrapped:
+        stack.append(type(e))
+        e = e.env
+    assert stack == [EnergyScale, ActionPreview, TimeSlack, TimeTargetShield]
+    check_env(env, skip_render_check=True)
+    plain = TrainPowerEnv(hilly_route(), cfg, boundaries_m=b)       # the thesis's env ignores the options
+    assert env.observation_space.shape == (plain.obs_dim + 1 + 36,)
+    for k in range(5):
+        o1, i1 = env.reset(seed=11 if k == 0 else None)
+        o2, i2 = plain.reset(seed=11 if k == 0 else None)
+        assert i1["mass_kg"] == i2["mass_kg"] and np.array_equal(i1["boundaries_m"], i2["boundaries_m"])
+        assert np.array_equal(o1[:plain.obs_dim], o2)
+    made = gym.make(ENV_ID, route=hilly_route(), config=cfg, boundaries_m=b)      # the registered id composes too
+    assert made.observation_space == env.observation_space
+    made.reset(seed=0)
+    assert "shielded" in made.step(0)[4]
+
+
+def test_env_config_file_form_round_trips_and_names_bad_keys():
+    cfg = EnvConfig.from_dict({"segmentation": "equal", "segment_count": 7, "slope_thresh": 0.003})
+    assert cfg.segmentation == SegmentationConfig(strategy="equal", count=7, slope_thresh=0.003)
+    d = cfg.to_dict()
+    assert (d["segmentation"], d["segment_count"], d["slope_thresh"]) == ("equal", 7, 0.003)
+    assert EnvConfig.from_dict(d) == cfg
+    assert EnvConfig(segmentation="slope").segmentation.strategy == "slope"     # shorthand for the strategy
+    with pytest.raises(ValueError, match=r"f\.toml: unknown key 'env\.segment_lenght_m'"):
+        EnvConfig.from_dict({"segment_lenght_m": 1.0}, source="f.toml")
+    with pytest.raises(ValueError, match=r"f\.toml: env\.segment_length_m: .*length_m must be positive"):
+        EnvConfig.from_dict({"segment_length_m": -1.0}, source="f.toml")
+    with pytest.raises(ValueError, match=r"env\.segmentation: .*unknown strategy"):
+        EnvConfig.from_dict({"segmentation": "zigzag"}, source="f.toml")

@@ -20,6 +20,7 @@ import torch
 from trainlib import training
 from trainlib.cli import main as cli
 from trainlib.env import EnvConfig
+from trainlib.segmentation import SegmentationConfig
 from trainlib.training import TrainConfig, load_run, train
 
 REPO = Path(__file__).resolve().parents[1]
@@ -173,7 +174,7 @@ def test_recommend_csv_never_overwrites_without_force(finished, capsys, tmp_path
 def test_a_second_trainer_on_a_locked_folder_is_refused(tmp_path):
     cfg = TrainConfig(name="lock", episodes=400, batch_size=16, buffer_size=64, eval_every=4,
                       route=str(write_route(tmp_path / "route.csv")), route_sigma_m=0.0,
-                      env=EnvConfig(t_max_s=1000.0, segmentation="fixed", segment_length_m=2000.0,
+                      env=EnvConfig(t_max_s=1000.0, segmentation=SegmentationConfig("fixed", length_m=2000.0),
                                     lookahead="fractional", reward="energy"))
     out = tmp_path / "r"
     started, result = threading.Event(), {}

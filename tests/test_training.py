@@ -111,19 +111,83 @@ def test_config_errors_name_file_and_key(tmp_path):
         load_config(p)
 
 
-def test_every_experiment_config_loads():
-    names = sorted(f.stem for f in (REPO / "configs").glob("*.toml"))
-    for n in ("baseline", "iter1_no_regularisation", "iter1_boundary_noise", "iter1_equal_lengths",
-              "iter1_simple_lookahead", "iter2_combined", "iter2_energy_reward", "iter3_mass_randomisation",
-              "iter3_slope_segmentation", "iter3_dropout", "iter3_soft_update", "iter4_combined",
-              "iter4_three_stage", "final"):
-        assert n in names
+def test_every_config_resolves_to_its_frozen_copy():
+    """Each experiment file states only what it changes against its ``base``; resolved, every config of
+    configs/ (and each study's base) equals the full config the files held before inheritance
+    (tests/data/resolved_configs.json, written by the loader of that time from the full files)."""
+    from trainlib.study import load_study_file
+
+    frozen = json.loads((REPO / "tests/data/resolved_configs.json").read_text())
+    files = sorted(p.name for p in (REPO / "configs").glob("*.toml") if p.name != "general.toml")
+    assert files == sorted(k for k in frozen if not k.startswith("studies/"))
+    for name in files:
+        got = json.loads(json.dumps(load_config(REPO / "configs" / name).to_dict(), default=float))
+        assert got == frozen[name], name
+    for name in sorted(k for k in frozen if k.startswith("studies/")):
+        d = load_study_file(REPO / "configs" / name).base.to_dict()
+        got = json.loads(json.dumps(d, default=float))
+        got["route"] = got["route"] if got["route"] == "default" or isinstance(got["route"], dict) else "<path>"
+        assert got == frozen[name], name
     final = load_config(REPO / "configs/final.toml")
-    assert (final.episodes, final.gamma, final.buffer_size, final.batch_size) == (5000, 0.995, 2000, 256)
-    assert (final.env.segmentation, final.env.lookahead, final.env.reward) == ("combined", "metadata", "energy")
-    base = load_config(REPO / "configs/baseline.toml")
-    assert (base.episodes, base.gamma, base.buffer_size, base.batch_size, base.target_every) == (3000, 0.99, 1000, 128, 20)
-    assert (base.eps_max, base.eps_halflives, base.lr_max, base.lr_halflives) == (1.0, 8.0, 1e-4, 2.0)
+    assert (final.episodes, final.gamma, final.env.segmentation.strategy) == (5000, 0.995, "combined")
+
+
+def test_each_experiment_states_its_changes_against_its_base():
+    """The diff of an experiment is the file itself: every key it states (besides its description)
+    changes the resolved base, and nothing it does not state does; the chain is the thesis's loop."""
+    import tomllib
+
+    from trainlib.training import read_config_file
+
+    def flat(d):
+        out = {k: v for k, v in d.items() if k not in ("env", "params", "name", "description")}
+        out.update({f"env.{k}": v for k, v in d["env"].items()})
+        out.update({f"params.{k}": v for k, v in d["params"].items()})
+        return out
+
+    chain = {}
+    for p in sorted((REPO / "configs").glob("*.toml")):
+        raw = tomllib.loads(p.read_text())
+        if p.name == "general.toml" or "base" not in raw:
+            continue
+        chain[p.stem] = raw["base"]
+        stated = {k for k in raw if k not in ("base", "env", "params", "description")}
+        stated |= {f"{t}.{k}" for t in ("env", "params") for k in raw.get(t, {})}
+        me = flat(load_config(p).to_dict())
+        base = flat(load_config(p.parent / raw["base"]).to_dict())
+        assert {k for k in me if me[k] != base[k]} == stated, p.name
+    assert chain["final_shielded"] == "final_tuned.toml" and chain["final_tuned"] == "final.toml"
+    assert chain["final"] == "iter4_three_stage.toml"
+    assert all(chain[f"iter1_{n}"] == "baseline.toml" for n in ("boundary_noise", "equal_lengths",
+                                                                 "no_regularisation", "simple_lookahead"))
+    # the project's final model changes the learner and wraps the env; the reward stays the thesis's
+    shielded = load_config(REPO / "configs/final_shielded.toml")
+    assert (shielded.env.reward, shielded.env.energy_scale) == ("energy", 1.0)
+    assert read_config_file(REPO / "configs/final_shielded.toml")["env"]["reward"] == "energy"
+
+
+def test_base_chains_resolve_relative_to_the_file_and_refuse_cycles(tmp_path):
+    (tmp_path / "sub").mkdir()
+    (tmp_path / "root.toml").write_text('episodes = 7\nroute = "r.csv"\n[env]\nreward = "energy"\nt_max_s = 900.0\n')
+    (tmp_path / "sub/mid.toml").write_text('base = "../root.toml"\ngamma = 0.5\n[env]\nt_max_s = 800.0\n')
+    (tmp_path / "sub/leaf.toml").write_text('base = "mid.toml"\nseed = 3\n')
+    cfg = load_config(tmp_path / "sub/leaf.toml")
+    assert (cfg.name, cfg.episodes, cfg.gamma, cfg.seed) == ("leaf", 7, 0.5, 3)
+    assert (cfg.env.reward, cfg.env.t_max_s) == ("energy", 800.0)        # tables merge key by key
+    assert cfg.route == str((tmp_path / "r.csv").resolve())              # relative to the file stating it
+    (tmp_path / "a.toml").write_text('base = "b.toml"\n')
+    (tmp_path / "b.toml").write_text('base = "a.toml"\n')
+    with pytest.raises(ValueError, match=r"a\.toml: .*cycle \(a\.toml -> b\.toml -> a\.toml\)"):
+        load_config(tmp_path / "a.toml")
+    (tmp_path / "bad.toml").write_text('base = "root.toml"\n[env]\nrewards = "energy"\n')
+    with pytest.raises(ValueError, match=r"bad\.toml: unknown key 'env\.rewards'"):
+        load_config(tmp_path / "bad.toml")
+    (tmp_path / "badbase.toml").write_text('base = "bad.toml"\n')
+    with pytest.raises(ValueError, match=r"badbase\.toml: base 'bad\.toml': .*bad\.toml: unknown key 'env\.rewards'"):
+        load_config(tmp_path / "badbase.toml")
+    (tmp_path / "gone.toml").write_text('base = "nowhere.toml"\n')
+    with pytest.raises(ValueError, match=r"nowhere\.toml: config file not found"):
+        load_config(tmp_path / "gone.toml")
 
 
 def test_cli_train_evaluate_recommend(tmp_path, capsys):
@@ -273,17 +337,26 @@ def test_main_job_smoke_runs_the_real_command(tmp_path):
     assert cmp["model"]["energy_kwh"] == pytest.approx(trip.energy_kwh, rel=1e-9)
     assert cmp["model"]["arrival_s"] <= 15000.0 + 1e-6                    # the shield: never late
     assert cmp["optimum"]["energy_kwh"] <= cmp["model"]["energy_kwh"] + 1e-9
-    assert (figs / "main_comparison.png").exists() and (figs / "main_trip.png").exists()
+    import matplotlib.image as mpimg
+
+    for name, size in (("main_comparison.png", (480, 960)), ("main_trip.png", (1080, 1320)),
+                       ("main_loss_reward.png", (504, 1440))):
+        assert mpimg.imread(figs / name).shape[:2] == size, name        # 8 x 4, 11 x 9, 12 x 4.2 in at 120 dpi
 
 
-def test_final_shielded_differs_from_the_thesis_final_only_where_documented():
-    """configs/final_shielded.toml = configs/final.toml + the listed beyond-thesis changes; the reward is the thesis's."""
-    a = load_config(REPO / "configs/final.toml").to_dict()
-    b = load_config(REPO / "configs/final_shielded.toml").to_dict()
-    top = {k for k in a if k not in ("env", "params") and a[k] != b[k]}
-    env = {k for k in a["env"] if a["env"][k] != b["env"][k]}
-    assert top == {"name", "description", "gamma", "eps_halflives", "lr_max", "selection_masses", "double_dqn", "n_step"}
-    assert env == {"shield", "action_preview", "time_slack"}
-    assert a["params"] == b["params"]
-    assert (b["gamma"], tuple(b["selection_masses"]), b["env"]["reward"], b["env"]["energy_scale"]) == \
-        (1.0, (0.9, 1.1), "energy", 1.0)
+def test_comparison_figure_has_one_bar_per_strategy_with_its_energy():
+    import matplotlib.pyplot as plt
+
+    from trainlib.plots.training import plot_comparison
+
+    cmp = {"constant_800kw": {"energy_kwh": 3453.4, "arrival_s": 15540.0},
+           "best_constant_on_time": {"error": "no constant power arrives in time"},
+           "model": {"energy_kwh": 3290.2, "arrival_s": 14509.0, "punishments": 0},
+           "optimum": {"energy_kwh": 3156.0, "arrival_s": 14996.0}}
+    fig = plot_comparison(cmp)
+    ax = fig.axes[0]
+    assert [t.get_text() for t in ax.get_xticklabels()] == ["constant 800 kW", "DQN (selected)", "exact optimum"]
+    assert [b.get_height() for b in ax.patches] == [3453.4, 3290.2, 3156.0]
+    assert [t.get_text() for t in ax.texts] == ["3453 kWh\n15540 s", "3290 kWh\n14509 s", "3156 kWh\n14996 s"]
+    assert ax.get_ylim()[1] == pytest.approx(1.2 * 3453.4)
+    plt.close(fig)

@@ -1,7 +1,7 @@
 """DQN building blocks (thesis 2.4): Q-network, ring replay buffer, decay schedules, one learning step.
 
-The training loop that strings them together, top to bottom, is
-:func:`trainlib.training.train` (CleanRL style).
+The training loop that strings them together (with :func:`epsilon_greedy` and
+:func:`store_transition`), top to bottom, is :func:`trainlib.training.train` (CleanRL style).
 """
 from __future__ import annotations
 
@@ -202,3 +202,31 @@ def soft_update(target: nn.Module, policy: nn.Module, tau: float) -> None:
 def greedy_action(policy: QNetwork, obs: np.ndarray) -> int:
     """argmax_a Q(s, a) for one observation."""
     return int(policy(torch.from_numpy(np.asarray(obs, np.float32))[None, :]).argmax(dim=1).item())
+
+
+def epsilon_greedy(policy: QNetwork, obs: np.ndarray, eps: float, rng: np.random.Generator, n_actions: int,
+                   eval_mode: bool = False) -> int:
+    """A uniformly random level with probability eps, else the greedy one (thesis 2.4, Eq. 24).
+
+    Draws ``rng.random()`` once, and ``rng.integers(n_actions)`` when exploring (the order of a
+    recorded history).  ``eval_mode`` switches dropout off for the greedy choice (thesis 3.9).
+    """
+    if rng.random() < eps:
+        return int(rng.integers(n_actions))
+    if not eval_mode:
+        return greedy_action(policy, obs)
+    policy.eval()
+    try:
+        return greedy_action(policy, obs)
+    finally:
+        policy.train()
+
+
+def store_transition(buffer: ReplayBuffer, nstep: NStepAccumulator | None, obs, action: int, reward: float,
+                     next_obs, done: bool) -> None:
+    """Put one transition into ``buffer``: as it is, or through ``nstep`` as n-step returns with gamma^k."""
+    if nstep is None:
+        buffer.add(obs, action, reward, next_obs, done)
+        return
+    for s, a, ret, s_next, d, discount in nstep.push(obs, action, reward, next_obs, done):
+        buffer.add(s, a, ret, s_next, d, discount=discount)

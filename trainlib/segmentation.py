@@ -63,22 +63,47 @@ _SAME_M = 1e-6
 
 @dataclass(frozen=True)
 class SegmentationConfig:
-    """Parameters of :func:`segment` (serialise beside results)."""
+    """Parameters of :func:`segment` (thesis 2.3, 3.4); serialised beside results.
+
+    ``EnvConfig.segmentation`` holds one of these (the experiment files keep their flat
+    ``[env]`` keys ``segmentation``, ``segment_length_m``, ``segment_count``, ``slope_thresh``,
+    ``max_segment_length_m``; see :data:`trainlib.env.SEGMENTATION_KEYS`).
+    """
 
     strategy: str = "combined"
-    """One of ``STRATEGIES``."""
+    """One of ``STRATEGIES``: "fixed", "equal", "slope", "speed" or "combined" (thesis 2.3, 3.4)."""
     length_m: float = DEFAULT_LENGTH_M
-    """Segment length of the fixed strategy and default count of the equal strategy."""
+    """Segment length of "fixed" in metres, and ceil(L / length_m) the default count of "equal" (thesis 3.6-3.7)."""
     count: int | None = None
-    """Number of segments of the equal strategy (None: ceil(L / length_m))."""
+    """Number of segments of "equal" (None: ceil(L / length_m)); ignored by the other strategies (thesis 3.7)."""
     slope_thresh: float = DEFAULT_SLOPE_THRESH
-    """Slope threshold h'_thresh of the slope stage (Eq. 19)."""
+    """Slope toleration threshold h'_thresh of the slope stage, a slope (Eq. 19; thesis 3.4)."""
     max_length_m: float = DEFAULT_LENGTH_M
-    """Delta S_max of the split stage of the combined strategy."""
+    """Delta S_max in metres: the split stage of "combined" cuts longer segments into equal parts (thesis 3.4)."""
+
+    def __post_init__(self) -> None:
+        if self.strategy not in STRATEGIES:
+            raise ValueError(f"segment: unknown strategy {self.strategy!r}; expected one of {STRATEGIES}")
+        for name in ("length_m", "max_length_m"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"segment: {name} must be positive, got {v!r}")
+        v = self.slope_thresh
+        if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+            raise ValueError(f"segment: slope_thresh must be >= 0, got {v!r}")
+        if self.count is not None and (isinstance(self.count, bool) or not isinstance(self.count, int)
+                                       or self.count < 1):
+            raise ValueError(f"segment: count must be a positive integer, got {self.count!r}")
 
     def to_dict(self) -> dict:
         return {"strategy": self.strategy, "length_m": self.length_m, "count": self.count,
                 "slope_thresh": self.slope_thresh, "max_length_m": self.max_length_m}
+
+    def segment(self, route: Route) -> "Segmentation":
+        """:func:`segment` of ``route`` with these parameters (``count`` only for "equal")."""
+        return segment(route, self.strategy, length_m=self.length_m,
+                       count=self.count if self.strategy == "equal" else None,
+                       slope_thresh=self.slope_thresh, max_length_m=self.max_length_m)
 
 
 @dataclass(frozen=True, eq=False)

@@ -48,7 +48,7 @@ import numpy as np
 
 from .env import EnvConfig
 from .physics import TrainParams
-from .training import REPO_DIR, RUNS_DIR, TrainConfig
+from .training import REPO_DIR, RUNS_DIR, TrainConfig, read_config_file
 
 STUDIES_DIR = RUNS_DIR / "studies"
 """Default root of the study folders (ignored by git): runs/studies/NAME/."""
@@ -184,7 +184,7 @@ def _is_num(v) -> bool:
 def knob_names() -> list[str]:
     """Every knob a study file may search."""
     top = [f.name for f in dataclasses.fields(TrainConfig) if f.name not in _NOT_KNOBS]
-    env = [f"env.{f.name}" for f in dataclasses.fields(EnvConfig)]
+    env = [f"env.{k}" for k in EnvConfig.file_keys()]
     return ["seed"] + top + env
 
 
@@ -199,7 +199,7 @@ def apply_knobs(config: TrainConfig, params: dict) -> TrainConfig:
     if "selection_masses" in top and isinstance(top["selection_masses"], list):
         top["selection_masses"] = tuple(top["selection_masses"])
     if env:
-        top["env"] = config.env.replace(**env)
+        top["env"] = EnvConfig.from_dict({**config.env.to_dict(), **env})
     return config.replace(**top) if top else config
 
 
@@ -207,7 +207,7 @@ def _field_default(knob: str, base: TrainConfig):
     if knob == "seed":
         return base.seed
     if knob.startswith("env."):
-        return getattr(base.env, knob[4:])
+        return base.env.to_dict()[knob[4:]]
     return getattr(base, knob)
 
 
@@ -290,7 +290,7 @@ def _merge_overrides(path: str, base_raw: dict, overrides, study_dir: Path) -> d
     if not isinstance(overrides, dict):
         raise StudyFileError(f"{path}: 'overrides' must be a table of TrainConfig keys")
     known = {f.name for f in dataclasses.fields(TrainConfig)}
-    sub = {"env": {f.name for f in dataclasses.fields(EnvConfig)},
+    sub = {"env": set(EnvConfig.file_keys()),
            "params": {f.name for f in dataclasses.fields(TrainParams)}}
     out = dict(base_raw)
     for key, value in overrides.items():
@@ -329,17 +329,12 @@ def load_study_file(path, *, name: str | None = None) -> StudySpec:
         raise StudyFileError(f"{src}: 'base' must name a training config (path relative to the study file)")
     base_path = Path(d["base"])
     base_path = base_path if base_path.is_absolute() else (path.parent / base_path).resolve()
+    if not base_path.is_file():
+        raise StudyFileError(f"{src}: base: {base_path} not found")
     try:
-        with open(base_path, "rb") as fh:
-            base_raw = tomllib.load(fh)
-    except FileNotFoundError:
-        raise StudyFileError(f"{src}: base: {base_path} not found") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise StudyFileError(f"{src}: base: {base_path} is invalid TOML: {exc}") from None
-    route = base_raw.get("route")
-    if isinstance(route, str) and route != "default":
-        p = Path(route)
-        base_raw["route"] = str(p if p.is_absolute() else (base_path.parent / p).resolve())
+        base_raw = read_config_file(base_path)          # the config's own base chain, routes resolved
+    except ValueError as exc:
+        raise StudyFileError(f"{src}: base: {exc}") from None
     base_raw.setdefault("name", base_path.stem)
     merged = _merge_overrides(src, base_raw, d.get("overrides", {}), path.parent)
     if "episodes" in d:
@@ -842,7 +837,7 @@ class Objective:
                 if state["n_eval"] % report_every:
                     return
                 if state["optimum"] is None:
-                    state["optimum"] = self.cache.get(cfg, eval_env.route, eval_env.nominal_boundaries_m,
+                    state["optimum"] = self.cache.get(cfg, eval_env.unwrapped.route, eval_env.unwrapped.nominal_boundaries_m,
                                                       cfg.params.mass_kg)["energy_kwh"]
                 g = (math.inf if row["eval_arrival_s"] > cfg.env.t_max_s
                      else gap_pct(row["eval_energy_kwh"], state["optimum"]))

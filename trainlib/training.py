@@ -47,8 +47,12 @@ import numpy as np
 import torch
 
 from . import optimal
-from .dqn import NStepAccumulator, QNetwork, ReplayBuffer, greedy_action, halflife_decay, learn_step, soft_update
-from .env import EnvConfig, TrainPowerEnv
+from tqdm.auto import tqdm
+
+from .dqn import (NStepAccumulator, QNetwork, ReplayBuffer, epsilon_greedy, greedy_action, halflife_decay, learn_step,
+                  soft_update, store_transition)
+from .env import EnvConfig, TrainPowerEnv, Trip, rollout
+from .wrappers import make_env
 from .physics import TrainParams, check_t_max, simulate_trip
 from .route import RawRoute, Route, SpeedZone, build_route
 
@@ -195,44 +199,41 @@ class TrainConfig:
     @classmethod
     def from_dict(cls, d: dict, source: str = "config") -> "TrainConfig":
         """Build from a (TOML or JSON) mapping; an unknown key raises ValueError naming source and key."""
+        check_config_keys(d, source)
         d = dict(d)
-        known = {f.name for f in dataclasses.fields(cls)}
-        for key in d:
-            if key not in known:
-                raise ValueError(f"{source}: unknown key {key!r} (known: {sorted(known)})")
         env = d.pop("env", {})
-        if not isinstance(env, dict):
-            raise ValueError(f"{source}: 'env' must be a table")
-        env_known = {f.name for f in dataclasses.fields(EnvConfig)}
-        for key in env:
-            if key not in env_known:
-                raise ValueError(f"{source}: unknown key 'env.{key}' (known: {sorted(env_known)})")
         params = d.pop("params", {})
-        if not isinstance(params, dict):
-            raise ValueError(f"{source}: 'params' must be a table")
-        p_known = {f.name for f in dataclasses.fields(TrainParams)}
-        for key in params:
-            if key not in p_known:
-                raise ValueError(f"{source}: unknown key 'params.{key}' (known: {sorted(p_known)})")
         if isinstance(d.get("selection_masses"), list):
             d["selection_masses"] = tuple(d["selection_masses"])
+        env = EnvConfig.from_dict(env, source)
         try:
-            return cls(env=EnvConfig(**env), params=TrainParams.from_dict(params), **d)
+            return cls(env=env, params=TrainParams.from_dict(params), **d)
         except (TypeError, ValueError) as exc:
             raise ValueError(f"{source}: {exc}") from exc
 
 
-def load_config(path) -> TrainConfig:
-    """Read a TOML experiment file (top-level TrainConfig keys, ``[env]``, ``[params]``, ``route``).
+def check_config_keys(d: dict, source: str, extra: tuple = ()) -> None:
+    """Refuse an unknown key of an experiment mapping (top level, ``[env]``, ``[params]``), naming source and key."""
+    known = {f.name for f in dataclasses.fields(TrainConfig)}
+    for key in d:
+        if key not in known and key not in extra:
+            raise ValueError(f"{source}: unknown key {key!r} (known: {sorted(known)})")
+    tables = {"env": EnvConfig.file_keys(), "params": [f.name for f in dataclasses.fields(TrainParams)]}
+    for table, names in tables.items():
+        sub = d.get(table, {})
+        if not isinstance(sub, dict):
+            raise ValueError(f"{source}: '{table}' must be a table")
+        for key in sub:
+            if key not in names:
+                raise ValueError(f"{source}: unknown key '{table}.{key}' (known: {sorted(names)})")
 
-    A relative route path is resolved against the TOML file's folder.
-    """
-    path = Path(path)
+
+def _read_toml(path: Path) -> dict:
     if path.is_dir():
         raise ValueError(f"{path}: is a folder; give an experiment TOML file (e.g. configs/final.toml)")
     try:
         with open(path, "rb") as fh:
-            d = tomllib.load(fh)
+            return tomllib.load(fh)
     except FileNotFoundError as exc:
         raise ValueError(f"{path}: config file not found") from exc
     except tomllib.TOMLDecodeError as exc:
@@ -241,11 +242,59 @@ def load_config(path) -> TrainConfig:
         raise ValueError(f"{path}: not a UTF-8 TOML file (byte {exc.start}: {exc.reason})") from None
     except OSError as exc:
         raise ValueError(f"{path}: cannot read the config ({exc.strerror or type(exc).__name__})") from None
+
+
+MERGED_TABLES = ("env", "params")
+"""Tables a file merges key by key into its base's; any other key (``route`` too) replaces the base's value."""
+
+
+def read_config_file(path, _chain: tuple = ()) -> dict:
+    """The mapping of an experiment file with its ``base`` chain applied (``name`` not set).
+
+    ``base = "final.toml"`` (relative to the file) makes the file state only what it changes:
+    its keys replace the base's, its ``[env]``/``[params]`` keys the base's keys of those tables.
+    Chains are allowed, cycles refused.  A relative ``route``/``route_srtm_dir`` is resolved
+    against the file that states it.  Every problem is a ``ValueError`` naming the file.
+    """
+    path = Path(path)
+    d = _read_toml(path)
+    check_config_keys(d, str(path), extra=("base",))
     for key in ("route", "route_srtm_dir"):
         value = d.get(key)
         if isinstance(value, str) and not (key == "route" and value == "default"):
             p = Path(value)
             d[key] = str(p if p.is_absolute() else (path.parent / p).resolve())
+    if "base" not in d:
+        return d
+    base = d.pop("base")
+    if not isinstance(base, str) or not base:
+        raise ValueError(f"{path}: base must name another experiment file (relative to this one), got {base!r}")
+    base_path = Path(base) if Path(base).is_absolute() else path.parent / base
+    chain = _chain + (path.resolve(),)
+    if base_path.resolve() in chain:
+        names = " -> ".join(p.name for p in chain + (base_path.resolve(),))
+        raise ValueError(f"{path}: base chain is a cycle ({names})")
+    try:
+        merged = read_config_file(base_path, chain)
+    except ValueError as exc:
+        raise ValueError(f"{path}: base {base!r}: {exc}") from None
+    merged.pop("name", None)                         # a name belongs to its file
+    for key, value in d.items():
+        if key in MERGED_TABLES and isinstance(value, dict) and isinstance(merged.get(key), dict):
+            merged[key] = {**merged[key], **value}
+        else:
+            merged[key] = value
+    return merged
+
+
+def load_config(path) -> TrainConfig:
+    """Read a TOML experiment file (top-level TrainConfig keys, ``[env]``, ``[params]``, ``route``, ``base``).
+
+    The file's ``base`` chain is applied (:func:`read_config_file`); the name defaults to the
+    file's stem.  A relative route path is resolved against the TOML file that states it.
+    """
+    path = Path(path)
+    d = read_config_file(path)
     d.setdefault("name", path.stem)
     return TrainConfig.from_dict(d, source=str(path))
 
@@ -390,30 +439,31 @@ def _config_diff(a: dict, b: dict, prefix: str = "") -> list[str]:
 
 
 # ---------------------------------------------------------------------------
-# evaluation and model selection
+# the helpers the loop calls: acting, storing, evaluation, checkpoints, model selection, timing
 # ---------------------------------------------------------------------------
 
-def run_greedy(policy: QNetwork, env: TrainPowerEnv, mass_kg: float | None = None) -> dict:
-    """One greedy episode at ``mass_kg`` (default nominal) on the nominal boundaries (thesis 2.5)."""
+def greedy_trip(policy: QNetwork, env, mass_kg: float | None = None) -> Trip:
+    """One greedy trip (:func:`trainlib.env.rollout`) at ``mass_kg`` (default nominal), no boundary noise (thesis 2.5)."""
     was_training = policy.training
     policy.eval()
-    obs, _ = env.reset(options={"mass_kg": env.params.mass_kg if mass_kg is None else mass_kg, "noise": False})
-    total, infos, actions = 0.0, [], []
-    done = False
-    while not done:
-        a = greedy_action(policy, obs)
-        obs, r, done, _, info = env.step(a)
-        total += r
-        infos.append(info)
-        actions.append(a)
-    policy.train(was_training)
-    last = infos[-1]
-    return {"reward": total, "energy_kwh": last["energy_j"] / 3.6e6, "arrival_s": last["time_s"],
-            "actions": actions, "levels_kw": [i["power_kw"] for i in infos],
-            "not_on_schedule": sum(i["not_on_schedule"] for i in infos),
-            "already_late": sum(i["already_late"] for i in infos),
-            "speed_violated": sum(i["speed_violated"] for i in infos),
-            "target_time_achieved": bool(last["target_time_achieved"]), "infos": infos}
+    try:
+        return rollout(env, lambda obs: greedy_action(policy, obs), mass_kg)
+    finally:
+        policy.train(was_training)
+
+
+def evaluate(policy: QNetwork, eval_env, cfg: TrainConfig) -> tuple[dict, Trip]:
+    """The greedy evaluation of an evaluation episode: its history fields and the nominal trip (thesis 2.5).
+
+    With ``selection_masses`` (beyond the thesis) also the mean reward over the nominal and those masses.
+    """
+    trip = greedy_trip(policy, eval_env)
+    fields = {"eval_reward": trip.reward, "eval_energy_kwh": trip.energy_kwh, "eval_arrival_s": trip.arrival_s}
+    if cfg.selection_masses:
+        m0 = cfg.params.mass_kg
+        rewards = [trip.reward] + [greedy_trip(policy, eval_env, m0 * f).reward for f in cfg.selection_masses]
+        fields["eval_reward_masses"] = float(np.mean(rewards))
+    return fields, trip
 
 
 def selection_scores(eval_rewards, window: int = 10) -> np.ndarray:
@@ -430,8 +480,68 @@ def selection_scores(eval_rewards, window: int = 10) -> np.ndarray:
     return r + (c[hi + 1] - c[lo]) / (hi - lo + 1)
 
 
+def select_model(history: list[dict], cfg: TrainConfig) -> tuple[list[dict], np.ndarray, int]:
+    """Eq. (32) over the evaluation rows of ``history`` (their ``selection_score`` is filled in).
+
+    Returns the evaluation rows, their scores and the index of the selected one.
+    """
+    eval_rows = [r for r in history if not math.isnan(r["eval_reward"])]
+    if not eval_rows:
+        raise ValueError(f"run {cfg.name}: {cfg.episodes} episodes give no evaluation (eval_every={cfg.eval_every})")
+    ranked = "eval_reward_masses" if cfg.selection_masses else "eval_reward"
+    scores = selection_scores([r[ranked] for r in eval_rows], cfg.selection_window)
+    for r, s in zip(eval_rows, scores):
+        r["selection_score"] = float(s)
+    return eval_rows, scores, int(np.argmax(scores))
+
+
 HISTORY_FIELDS = ("episode", "reward", "loss", "eps", "alpha", "steps", "energy_kwh", "arrival_s", "mass_kg",
                   "eval_reward", "eval_energy_kwh", "eval_arrival_s", "eval_reward_masses", "selection_score")
+
+
+def history_row(k: int, reward: float, losses: list, eps: float, alpha: float, n_steps: int, last_info: dict,
+                mass_kg: float) -> dict:
+    """One line of history.csv (the evaluation columns NaN until :func:`evaluate` and :func:`select_model`)."""
+    return {"episode": k, "reward": reward, "loss": float(np.mean(losses)) if losses else math.nan,
+            "eps": eps, "alpha": alpha, "steps": n_steps, "energy_kwh": last_info["energy_j"] / 3.6e6,
+            "arrival_s": last_info["time_s"], "mass_kg": mass_kg,
+            "eval_reward": math.nan, "eval_energy_kwh": math.nan, "eval_arrival_s": math.nan,
+            "eval_reward_masses": math.nan, "selection_score": math.nan}
+
+
+def schedules(cfg: TrainConfig, k: int) -> tuple[float, float]:
+    """eps_k (Eqs. 24-25) and alpha_k (Eqs. 30-31) of episode k, with the optional floors (0: the thesis)."""
+    eps = float(halflife_decay(k, cfg.eps_max, cfg.episodes, cfg.eps_halflives))
+    alpha = float(halflife_decay(k, cfg.lr_max, cfg.episodes, cfg.lr_halflives))
+    return max(eps, cfg.eps_min), max(alpha, cfg.lr_min)
+
+
+class Stopwatch:
+    """Timing probes of the loop (summary.json ``timing_s``): ``start()``, then ``lap(name)`` adds the time since."""
+
+    NAMES = ("physics_s", "learn_s", "act_s", "eval_s")
+
+    def __init__(self, totals: dict | None = None):
+        self.totals = dict(totals) if totals is not None else {k: 0.0 for k in self.NAMES}
+        self._t = time.perf_counter()
+
+    def start(self) -> None:
+        self._t = time.perf_counter()
+
+    def lap(self, name: str) -> None:
+        now = time.perf_counter()
+        self.totals[name] += now - self._t
+        self._t = now
+
+
+@dataclass(eq=False)
+class Learner:
+    """What the loop trains and a checkpoint saves: the networks, the optimiser, the replay buffer."""
+
+    policy: QNetwork
+    target: QNetwork
+    optimizer: torch.optim.Optimizer
+    buffer: ReplayBuffer
 
 
 def _rng_state_json(rng: np.random.Generator) -> str:
@@ -440,6 +550,53 @@ def _rng_state_json(rng: np.random.Generator) -> str:
 
 def _set_rng_state(rng: np.random.Generator, s: str) -> None:
     rng.bit_generator.state = json.loads(s)
+
+
+def _config_json(cfg: TrainConfig) -> str:
+    return json.dumps(cfg.to_dict(), sort_keys=True, default=float)
+
+
+def save_checkpoint(path: Path, cfg: TrainConfig, fingerprint: dict, learner: Learner, rng, env,
+                    history: list, snapshots: list, next_episode: int, clock: Stopwatch) -> None:
+    """``checkpoint.pt``: everything :func:`load_checkpoint` needs to continue bit-identically."""
+    atomic_torch_save({"config": _config_json(cfg),
+                       "policy": learner.policy.state_dict(), "target": learner.target.state_dict(),
+                       "optimizer": learner.optimizer.state_dict(), "buffer": learner.buffer.state_dict(),
+                       "numpy_rng": _rng_state_json(rng), "torch_rng": torch.get_rng_state(),
+                       "env_rng": _rng_state_json(env.np_random), "history": json.dumps(history),
+                       "snapshots": snapshots, "episode": next_episode, "timing": json.dumps(clock.totals),
+                       "route": json.dumps(fingerprint)}, path)
+
+
+def load_checkpoint(path: Path, cfg: TrainConfig, route: Route, fingerprint: dict, learner: Learner, rng,
+                    env) -> tuple[list, list, int, Stopwatch]:
+    """Restore a :func:`save_checkpoint` into ``learner``, ``rng`` and ``env``; refuse another config or route.
+
+    Returns the history, the evaluation snapshots, the next episode and the timing so far.
+    """
+    if not path.exists():
+        raise ValueError(f"{path}: no checkpoint to resume from")
+    try:
+        ck = torch.load(path, weights_only=True)
+    except Exception as exc:           # truncated or foreign file: torch raises several kinds
+        raise ValueError(f"{path}: unreadable checkpoint ({type(exc).__name__}); "
+                         f"pass --overwrite to start over") from None
+    now = _config_json(cfg)
+    if ck["config"] != now:
+        diff = _config_diff(json.loads(ck["config"]), json.loads(now))
+        raise ValueError(f"{path}: checkpoint was written by a different configuration "
+                         f"(differs in {', '.join(diff[:8])}{' ...' if len(diff) > 8 else ''})")
+    if "route" in ck and json.loads(ck["route"]).get("sha256") != fingerprint["sha256"]:
+        changed = route_changes(json.loads(ck["route"]), route)
+        raise ValueError(f"{path}: the route changed since the checkpoint ({'; '.join(changed)})")
+    learner.policy.load_state_dict(ck["policy"])
+    learner.target.load_state_dict(ck["target"])
+    learner.optimizer.load_state_dict(ck["optimizer"])
+    learner.buffer.load_state_dict(ck["buffer"])
+    _set_rng_state(rng, ck["numpy_rng"])
+    torch.set_rng_state(ck["torch_rng"])
+    _set_rng_state(env.np_random, ck["env_rng"])
+    return json.loads(ck["history"]), ck["snapshots"], int(ck["episode"]), Stopwatch(json.loads(ck["timing"]))
 
 
 # ---------------------------------------------------------------------------
@@ -486,18 +643,19 @@ def train(config: TrainConfig, out_dir=None, *, route: Route | None = None, boun
 
 def _train_locked(cfg: TrainConfig, out: Path, route: Route, boundaries_m, resume, stop_after, progress,
                   reference_dir, figures, on_eval) -> dict:
+    """The algorithm, top to bottom (module doc); every side task is a helper it calls."""
     torch.set_num_threads(cfg.torch_threads)
 
     # --- seeding: every random draw of the run comes from these three ---------------------------
     rng = np.random.default_rng(cfg.seed)                 # exploration and replay sampling
     torch.manual_seed(cfg.seed)                           # initial weights, dropout masks
-    env = TrainPowerEnv(route, cfg.env, cfg.params, boundaries_m=boundaries_m)   # reset(seed) below
-    eval_env = TrainPowerEnv(route, cfg.env, cfg.params, boundaries_m=env.nominal_boundaries_m)
+    env = make_env(route, cfg.env, cfg.params, boundaries_m=boundaries_m)   # mass, boundary noise: reset(seed) below
+    nominal_m = env.unwrapped.nominal_boundaries_m
+    eval_env = make_env(route, cfg.env, cfg.params, boundaries_m=nominal_m)
+    check_t_max(cfg.env.t_max_s, route, cfg.params, boundaries_m=nominal_m, what=f"run {cfg.name}: env.t_max_s")
 
-    check_t_max(cfg.env.t_max_s, route, cfg.params, boundaries_m=env.nominal_boundaries_m,
-                what=f"run {cfg.name}: env.t_max_s")
-    fingerprint = route_fingerprint(route)
-    n_obs, n_act = env.obs_dim, env.action_space.n
+    # --- agent: networks, optimiser, replay memory (thesis 2.4) --------------------------------------
+    n_obs, n_act = int(env.observation_space.shape[0]), int(env.action_space.n)
     policy = QNetwork(n_obs, n_act, cfg.hidden, cfg.dropout, dueling=cfg.dueling)
     target = QNetwork(n_obs, n_act, cfg.hidden, 0.0, dueling=cfg.dueling)
     target.load_state_dict(policy.state_dict())
@@ -505,50 +663,12 @@ def _train_locked(cfg: TrainConfig, out: Path, route: Route, boundaries_m, resum
     optimizer = torch.optim.Adam(policy.parameters(), lr=cfg.lr_max, fused=True)   # fused: ~15 % faster on CPU
     buffer = ReplayBuffer(cfg.buffer_size, n_obs, discounts=cfg.n_step > 1)
     nstep = NStepAccumulator(cfg.n_step, cfg.gamma) if cfg.n_step > 1 else None   # flushed at every episode end
-    history: list[dict] = []
-    snapshots: list[dict] = []          # policy weights at every evaluation
-    start = 0
-    timing = {"physics_s": 0.0, "learn_s": 0.0, "act_s": 0.0, "eval_s": 0.0}
-
+    learner = Learner(policy, target, optimizer, buffer)
+    fingerprint = route_fingerprint(route)
     ckpt_path = out / "checkpoint.pt"
+    history, snapshots, start, clock = [], [], 0, Stopwatch()   # snapshots: policy weights at every evaluation
     if resume:
-        if not ckpt_path.exists():
-            raise ValueError(f"{ckpt_path}: no checkpoint to resume from")
-        try:
-            ck = torch.load(ckpt_path, weights_only=True)
-        except Exception as exc:           # truncated or foreign file: torch raises several kinds
-            raise ValueError(f"{ckpt_path}: unreadable checkpoint ({type(exc).__name__}); "
-                             f"pass --overwrite to start over") from None
-        now = json.dumps(cfg.to_dict(), sort_keys=True, default=float)
-        if ck["config"] != now:
-            diff = _config_diff(json.loads(ck["config"]), json.loads(now))
-            raise ValueError(f"{ckpt_path}: checkpoint was written by a different configuration "
-                             f"(differs in {', '.join(diff[:8])}{' ...' if len(diff) > 8 else ''})")
-        if "route" in ck and json.loads(ck["route"]).get("sha256") != fingerprint["sha256"]:
-            changed = route_changes(json.loads(ck["route"]), route)
-            raise ValueError(f"{ckpt_path}: the route changed since the checkpoint ({'; '.join(changed)})")
-        policy.load_state_dict(ck["policy"])
-        target.load_state_dict(ck["target"])
-        optimizer.load_state_dict(ck["optimizer"])
-        buffer.load_state_dict(ck["buffer"])
-        _set_rng_state(rng, ck["numpy_rng"])
-        torch.set_rng_state(ck["torch_rng"])
-        _set_rng_state(env.np_random, ck["env_rng"])
-        history = json.loads(ck["history"])
-        snapshots = ck["snapshots"]
-        start = int(ck["episode"])
-        timing = json.loads(ck["timing"])
-
-    def checkpoint(next_episode: int) -> None:
-        atomic_torch_save({"config": json.dumps(cfg.to_dict(), sort_keys=True, default=float),
-                           "policy": policy.state_dict(), "target": target.state_dict(),
-                           "optimizer": optimizer.state_dict(), "buffer": buffer.state_dict(),
-                           "numpy_rng": _rng_state_json(rng), "torch_rng": torch.get_rng_state(),
-                           "env_rng": _rng_state_json(env.np_random), "history": json.dumps(history),
-                           "snapshots": snapshots, "episode": next_episode, "timing": json.dumps(timing),
-                           "route": json.dumps(fingerprint)}, ckpt_path)
-
-    from tqdm.auto import tqdm
+        history, snapshots, start, clock = load_checkpoint(ckpt_path, cfg, route, fingerprint, learner, rng, env)
 
     n_ep = cfg.episodes
     end = n_ep if stop_after is None else min(n_ep, int(stop_after))
@@ -556,88 +676,68 @@ def _train_locked(cfg: TrainConfig, out: Path, route: Route, boundaries_m, resum
     bar = tqdm(range(start, end), total=n_ep, initial=start, desc=cfg.name, unit="ep",
                disable=None if progress is None else not progress, mininterval=1.0)
     for k in bar:
-        eps = float(halflife_decay(k, cfg.eps_max, n_ep, cfg.eps_halflives))          # Eqs. (24)-(25)
-        alpha = float(halflife_decay(k, cfg.lr_max, n_ep, cfg.lr_halflives))          # Eqs. (30)-(31)
-        eps, alpha = max(eps, cfg.eps_min), max(alpha, cfg.lr_min)                    # optional floors (0: thesis)
+        eps, alpha = schedules(cfg, k)                                               # Eqs. (24)-(25), (30)-(31)
         for group in optimizer.param_groups:
             group["lr"] = alpha
         obs, info0 = env.reset(seed=cfg.seed if k == 0 else None)
         ep_reward, losses, done, n_steps = 0.0, [], False, 0
         while not done:
-            t0 = time.perf_counter()
-            if rng.random() < eps:
-                action = int(rng.integers(n_act))
-            else:
-                if cfg.dropout > 0:
-                    policy.eval()
-                action = greedy_action(policy, obs)
-                if cfg.dropout > 0:
-                    policy.train()
-            t1 = time.perf_counter()
+            clock.start()
+            action = epsilon_greedy(policy, obs, eps, rng, n_act, eval_mode=cfg.dropout > 0)
+            clock.lap("act_s")
             next_obs, reward, done, _, info = env.step(action)
-            t2 = time.perf_counter()
+            clock.lap("physics_s")
             r_stored = reward * cfg.reward_scale if cfg.reward_scale != 1.0 else reward
-            if nstep is None:
-                buffer.add(obs, action, r_stored, next_obs, done)
-            else:                                  # n-step return and its discount gamma^k (k <= n)
-                for tr in nstep.push(obs, action, r_stored, next_obs, done):
-                    buffer.add(tr[0], tr[1], tr[2], tr[3], tr[4], discount=tr[5])
-            if buffer.size >= cfg.batch_size:
+            store_transition(buffer, nstep, obs, action, r_stored, next_obs, done)
+            if buffer.size >= cfg.batch_size:                                        # Eqs. (26)-(29)
                 losses.append(learn_step(policy, target, optimizer, buffer.sample(rng, cfg.batch_size), cfg.gamma,
                                          double=cfg.double_dqn, grad_clip=cfg.grad_clip))
                 if cfg.target_update == "soft":
                     soft_update(target, policy, cfg.tau)                              # Eq. (23)
-            timing["act_s"] += t1 - t0
-            timing["physics_s"] += t2 - t1
-            timing["learn_s"] += time.perf_counter() - t2
+            clock.lap("learn_s")
             obs = next_obs
             ep_reward += reward
             n_steps += 1
         if cfg.target_update == "copy" and (k + 1) % cfg.target_every == 0:
             target.load_state_dict(policy.state_dict())
-        row = {"episode": k, "reward": ep_reward, "loss": float(np.mean(losses)) if losses else math.nan,
-               "eps": eps, "alpha": alpha, "steps": n_steps, "energy_kwh": info["energy_j"] / 3.6e6,
-               "arrival_s": info["time_s"], "mass_kg": info0["mass_kg"],
-               "eval_reward": math.nan, "eval_energy_kwh": math.nan, "eval_arrival_s": math.nan,
-               "eval_reward_masses": math.nan, "selection_score": math.nan}
+        row = history_row(k, ep_reward, losses, eps, alpha, n_steps, info, info0["mass_kg"])
         if (k + 1) % cfg.eval_every == 0:
-            t0 = time.perf_counter()
-            ev = run_greedy(policy, eval_env)
-            timing["eval_s"] += time.perf_counter() - t0
-            row.update(eval_reward=ev["reward"], eval_energy_kwh=ev["energy_kwh"], eval_arrival_s=ev["arrival_s"])
-            if cfg.selection_masses:                # beyond the thesis: rank by the mean over several masses
-                m0 = cfg.params.mass_kg
-                rs = [ev["reward"]] + [run_greedy(policy, eval_env, m0 * f)["reward"] for f in cfg.selection_masses]
-                row["eval_reward_masses"] = float(np.mean(rs))
+            clock.start()
+            fields, trip = evaluate(policy, eval_env, cfg)
+            clock.lap("eval_s")
+            row.update(fields)
             snapshots.append({kk: v.detach().clone() for kk, v in policy.state_dict().items()})
-            bar.set_postfix(eval_R=f"{ev['reward']:.3f}", E=f"{ev['energy_kwh']:.0f}kWh",
-                            t=f"{ev['arrival_s']:.0f}s", refresh=False)
+            bar.set_postfix(eval_R=f"{trip.reward:.3f}", E=f"{trip.energy_kwh:.0f}kWh",
+                            t=f"{trip.arrival_s:.0f}s", refresh=False)
             if on_eval is not None:
                 on_eval(k, row, policy, eval_env)
         history.append(row)
         if (k + 1) % cfg.checkpoint_every == 0 or k + 1 == end:
-            checkpoint(k + 1)
+            save_checkpoint(ckpt_path, cfg, fingerprint, learner, rng, env, history, snapshots, k + 1, clock)
     bar.close()
     wall = time.perf_counter() - t_wall
 
-    done_episodes = len(history)
-    if done_episodes < n_ep:                                  # interrupted on purpose (stop_after)
-        return {"status": "interrupted", "episodes_done": done_episodes, "run_dir": str(out)}
+    if len(history) < n_ep:                                  # interrupted on purpose (stop_after)
+        return {"status": "interrupted", "episodes_done": len(history), "run_dir": str(out)}
+    eval_rows, scores, best = select_model(history, cfg)                             # Eq. (32)
+    summary = write_run(out, cfg, route, env.unwrapped, eval_env, learner, history, snapshots, eval_rows, scores,
+                        best, fingerprint, timing=clock.totals, wall_s=wall, episodes_run=n_ep - start)
+    if figures:
+        write_run_figures(out, route, cfg, nominal_m, summary["eval"], reference_dir)
+    return summary
 
-    # --- model selection, thesis Eq. (32) -----------------------------------------------------------
-    eval_rows = [r for r in history if not math.isnan(r["eval_reward"])]
-    if not eval_rows:
-        raise ValueError(f"run {cfg.name}: {n_ep} episodes give no evaluation (eval_every={cfg.eval_every})")
-    ranked = "eval_reward_masses" if cfg.selection_masses else "eval_reward"
-    scores = selection_scores([r[ranked] for r in eval_rows], cfg.selection_window)
-    for r, s in zip(eval_rows, scores):
-        r["selection_score"] = float(s)
-    best = int(np.argmax(scores))
+
+def write_run(out: Path, cfg: TrainConfig, route: Route, env: TrainPowerEnv, eval_env, learner: Learner,
+              history: list, snapshots: list, eval_rows: list, scores, best: int, fingerprint: dict, *,
+              timing: dict, wall_s: float, episodes_run: int) -> dict:
+    """The finished run folder: model.pt (the selected snapshot), last_model.pt, config.json, boundaries.csv,
+    history.csv and, last, summary.json (with the sha256 of the files that belong together); returns the summary."""
+    policy = learner.policy
     selected = eval_rows[best]
     atomic_torch_save(snapshots[best], out / "model.pt")
     atomic_torch_save(policy.state_dict(), out / "last_model.pt")
     policy.load_state_dict(snapshots[best])
-    ev = run_greedy(policy, eval_env)
+    ev = greedy_trip(policy, eval_env).summary()
 
     atomic_write_text(out / "config.json", json.dumps(cfg.to_dict(), indent=2, default=float))
     bbuf = io.StringIO()
@@ -645,21 +745,20 @@ def _train_locked(cfg: TrainConfig, out: Path, route: Route, boundaries_m, resum
     atomic_write_text(out / "boundaries.csv", bbuf.getvalue())
     write_history(out / "history.csv", history)
     summary = {
-        "name": cfg.name, "status": "done", "episodes": n_ep, "seed": cfg.seed, "n_segments": env.n_segments,
-        "obs_dim": n_obs, "selected_episode": int(selected["episode"]),
+        "name": cfg.name, "status": "done", "episodes": cfg.episodes, "seed": cfg.seed,
+        "n_segments": env.n_segments, "obs_dim": int(eval_env.observation_space.shape[0]),
+        "selected_episode": int(selected["episode"]),
         "selected_eval_reward": float(selected["eval_reward"]), "selection_score": float(scores[best]),
-        "eval": {k: v for k, v in ev.items() if k != "infos"},
+        "eval": ev,
         "best_eval_reward": float(max(r["eval_reward"] for r in eval_rows)),
         "final_eval_reward": float(eval_rows[-1]["eval_reward"]),
-        "wall_s": round(wall, 2), "episodes_per_s": round((n_ep - start) / wall, 3) if wall > 0 else None,
+        "wall_s": round(wall_s, 2), "episodes_per_s": round(episodes_run / wall_s, 3) if wall_s > 0 else None,
         "timing_s": {k: round(v, 3) for k, v in timing.items()},
         "torch_threads": cfg.torch_threads,
         "route": fingerprint,
         "files_sha256": {n: _sha256_file(out / n) for n in ("model.pt", "config.json", "boundaries.csv")},
     }
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=2, default=float))
-    if figures:
-        write_run_figures(out, route, cfg, env.nominal_boundaries_m, ev, reference_dir)
     return summary
 
 
@@ -681,6 +780,7 @@ def read_history(path) -> dict[str, np.ndarray]:
 
 
 def write_run_figures(out: Path, route: Route, cfg: TrainConfig, boundaries_m, ev: dict, reference_dir=None) -> list[Path]:
+    from .plots import save
     from .plots.training import plot_learning_curves, plot_trip_profile
 
     ref = None
@@ -688,12 +788,12 @@ def write_run_figures(out: Path, route: Route, cfg: TrainConfig, boundaries_m, e
         ref = read_history(Path(reference_dir) / "history.csv")
     fig_dir = out / "figures"
     fig_dir.mkdir(exist_ok=True)
-    paths = [plot_learning_curves(read_history(out / "history.csv"), fig_dir / "loss_reward.png",
-                                  reference=ref, title=cfg.name)]
+    paths = [save(plot_learning_curves(read_history(out / "history.csv"), reference=ref, title=cfg.name),
+                  fig_dir / "loss_reward.png")]
     trip = simulate_trip(route, np.asarray(ev["levels_kw"]) * 1000.0, cfg.params, t_max_s=cfg.env.t_max_s,
                          boundaries_m=boundaries_m)
-    paths.append(plot_trip_profile(trip, fig_dir / "trip.png", boundaries_m=boundaries_m,
-                                   t_max_s=cfg.env.t_max_s, title=f"{cfg.name}: selected model", route=route))
+    paths.append(save(plot_trip_profile(trip, route=route, t_max_s=cfg.env.t_max_s,
+                                        title=f"{cfg.name}: selected model"), fig_dir / "trip.png"))
     return paths
 
 
@@ -711,8 +811,9 @@ class TrainedRun:
     boundaries_m: np.ndarray
     policy: QNetwork
 
-    def env(self) -> TrainPowerEnv:
-        return TrainPowerEnv(self.route, self.config.env, self.config.params, boundaries_m=self.boundaries_m)
+    def env(self):
+        """The run's configured env (:func:`trainlib.wrappers.make_env`) on the run's nominal boundaries."""
+        return make_env(self.route, self.config.env, self.config.params, boundaries_m=self.boundaries_m)
 
 
 def _read_json(path: Path, what: str):
@@ -763,8 +864,9 @@ def load_run(run_dir, route: Route | None = None) -> TrainedRun:
     if n_seg is not None and b.size - 1 != n_seg:
         raise ValueError(f"{run_dir / 'boundaries.csv'}: holds {b.size - 1} segments, the model was trained on "
                          f"{n_seg}")
-    env = TrainPowerEnv(route, cfg.env, cfg.params, boundaries_m=b)
-    policy = QNetwork(env.obs_dim, env.action_space.n, cfg.hidden, cfg.dropout, dueling=cfg.dueling)
+    env = make_env(route, cfg.env, cfg.params, boundaries_m=b)
+    n_obs = int(env.observation_space.shape[0])
+    policy = QNetwork(n_obs, env.action_space.n, cfg.hidden, cfg.dropout, dueling=cfg.dueling)
     try:
         state = torch.load(run_dir / "model.pt", weights_only=True)
     except Exception as exc:          # empty, truncated or foreign file: torch raises EOFError, RuntimeError, ...
@@ -773,36 +875,32 @@ def load_run(run_dir, route: Route | None = None) -> TrainedRun:
     try:
         policy.load_state_dict(state)
     except (RuntimeError, TypeError, AttributeError) as exc:
-        raise ValueError(f"{run_dir / 'model.pt'}: does not fit the run's network ({env.obs_dim} inputs, "
+        raise ValueError(f"{run_dir / 'model.pt'}: does not fit the run's network ({n_obs} inputs, "
                          f"{env.action_space.n} actions, {cfg.hidden} hidden): "
                          f"{' '.join(str(exc).split())[:160]}") from None
     policy.eval()
-    return TrainedRun(run_dir, cfg, route, env.nominal_boundaries_m, policy)
+    return TrainedRun(run_dir, cfg, route, env.unwrapped.nominal_boundaries_m, policy)
 
 
 def evaluate_run(run: TrainedRun, mass_kg: float | None = None) -> dict:
     """Greedy trip of the selected model at ``mass_kg`` (default nominal): reward, energy, arrival, flags."""
-    ev = run_greedy(run.policy, run.env(), mass_kg)
-    t_max = run.config.env.t_max_s
-    out = {k: v for k, v in ev.items() if k != "infos"}
-    out.update(mass_kg=run.config.params.mass_kg if mass_kg is None else float(mass_kg), t_max_s=t_max,
-               in_window=bool(run.config.env.early_fraction * t_max <= ev["arrival_s"] <= t_max),
-               punishments=int(ev["not_on_schedule"] + ev["already_late"] + ev["speed_violated"]))
-    return out
+    trip = greedy_trip(run.policy, run.env(), mass_kg)
+    return {**trip.summary(), "mass_kg": run.config.params.mass_kg if mass_kg is None else float(mass_kg),
+            "t_max_s": run.config.env.t_max_s, "in_window": trip.in_window, "punishments": trip.punishments}
 
 
 def recommend(run: TrainedRun, mass_kg: float | None = None, with_optimum: bool = True) -> dict:
     """The driver's advice: one row per segment plus arrival and energy, beside the exact optimum."""
-    ev = run_greedy(run.policy, run.env(), mass_kg)
+    trip = greedy_trip(run.policy, run.env(), mass_kg)
     b = run.boundaries_m
     rows = []
-    for i, info in enumerate(ev["infos"]):
+    for i, info in enumerate(trip.infos):
         rows.append({"segment": i, "start_km": b[i] / 1000.0, "end_km": b[i + 1] / 1000.0,
                      "power_kw": info["power_kw"], "speed_end_kmh": info["speed_mps"] * 3.6,
                      "time_end_s": info["time_s"], "energy_end_kwh": info["energy_j"] / 3.6e6})
     out = {"mass_kg": run.config.params.mass_kg if mass_kg is None else float(mass_kg),
-           "arrival_s": ev["arrival_s"], "energy_kwh": ev["energy_kwh"], "reward": ev["reward"],
-           "punishments": int(ev["not_on_schedule"] + ev["already_late"] + ev["speed_violated"]),
+           "arrival_s": trip.arrival_s, "energy_kwh": trip.energy_kwh, "reward": trip.reward,
+           "punishments": trip.punishments,
            "rows": rows, "optimum": None}
     if with_optimum:
         res = optimal.solve(run.route, b, params=run.config.params, t_max_s=run.config.env.t_max_s,
@@ -811,7 +909,7 @@ def recommend(run: TrainedRun, mass_kg: float | None = None, with_optimum: bool 
         for r, lv in zip(rows, levels):
             r["optimal_power_kw"] = float(lv)
         out["optimum"] = {"energy_kwh": float(res.energy_kwh), "arrival_s": float(res.arrival_s),
-                          "gap_pct": 100.0 * (ev["energy_kwh"] / float(res.energy_kwh) - 1.0)}
+                          "gap_pct": 100.0 * (trip.energy_kwh / float(res.energy_kwh) - 1.0)}
     return out
 
 
