@@ -25,7 +25,7 @@ import time
 
 import numpy as np
 
-from .physics import KMH, TrainParams, simulate_steps_final, simulate_trip
+from .physics import KMH, TrainParams, simulate, simulate_trip
 
 
 def _summary(power_kw, arrival_s, energy_j, t_max_s, v_min=None) -> dict:
@@ -46,8 +46,7 @@ def _constant_batch(route, power_w, params: TrainParams, v0_mps, mass_kg, chunk:
     res = [np.empty(p.size) for _ in range(3)]
     for s in range(0, p.size, chunk):
         pw = np.repeat(p[s:s + chunk, None], steps.n_steps, axis=1)
-        f = simulate_steps_final(v0, pw, steps.ds_m, steps.dh_m, vmax, m, params.mu, params.cd,
-                                 params.area_m2, params.v_floor_mps, params.g_mps2, params.rho_kgm3)
+        f = simulate(v0, pw, steps.ds_m, steps.dh_m, vmax, params, mass_kg=m, final=True)
         for r, a in zip(res, (f.t_s, f.energy_j, f.v_min_mps)):
             r[s:s + chunk] = a
     return res
@@ -137,9 +136,8 @@ def punctual_heuristic(route, boundaries_m, params: TrainParams | None = None, t
         seg_len = steps.boundaries_m[i + 1] - x
         v_exp = params.max_speed_mps if t >= t_max_s else (L - x) / (t_max_s - t)
         v_exp = float(np.clip(v_exp, v_min_mps, params.max_speed_mps))
-        f = simulate_steps_final(np.full(levels_w.size, v), np.repeat(levels_w[:, None], sl.stop - sl.start, 1),
-                                 steps.ds_m[sl], steps.dh_m[sl], vmax[sl], m, params.mu, params.cd,
-                                 params.area_m2, params.v_floor_mps, params.g_mps2, params.rho_kgm3)
+        f = simulate(np.full(levels_w.size, v), np.repeat(levels_w[:, None], sl.stop - sl.start, 1),
+                     steps.ds_m[sl], steps.dh_m[sl], vmax[sl], params, mass_kg=m, final=True)
         keep = np.flatnonzero(f.t_s <= seg_len / v_exp)
         k = int(keep[0]) if keep.size else levels_w.size - 1
         raised = False
@@ -147,9 +145,8 @@ def punctual_heuristic(route, boundaries_m, params: TrainParams | None = None, t
             rest = slice(sl.stop, steps.n_steps)
             if rest.stop > rest.start:                # full power from each level's end state to the end
                 n_rest = rest.stop - rest.start
-                full = simulate_steps_final(np.asarray(f.v_mps, float), np.full((levels_w.size, n_rest), levels_w[-1]),
-                                            steps.ds_m[rest], steps.dh_m[rest], vmax[rest], m, params.mu, params.cd,
-                                            params.area_m2, params.v_floor_mps, params.g_mps2, params.rho_kgm3)
+                full = simulate(np.asarray(f.v_mps, float), np.full((levels_w.size, n_rest), levels_w[-1]),
+                                steps.ds_m[rest], steps.dh_m[rest], vmax[rest], params, mass_kg=m, final=True)
                 t_end = t + f.t_s + full.t_s
             else:
                 t_end = t + f.t_s

@@ -50,7 +50,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .physics import TrainParams, simulate_steps, simulate_steps_final
+from .physics import TrainParams, simulate
 
 REQUIRED_COLUMNS = ("distance_m", "speed_mps", "power_kw", "braking")
 """Columns a recording must have."""
@@ -339,7 +339,7 @@ def reset_end_speeds(route, recording: Recording, mu, cd, params: TrainParams | 
     ``mu``, ``cd``: scalars or (P,) pairs.  ``segments``: indices of the segments
     to simulate (default: all non-braking ones).  Returns the simulated end speed
     (P, S) in m/s.  All pairs x segments advance in lock-step through
-    :func:`trainlib.physics.simulate_steps_final` (padded with zero-length steps).
+    :func:`trainlib.physics.simulate` (``final=True``; padded with zero-length steps).
     """
     params = params or TrainParams()
     mu, cd = _pairs(mu, cd)
@@ -368,11 +368,10 @@ def reset_end_speeds(route, recording: Recording, mu, cd, params: TrainParams | 
             for a in range(0, n_pairs, per_chunk):
                 b = min(n_pairs, a + per_chunk)
                 c = b - a
-                fin = simulate_steps_final(
+                fin = simulate(
                     np.tile(v0, c), np.broadcast_to(np.tile(p, c)[:, None], (c * ns, k_max)),
-                    np.tile(ds, (c, 1)), np.tile(dh, (c, 1)), np.tile(vmax, (c, 1)),
-                    params.mass_kg, np.repeat(mu[a:b], ns), np.repeat(cd[a:b], ns), params.area_m2,
-                    params.v_floor_mps, params.g_mps2, params.rho_kgm3)
+                    np.tile(ds, (c, 1)), np.tile(dh, (c, 1)), np.tile(vmax, (c, 1)), params,
+                    mu=np.repeat(mu[a:b], ns), cd=np.repeat(cd[a:b], ns), final=True)
                 out[a:b, cols] = fin.v_mps.reshape(c, ns)
                 bar.update(c * ns)
     return out
@@ -393,7 +392,7 @@ def accumulated_speeds(route, recording: Recording, mu, cd, params: TrainParams 
     The simulation carries its own speed along each chain of non-braking segments
     and restarts from the recorded speed after a braking segment (and at point 0),
     so at those points the returned speed equals the recorded start speed.
-    All P pairs advance together through :func:`trainlib.physics.simulate_steps`.
+    All P pairs advance together through :func:`trainlib.physics.simulate`.
     """
     params = params or TrainParams()
     mu, cd = _pairs(mu, cd)
@@ -414,9 +413,7 @@ def accumulated_speeds(route, recording: Recording, mu, cd, params: TrainParams 
                 sl = slice(k0 + lo, k0 + hi)
                 # power passed with one row per pair: the batch size is then explicit in every input
                 power = np.broadcast_to(rs.step_power_w[sl], (n_pairs, hi - lo))
-                res = simulate_steps(v, power, st.ds_m[sl], st.dh_m[sl], rs.vmax_mps[sl],
-                                     params.mass_kg, mu, cd, params.area_m2, params.v_floor_mps,
-                                     params.g_mps2, params.rho_kgm3)
+                res = simulate(v, power, st.ds_m[sl], st.dh_m[sl], rs.vmax_mps[sl], params, mu=mu, cd=cd)
                 here = (rel > lo) & (rel <= hi)
                 out[:, a + 1 + np.flatnonzero(here)] = res.v_mps[:, rel[here] - lo]
                 v = np.ascontiguousarray(res.v_mps[:, -1])
@@ -573,11 +570,11 @@ def warm_up_kernels() -> float:
     global _WARM
     t0 = time.perf_counter()
     if not _WARM:
+        params = TrainParams()
         for b in (1, 8):      # the serial and the parallel kernels, full and final
-            args = (np.full(b, 10.0), np.full((b, 2), 4e5), np.full(2, 50.0), np.zeros(2), np.full(2, 25.0),
-                    1.75e6, np.full(b, 0.003), np.full(b, 0.8), 12.5)
-            simulate_steps(*args)
-            simulate_steps_final(*args)
+            args = (np.full(b, 10.0), np.full((b, 2), 4e5), np.full(2, 50.0), np.zeros(2), np.full(2, 25.0), params)
+            simulate(*args, mu=np.full(b, 0.003), cd=np.full(b, 0.8))
+            simulate(*args, mu=np.full(b, 0.003), cd=np.full(b, 0.8), final=True)
         _WARM = True
     return time.perf_counter() - t0
 

@@ -63,7 +63,7 @@ from dataclasses import dataclass, field
 import numba
 import numpy as np
 
-from .physics import TrainParams, Trip, simulate_steps_final, simulate_trip
+from .physics import TrainParams, Trip, simulate, simulate_trip
 
 
 @dataclass(frozen=True)
@@ -227,10 +227,8 @@ class Problem:
         else:
             vv, pw = v, self.levels_w[np.asarray(level_idx)]
         k = sl.stop - sl.start
-        p = self.params
-        f = simulate_steps_final(vv, np.repeat(pw[:, None], k, axis=1), self.steps.ds_m[sl], self.steps.dh_m[sl],
-                                 self.vmax[sl], self.mass, p.mu, p.cd, p.area_m2, p.v_floor_mps,
-                                 p.g_mps2, p.rho_kgm3)
+        f = simulate(vv, np.repeat(pw[:, None], k, axis=1), self.steps.ds_m[sl], self.steps.dh_m[sl],
+                     self.vmax[sl], self.params, mass_kg=self.mass, final=True)
         self.n_simulated += vv.size * k
         out = (f.v_mps, f.t_s, f.energy_j, f.v_min_mps)
         if level_idx is None:
@@ -318,10 +316,9 @@ class Problem:
         """Exact full trips of many schedules (B, n) of level indices in one batch: FinalState (B,)."""
         lv = np.atleast_2d(np.asarray(levels_idx))
         pw = self.levels_w[lv][:, self.steps.segment_index]
-        p = self.params
         self.n_simulated += pw.size
-        return simulate_steps_final(self.v0, pw, self.steps.ds_m, self.steps.dh_m, self.vmax, self.mass,
-                                    p.mu, p.cd, p.area_m2, p.v_floor_mps, p.g_mps2, p.rho_kgm3)
+        return simulate(self.v0, pw, self.steps.ds_m, self.steps.dh_m, self.vmax, self.params, mass_kg=self.mass,
+                        final=True)
 
     def simulate(self, levels_idx) -> Trip:
         """Full re-simulation of one schedule of level indices (n,)."""
@@ -582,8 +579,7 @@ def brute_force(route, boundaries_m, params: TrainParams | None = None, t_max_s:
         codes = np.arange(s, min(total, s + chunk))
         idx = (codes[:, None] // (L ** np.arange(n)[::-1])[None, :]) % L     # (B, n) level indices
         pw = params.power_levels_w[idx][:, steps.segment_index]
-        f = simulate_steps_final(v0, pw, steps.ds_m, steps.dh_m, vmax, m, params.mu, params.cd, params.area_m2,
-                                 params.v_floor_mps, params.g_mps2, params.rho_kgm3)
+        f = simulate(v0, pw, steps.ds_m, steps.dh_m, vmax, params, mass_kg=m, final=True)
         ok = f.t_s <= t_max_s
         if t_min_s is not None:
             ok &= f.t_s >= t_min_s

@@ -29,6 +29,13 @@ Three implementations share this definition:
 * :mod:`trainlib.reference` - a scipy root solve per step, the thesis's way.
 
 Tests check that all three agree to 1e-6 m/s.
+
+Calling the physics: :func:`simulate` ``(v0, power_w, ds_m, dh_m, vmax_mps, params, *, mass_kg, mu,
+cd, final)`` takes the train as one :class:`TrainParams` (``mass_kg``, ``mu``, ``cd`` may replace its
+own, per trip); :func:`simulate_trip` and :func:`simulate_batch` run whole routes.  The explicit
+array form :func:`simulate_steps` / :func:`simulate_steps_final` (every constant a positional
+argument, in the order of :meth:`TrainParams.step_args`) stays for the kernel tests and the
+scipy reference.
 """
 from __future__ import annotations
 
@@ -103,6 +110,15 @@ class TrainParams:
     @property
     def max_speed_mps(self) -> float:
         return self.max_speed_kmh * KMH
+
+    def step_args(self, mass_kg=None, mu=None, cd=None) -> tuple:
+        """``(mass_kg, mu, cd, area_m2, v_floor_mps, g, rho)``: the train's constants in the order the step
+        solvers take them (:func:`simulate_steps`, :func:`trainlib.reference.simulate_steps_ref`).
+
+        ``mass_kg``, ``mu`` and ``cd`` replace the train's own (scalars or (B,) arrays: one per trip).
+        """
+        return (self.mass_kg if mass_kg is None else mass_kg, self.mu if mu is None else mu,
+                self.cd if cd is None else cd, self.area_m2, self.v_floor_mps, self.g_mps2, self.rho_kgm3)
 
     def replace(self, **changes) -> "TrainParams":
         return dataclasses.replace(self, **changes)
@@ -672,6 +688,22 @@ def simulate_steps_final(v0_mps, power_w, ds_m, dh_m, vmax_mps, mass_kg, mu, cd,
     return FinalState(*out)
 
 
+def simulate(v0_mps, power_w, ds_m, dh_m, vmax_mps, params: TrainParams, *, mass_kg=None, mu=None, cd=None,
+             final: bool = False) -> StepResult | FinalState:
+    """Advance a batch of trips of the train ``params`` through K steps (the compiled kernels, Eqs. 10-17).
+
+    The one entry of the science modules: ``v0_mps`` is a scalar or (B,); ``power_w`` (K,) or (B, K);
+    ``ds_m``, ``dh_m`` and ``vmax_mps`` (K,) shared by all trips or (B, K) (e.g. a segment's slice of
+    ``route.steps(...)`` and the limits capped at ``params.max_speed_mps``).  ``mass_kg``, ``mu`` and
+    ``cd`` replace the train's own, as scalars or one per trip (B,) (a mass study, a calibration grid).
+    Returns the trajectories (:class:`StepResult`), or with ``final`` only the end state
+    (:class:`FinalState`, less memory).  :func:`simulate_steps` / :func:`simulate_steps_final` are the
+    same kernels with every constant passed explicitly (what the tests compare with the scipy reference).
+    """
+    run = simulate_steps_final if final else simulate_steps
+    return run(v0_mps, power_w, ds_m, dh_m, vmax_mps, *params.step_args(mass_kg, mu, cd))
+
+
 def balancing_speed_flat_mps(power_w, mass_kg, mu, cd, area_m2, g=G_MPS2, rho=RHO_AIR_KGM3):
     """Steady speed on level track: ``P = (mu m g + rho C_d A v^2 / 2) v`` (analytic, Cardano).
 
@@ -771,9 +803,7 @@ def simulate_trip(route, schedule_w, params: TrainParams | None = None, v0_mps: 
         raise ValueError("simulate_trip takes one schedule; use simulate_batch for many")
     v0 = params.v_floor_mps if v0_mps is None else float(v0_mps)
     vmax = np.minimum(steps.vmax_mps, params.max_speed_mps)
-    res = simulate_steps(v0, power, steps.ds_m, steps.dh_m, vmax,
-                         params.mass_kg if mass_kg is None else mass_kg, params.mu, params.cd,
-                         params.area_m2, params.v_floor_mps, params.g_mps2, params.rho_kgm3)
+    res = simulate(v0, power, steps.ds_m, steps.dh_m, vmax, params, mass_kg=mass_kg)
     return Trip(x_m=steps.x_m, v_mps=res.v_mps[0], t_s=res.t_s[0], energy_j=res.energy_j[0],
                 power_w=power, speed_limit_mps=vmax, elevation_m=steps.elevation_m,
                 t_max_s=t_max_s, start_speed_mps=v0)
@@ -790,9 +820,7 @@ def simulate_batch(route, schedules_w, params: TrainParams | None = None, v0_mps
     power = np.atleast_2d(step_power_w(steps, schedules_w))
     v0 = params.v_floor_mps if v0_mps is None else v0_mps
     vmax = np.minimum(steps.vmax_mps, params.max_speed_mps)
-    return simulate_steps(v0, power, steps.ds_m, steps.dh_m, vmax,
-                          params.mass_kg if mass_kg is None else mass_kg, params.mu, params.cd,
-                          params.area_m2, params.v_floor_mps, params.g_mps2, params.rho_kgm3)
+    return simulate(v0, power, steps.ds_m, steps.dh_m, vmax, params, mass_kg=mass_kg)
 
 
 def check_t_max(t_max_s: float, route=None, params: TrainParams | None = None, mass_kg: float | None = None,

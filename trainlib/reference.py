@@ -125,8 +125,7 @@ def simulate_trip_ref(route, power_w, params: TrainParams | None = None, v0_mps:
         raise ValueError("simulate_trip_ref takes one schedule (a scalar or a 1-D array)")
     v0 = params.v_floor_mps if v0_mps is None else float(v0_mps)
     vmax = np.minimum(steps.vmax_mps, params.max_speed_mps)
-    res = simulate_steps_ref(v0, power, steps.ds_m, steps.dh_m, vmax, params.mass_kg, params.mu,
-                             params.cd, params.area_m2, params.v_floor_mps, params.g_mps2, params.rho_kgm3)
+    res = simulate_steps_ref(v0, power, steps.ds_m, steps.dh_m, vmax, *params.step_args())
     return Trip(x_m=steps.x_m, v_mps=res.v_mps[0], t_s=res.t_s[0], energy_j=res.energy_j[0],
                 power_w=power, speed_limit_mps=vmax, elevation_m=steps.elevation_m,
                 t_max_s=t_max_s, start_speed_mps=v0, meta={"solver": "scipy.optimize.brentq"})

@@ -40,7 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from trainlib.calibration import Recording, recording_steps
-from trainlib.physics import KMH, TrainParams, simulate_steps_final
+from trainlib.physics import KMH, TrainParams, simulate
 from trainlib.route import default_route
 
 HERE = Path(__file__).resolve().parent
@@ -180,9 +180,8 @@ def synthesize_recording(route, mu: float, cd: float, *, seed: int = 0, noise_mp
             p_kw = float(levels[notch])
             hold_left -= 1
         sl = slice(int(rs.point_edge[i]), int(rs.point_edge[i + 1]))
-        fin = simulate_steps_final(v, p_kw * 1000.0, st.ds_m[sl], st.dh_m[sl], rs.vmax_mps[sl], params.mass_kg,
-                                   mu + a_brake / params.g_mps2, cd, params.area_m2, params.v_floor_mps,
-                                   params.g_mps2, params.rho_kgm3)
+        fin = simulate(v, p_kw * 1000.0, st.ds_m[sl], st.dh_m[sl], rs.vmax_mps[sl], params,
+                       mu=mu + a_brake / params.g_mps2, cd=cd, final=True)
         v_prev, v = v, float(fin.v_mps[0])
         v_true[i + 1] = v
         power_kw[i] = p_kw
