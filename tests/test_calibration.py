@@ -23,7 +23,8 @@ import pytest
 
 from trainlib import calibration as C
 from trainlib.physics import TrainParams, exit_speed
-from trainlib.route import RawRoute, SpeedZone, build_route, default_route
+from trainlib.readers import default_route
+from trainlib.route import RawRoute, SpeedZone, build_route
 
 ROOT = Path(__file__).resolve().parents[1]
 RECORDING = ROOT / "data" / "kybartai_paneriai" / "recorded_trip.csv"
@@ -361,18 +362,52 @@ def test_cli_bad_recording_exits_2(tmp_path, capsys):
     assert "row 1: power_kw" in capsys.readouterr().err
 
 
-def test_figures(tmp_path, default):
-    import matplotlib.image as mpimg
+def test_error_surface_figure_shows_both_surfaces_and_marks_their_optima(default):
+    import matplotlib.pyplot as plt
 
-    from trainlib.plots.calibration import write_figures
+    from trainlib.plots.calibration import THESIS_PUBLISHED, plot_error_surface
 
     r, rec, res = default
-    paths = write_figures(r, rec, res, out_dir=tmp_path)
-    assert [p.name for p in paths] == ["calibration_surface.png", "calibration_reset.png",
-                                       "calibration_accumulated.png"]
-    for p in paths:
-        img = mpimg.imread(p)
-        assert img.shape[0] > 300 and img.shape[1] > 600
+    fig = plot_error_surface(res)
+    ax_r, ax_a = fig.axes[0], fig.axes[1]                 # the colour bars come after the three panels
+    for ax, surf in ((ax_r, res.surface_reset_mps), (ax_a, res.surface_accumulated_mps)):
+        mesh = ax.collections[0]
+        np.testing.assert_allclose(np.asarray(mesh.get_array()).reshape(surf.shape), surf)
+        i, j = np.unravel_index(np.argmin(surf), surf.shape)
+        star = next(ln for ln in ax.lines if ln.get_label().startswith("grid optimum"))
+        assert star.get_xydata()[0] == pytest.approx([res.cd_grid[j], res.mu_grid[i] * 1e3])
+        thesis = next(ln for ln in ax.lines if ln.get_label().startswith("thesis published"))
+        assert thesis.get_xydata()[0] == pytest.approx([THESIS_PUBLISHED[1], THESIS_PUBLISHED[0] * 1e3])
+    assert res.surface_reset_mps.min() == pytest.approx(res.rmse_reset_mps)
+    plt.close(fig)
+
+
+@pytest.mark.parametrize("mode", ["reset", "accumulated"])
+def test_speed_comparison_figure_draws_the_given_speeds_and_shades_braking_segments(default, mode):
+    import matplotlib.pyplot as plt
+
+    from trainlib.plots.calibration import plot_speed_comparison
+
+    r, rec, res = default
+    if mode == "reset":
+        v = C.reset_end_speeds(r, rec, res.mu, res.cd, res.params, segments=np.arange(rec.n_segments))[0]
+    else:
+        v = C.accumulated_speeds(r, rec, res.mu, res.cd, res.params)[0][1:]
+    fig = plot_speed_comparison(r, rec, v, res.mu, res.cd, mode, res.params)
+    ax, axr = fig.axes
+    recorded, simulated = ax.lines[0], ax.lines[1]
+    np.testing.assert_allclose(recorded.get_xydata(), np.column_stack([rec.distance_m / 1000, rec.speed_mps]))
+    np.testing.assert_allclose(simulated.get_xydata(), np.column_stack([rec.distance_m[1:] / 1000, v]))
+    scored = rec.scored_segments
+    np.testing.assert_allclose(axr.lines[0].get_ydata(), (rec.speed_mps[1:] - v)[scored])
+    assert len(ax.patches) == int((~scored).sum()) > 0                      # one shaded span per braking segment
+    err = float(np.sqrt(np.mean((rec.speed_mps[1:][scored] - v[scored]) ** 2)))
+    assert f"error {err:.3f} m/s over {int(scored.sum())} segments" in ax.get_title()
+    if mode == "reset":
+        assert err == pytest.approx(res.rmse_reset_mps, rel=1e-9)
+    plt.close(fig)
+    with pytest.raises(ValueError, match="one speed per segment"):
+        plot_speed_comparison(r, rec, v[:-1], res.mu, res.cd, mode, res.params)
 
 
 def test_standard_errors_match_monte_carlo(route):

@@ -25,8 +25,9 @@ import torch
 
 from . import baselines, calibration, general_training, main_job, optimal, segmentation, study, training
 from .physics import TrainParams, check_t_max, simulate_trip
-from .plots import FIGURES_DIR
-from .route import DEFAULT_STEP_M, default_route, load_route
+from .plots import FIGURES_DIR, save
+from .readers import default_route, load_route
+from .route import DEFAULT_STEP_M
 
 
 # ---------------------------------------------------------------------------
@@ -179,13 +180,10 @@ def cmd_simulate(args) -> int:
     params = TrainParams() if args.mass_kg is None else TrainParams(mass_kg=args.mass_kg)
     trip = simulate_trip(r, args.power_kw * 1000.0, params, v0_mps=args.v0, t_max_s=args.t_max)
     if args.plot:
-        import matplotlib.pyplot as plt
-
         from .plots.trip import plot_trip
 
-        fig = plot_trip(trip, route=r, path=args.plot, t_max_s=args.t_max,
-                        title=f"{r.name}: constant {args.power_kw:g} kW (thesis Fig. 14)")
-        plt.close(fig)
+        save(plot_trip(trip, route=r, t_max_s=args.t_max, title=f"{r.name}: constant {args.power_kw:g} kW (thesis Fig. 14)"),
+             args.plot)
     out = {"arrival_s": round(trip.arrival_s, 3), "late_s": round(trip.late_s, 3),
            "energy_kwh": round(trip.energy_kwh, 4), "start_speed_mps": trip.start_speed_mps,
            "power_kw": args.power_kw, "t_max_s": args.t_max, "route": r.name, "length_m": r.length_m,
@@ -252,9 +250,17 @@ def _cmd_calibrate(args) -> int:
     if args.save:
         out["saved"] = str(res.save(args.save))
     if args.figures:
-        from .plots.calibration import write_figures
+        from .plots.calibration import plot_error_surface, plot_speed_comparison
 
-        out["figures"] = [str(p) for p in write_figures(route, rec, res)]
+        # the speed figures at the reset-mode optimum, as the thesis's Figs. 15-16 use its optimum
+        every = np.arange(rec.n_segments)
+        v_reset = calibration.reset_end_speeds(route, rec, res.mu, res.cd, res.params, segments=every)[0]
+        v_acc = calibration.accumulated_speeds(route, rec, res.mu, res.cd, res.params)[0][1:]
+        out["figures"] = [str(save(plot_error_surface(res), FIGURES_DIR / "calibration_surface.png")),
+                          str(save(plot_speed_comparison(route, rec, v_reset, res.mu, res.cd, "reset", res.params),
+                                   FIGURES_DIR / "calibration_reset.png")),
+                          str(save(plot_speed_comparison(route, rec, v_acc, res.mu, res.cd, "accumulated", res.params),
+                                   FIGURES_DIR / "calibration_accumulated.png"))]
     if args.json:
         print_json(out)
     else:
@@ -322,7 +328,7 @@ def _cmd_segment(args) -> int:
     if args.plot:
         from .plots.segmentation import plot_segmentation
 
-        out["figure"] = str(plot_segmentation(seg, fig_path))
+        out["figure"] = str(save(plot_segmentation(seg), fig_path))
     if args.json:
         print_json(out)
     else:
@@ -411,7 +417,7 @@ def _cmd_optimum(args) -> int:
     if args.plot:
         from .plots.optimal import plot_optimal_trip
 
-        out["figure"] = str(plot_optimal_trip(res, route))
+        out["figure"] = str(save(plot_optimal_trip(res, route), FIGURES_DIR / "optimal_trip.png"))
     if args.json:
         print_json(out)
     else:
