@@ -21,7 +21,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from trainlib import calibration as C  # noqa: E402
-from trainlib.route import default_route  # noqa: E402
+from trainlib.readers import default_route  # noqa: E402
 
 TARGET_S = 2.0
 

@@ -55,7 +55,7 @@ def synthetic_route(length_m: float = 180_450.0, n_points: int = 434, seed: int 
 
 def load_bench_route():
     """The default route, or a synthetic 180.45 km one (with a message) if its data are missing."""
-    from trainlib.route import DEFAULT_ROUTE_DIR, default_route
+    from trainlib.readers import DEFAULT_ROUTE_DIR, default_route
 
     if (DEFAULT_ROUTE_DIR / "route.json").exists():
         return default_route(), "default"

@@ -39,7 +39,7 @@ import numpy as np
 from trainlib import calibration
 from trainlib import notebooks as nb
 from trainlib.plots.calibration import plot_error_surface, plot_speed_comparison
-from trainlib.route import default_route
+from trainlib.readers import default_route
 
 THESIS = {"rmse_reset_mps": 0.244, "rmse_accumulated_mps": 3.34}
 route = default_route()

@@ -42,7 +42,7 @@ import numpy as np
 
 from trainlib import notebooks as nb
 from trainlib import segmentation as sg
-from trainlib.route import default_route
+from trainlib.readers import default_route
 
 THESIS = {"speed": 29, "slope": 20, "union": 49, "split": 11, "boundaries": 60, "segments": 61}
 route = default_route()

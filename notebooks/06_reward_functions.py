@@ -44,7 +44,7 @@ from trainlib import baselines
 from trainlib import notebooks as nb
 from trainlib.env import EnvConfig, TrainPowerEnv
 from trainlib.physics import TrainParams
-from trainlib.route import default_route
+from trainlib.readers import default_route
 
 params = TrainParams()
 route = default_route()

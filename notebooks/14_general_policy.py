@@ -50,7 +50,8 @@ from trainlib import general_training as gt
 from trainlib import notebooks as nb
 from trainlib.general import Course, drive
 from trainlib.plots import general as gplots
-from trainlib.route import DATA_DIR, default_route
+from trainlib.readers import default_route
+from trainlib.route import DATA_DIR
 
 n_generated = n_generated or (3 if fast else 50)
 n_routes_stats = n_routes_stats or (40 if fast else 300)

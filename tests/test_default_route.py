@@ -19,7 +19,8 @@ import numpy as np
 import pytest
 
 from trainlib.physics import TrainParams, simulate_trip
-from trainlib.route import DEFAULT_ROUTE_DIR, build_route, load_route, speed_limit_at
+from trainlib.readers import load_route
+from trainlib.route import DEFAULT_ROUTE_DIR, build_route, speed_limit_at
 
 FOLDER = DEFAULT_ROUTE_DIR
 REPO = FOLDER.parents[1]

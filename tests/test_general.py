@@ -18,7 +18,8 @@ from gymnasium.utils.env_checker import check_env
 
 from trainlib import general, general_training as gt, generator, optimal
 from trainlib.physics import TrainParams, simulate_steps_final, simulate_trip
-from trainlib.route import RawRoute, SpeedZone, build_route, load_route
+from trainlib.readers import load_route
+from trainlib.route import RawRoute, SpeedZone, build_route
 
 REPO = Path(__file__).resolve().parents[1]
 TRACK = REPO / "data" / "ttobench" / "tracks" / "CH_StGallen_Wil.json"

@@ -16,7 +16,7 @@ import numpy as np
 from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
-from trainlib.route import load_route
+from trainlib.readers import load_route
 
 REPO = Path(__file__).resolve().parents[1]
 TRACK = json.loads((REPO / "data" / "ttobench" / "tracks" / "CH_Stadelhofen_Altstetten.json").read_text())

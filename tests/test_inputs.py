@@ -20,8 +20,7 @@ import pytest
 from trainlib import baselines, calibration, route as R, segmentation
 from trainlib.cli import main as cli
 from trainlib.physics import TrainParams, simulate_trip
-from trainlib.readers import read_route
-from trainlib.route import load_route
+from trainlib.readers import default_route, load_route, read_route
 
 REPO = Path(__file__).resolve().parents[1]
 TRACKS = sorted(glob.glob(str(REPO / "data" / "ttobench" / "tracks" / "*.json")))
@@ -210,7 +209,7 @@ def test_print_json_refuses_nan_and_names_the_key(capsys):
 
 
 def test_t_max_below_the_fastest_trip_is_refused(capsys):
-    fast = simulate_trip(R.default_route(), PARAMS.power_levels_w[-1], PARAMS).arrival_s     # 9 715.8 s
+    fast = simulate_trip(default_route(), PARAMS.power_levels_w[-1], PARAMS).arrival_s     # 9 715.8 s
     err = one_line_error(capsys, ["baselines", "--t-max", "100"], "below the fastest trip", "no schedule")
     assert f"{fast:.1f} s" in err
     one_line_error(capsys, ["optimum", "--t-max", "9000"], "below the fastest trip")
@@ -271,7 +270,7 @@ def test_short_recording_is_refused(tmp_path, capsys):
 
 
 def test_fit_on_the_grid_edge_is_flagged(capsys):
-    route = R.default_route()
+    route = default_route()
     rec = calibration.load_recording(None, route=route)
     inner = calibration.grid_search(route, rec, mu_grid=[0.0025, 0.00275, 0.003], cd_grid=[0.5, 0.6, 0.7],
                                     progress=False)
@@ -342,7 +341,7 @@ def assert_punctual(route, t_max, seg="combined"):
 
 
 def test_heuristic_on_time_on_the_default_route():
-    h = assert_punctual(R.default_route(), 15000.0)
+    h = assert_punctual(default_route(), 15000.0)
     assert not any(h["shielded"])                      # the README's 3270.5 kWh at 14 918 s is unchanged
     assert (round(h["energy_kwh"], 1), round(h["arrival_s"])) == (3270.5, 14918)
 

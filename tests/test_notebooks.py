@@ -501,7 +501,7 @@ def check_09(n, fig_dir):
 
 def check_10(n, fig_dir):
     from trainlib import segmentation
-    from trainlib.route import default_route
+    from trainlib.readers import default_route
 
     _check_experiment(n["reference"])
     for e in n["experiments"].values():

@@ -49,6 +49,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from tqdm.auto import tqdm
 
 from .physics import TrainParams, simulate
 
@@ -327,8 +328,6 @@ def _pairs(mu, cd):
 
 
 def _tqdm(total, desc, progress):
-    from tqdm.auto import tqdm
-
     return tqdm(total=total, desc=desc, disable=None if progress is None else not progress, leave=False)
 
 

@@ -60,7 +60,8 @@ import numpy as np
 from gymnasium import spaces
 
 from .physics import FinalState, TrainParams, simulate_steps, simulate_steps_final
-from .route import Route, Steps, default_route
+from .readers import default_route
+from .route import Route, Steps
 from .segmentation import Segmentation, SegmentationConfig, lookahead_slopes
 
 ENV_ID = "trainlib/TrainPower-v0"

@@ -45,7 +45,7 @@ from torch import nn
 from . import baselines, generator, optimal
 from .general import Course, DriveState, ObsConfig, Policy, PolicyConfig, drive, obs_dim, observe
 from .physics import TrainParams
-from .route import default_route, load_route
+from .readers import default_route, load_route
 
 REPO_DIR = Path(__file__).resolve().parents[1]
 SHIPPED_POLICY_DIR = REPO_DIR / "models" / "general"

@@ -25,6 +25,7 @@ import sys
 import time
 from pathlib import Path
 
+from . import baselines
 from .plots import FIGURES_DIR, save
 from .plots.training import plot_comparison
 from .training import CONFIG_DIR, RUNS_DIR, atomic_write_text, format_recommendation, load_config, load_run, \
@@ -35,8 +36,6 @@ FINAL_CONFIG = CONFIG_DIR / "final_shielded.toml"
 
 def compare(run, rec: dict) -> dict:
     """Energy and arrival of the model vs constant 800 kW, the best on-time constant and the optimum."""
-    from . import baselines
-
     cfg = run.config
     t_max = cfg.env.t_max_s
     out = {"model": {"energy_kwh": rec["energy_kwh"], "arrival_s": rec["arrival_s"],

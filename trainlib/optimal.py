@@ -62,6 +62,7 @@ from dataclasses import dataclass, field
 
 import numba
 import numpy as np
+from tqdm.auto import tqdm
 
 from .physics import TrainParams, Trip, simulate, simulate_trip
 
@@ -367,8 +368,6 @@ def _lagrange(problem: Problem, t_max_s: float, t_min_s: float | None, t_check_s
 
 def _search(problem: Problem, t_max_s, t_min_s, lam, V, e_inc, lam_star=0.0, progress=True):
     """Label-setting search (module doc step 3). Returns (levels_idx, E, T, stats) or None."""
-    from tqdm.auto import tqdm
-
     cfg = problem.config
     Tf = problem.t_fast()
     e_cut = e_inc * (1 + cfg.prune_slack_rel) if np.isfinite(e_inc) else np.inf
@@ -600,8 +599,6 @@ def tradeoff_curve(route, boundaries_m, params: TrainParams | None = None, t_max
     the Lagrangian schedules, each with its lower bound, so the gap to the optimum is reported.  Returns arrays ``target_s``,
     ``arrival_s``, ``energy_kwh``, ``lower_bound_kwh`` and the seconds taken.
     """
-    from tqdm.auto import tqdm
-
     t0 = time.perf_counter()
     problem = Problem(route, boundaries_m, params, v0_mps, mass_kg, config)
     fast = problem.simulate(np.full(problem.n, problem.n_levels - 1))

@@ -18,6 +18,10 @@ Where a CSV/GPX has no elevation, ``dem=`` (a directory of SRTM ``.hgt`` tiles o
 callable ``f(lat_deg, lon_deg) -> elevation_m``) or ``srtm_dir=`` fills it
 (:mod:`trainlib.srtm`).
 
+``load_route(path)`` reads and builds a route (:func:`trainlib.route.build_route`);
+``default_route()`` is the Kybartai-Paneriai stand-in in ``data/kybartai_paneriai`` built with the
+thesis's sigma = 1000 m and dS = 50 m.
+
 Every problem is a ``ValueError`` naming the file and the row or field.  CSV rows
 are named by their line number in the file (the header is line 1) and their
 1-based data-row number; GPX points by their 1-based ``trkpt`` number; JSON
@@ -35,8 +39,10 @@ from typing import Callable, NamedTuple
 
 import numpy as np
 
-from .route import DEFAULT_LIMIT_KMH, MAX_GRADIENT, MAX_ROUTE_LENGTH_M, MAX_SPEED_LIMIT_KMH, RawRoute, SpeedZone, \
-    along_track_m
+from . import srtm
+from .route import DEFAULT_LIMIT_KMH, DEFAULT_ROUTE_DIR, DEFAULT_SIGMA_M, DEFAULT_STEP_M, ELEVATION_RANGE_M, \
+    MAX_GRADIENT, MAX_ROUTE_LENGTH_M, MAX_SPEED_LIMIT_KMH, MIN_ROUTE_LENGTH_M, RawRoute, Route, SpeedZone, \
+    along_track_m, build_route
 
 _EDGE_TOL_M = 1e-3
 """How far a zone or stop may poke past the route end (float rounding in files), as in route.validate_raw."""
@@ -368,8 +374,6 @@ def _fill_elevation(table: PointsTable, dem, srtm_dir) -> tuple[np.ndarray, str]
         h = np.asarray(dem(table.lat_deg, table.lon_deg), dtype=float)
         label = getattr(dem, "__name__", "callable")
     else:
-        from . import srtm
-
         try:
             h = srtm.elevation_at(table.lat_deg, table.lon_deg, dem)
         except ValueError as exc:
@@ -386,8 +390,6 @@ def _fill_elevation(table: PointsTable, dem, srtm_dir) -> tuple[np.ndarray, str]
 
 def _points_route(table: PointsTable, name: str, source: str, dem, srtm_dir, **kw) -> RawRoute:
     h, how = _fill_elevation(table, dem, srtm_dir)
-    from .route import ELEVATION_RANGE_M
-
     lo, hi = ELEVATION_RANGE_M
     bad = np.flatnonzero((h < lo) | (h > hi))
     if bad.size:
@@ -587,8 +589,6 @@ def read_ttobench_track(path) -> RawRoute:
     else:
         gpos, gval = np.array([0.0]), np.array([0.0])
     x, h = ttobench_profile(altitude, gpos, gval, length)
-    from .route import ELEVATION_RANGE_M
-
     bad = np.flatnonzero((h < ELEVATION_RANGE_M[0]) | (h > ELEVATION_RANGE_M[1]))
     if bad.size:
         where = "'altitude.value'" if bad[0] == 0 else f"'gradients' up to position {x[bad[0]]:g} m"
@@ -658,3 +658,27 @@ def read_route(path, dem: str | Path | Callable | None = None, *, srtm_dir=None)
                          f"{', '.join(TTOBENCH_KEYS)} or a route folder's {_ROUTE_JSON}")
     raise ValueError(f"{path}: unknown route file type {path.suffix!r}; supported: a route folder "
                      f"(with {_ROUTE_JSON}), .csv, .gpx, TTOBench .json")
+
+
+# ---------------------------------------------------------------------------
+# Built routes
+# ---------------------------------------------------------------------------
+
+def load_route(path=None, sigma_m="auto", ds_m: float = DEFAULT_STEP_M, *, srtm_dir=None) -> Route:
+    """Read and build a route: a CSV, GPX, TTOBench JSON file or a route folder.
+
+    With no path, the default Kybartai-Paneriai stand-in in ``data/kybartai_paneriai``.
+    ``sigma_m="auto"`` smooths point samples with 1000 m and leaves exact profiles as they are.
+    ``srtm_dir``: a folder of SRTM ``.hgt`` tiles that fills the heights of a CSV/GPX without any.
+    A route shorter than ``MIN_ROUTE_LENGTH_M`` (100 m) is refused.
+    """
+    raw = read_route(DEFAULT_ROUTE_DIR if path is None else Path(path), srtm_dir=srtm_dir)
+    if raw.length_m < MIN_ROUTE_LENGTH_M:
+        raise ValueError(f"{raw.source}: the route is {raw.length_m:.6g} m long; at least "
+                         f"{MIN_ROUTE_LENGTH_M:g} m is needed")
+    return build_route(raw, sigma_m=sigma_m, ds_m=ds_m)
+
+
+def default_route(sigma_m: float = DEFAULT_SIGMA_M, ds_m: float = DEFAULT_STEP_M) -> Route:
+    """The default route built with the thesis's sigma = 1000 m and dS = 50 m."""
+    return load_route(None, sigma_m=sigma_m, ds_m=ds_m)

@@ -11,8 +11,9 @@ uniform grid of step dS (default 50 m):
 * slope h'(k dS), Eq. (19);
 * the speed limit v_max(x): a default limit (90 km/h) lowered inside zones.
 
-Readers for CSV, GPX, TTOBench JSON, route folders and SRTM tiles live in
-:mod:`trainlib.readers`; :func:`load_route` dispatches to them.
+Readers for CSV, GPX, TTOBench JSON, route folders and SRTM tiles, and
+:func:`trainlib.readers.load_route` / :func:`trainlib.readers.default_route` (read and build a
+route), live in :mod:`trainlib.readers`, which imports this module (never the other way).
 """
 from __future__ import annotations
 
@@ -44,7 +45,7 @@ MAX_SPEED_LIMIT_KMH = 500.0
 MAX_ROUTE_LENGTH_M = 1.0e7
 """Largest accepted route length (10 000 km; the Trans-Siberian is 9 289 km)."""
 MIN_ROUTE_LENGTH_M = 100.0
-"""Shortest route a file may describe (two 50 m steps); shorter ones are refused by :func:`load_route`."""
+"""Shortest route a file may describe (two 50 m steps); shorter ones are refused by :func:`trainlib.readers.load_route`."""
 
 
 def haversine_m(lat1_deg, lon1_deg, lat2_deg, lon2_deg, radius_m: float = EARTH_RADIUS_M):
@@ -470,25 +471,3 @@ def smoothing_study(raw, sigmas_m, ds_m: float = 50.0) -> dict:
 
 DATA_DIR = Path(__file__).resolve().parent.parent / "data"
 DEFAULT_ROUTE_DIR = DATA_DIR / "kybartai_paneriai"
-
-
-def load_route(path=None, sigma_m="auto", ds_m: float = DEFAULT_STEP_M, *, srtm_dir=None) -> Route:
-    """Read and build a route: a CSV, GPX, TTOBench JSON file or a route folder.
-
-    With no path, the default Kybartai-Paneriai stand-in in ``data/kybartai_paneriai``.
-    ``sigma_m="auto"`` smooths point samples with 1000 m and leaves exact profiles as they are.
-    ``srtm_dir``: a folder of SRTM ``.hgt`` tiles that fills the heights of a CSV/GPX without any.
-    A route shorter than ``MIN_ROUTE_LENGTH_M`` (100 m) is refused.
-    """
-    from . import readers
-
-    raw = readers.read_route(DEFAULT_ROUTE_DIR if path is None else Path(path), srtm_dir=srtm_dir)
-    if raw.length_m < MIN_ROUTE_LENGTH_M:
-        raise ValueError(f"{raw.source}: the route is {raw.length_m:.6g} m long; at least "
-                         f"{MIN_ROUTE_LENGTH_M:g} m is needed")
-    return build_route(raw, sigma_m=sigma_m, ds_m=ds_m)
-
-
-def default_route(sigma_m: float = DEFAULT_SIGMA_M, ds_m: float = DEFAULT_STEP_M) -> Route:
-    """The default route built with the thesis's sigma = 1000 m and dS = 50 m."""
-    return load_route(None, sigma_m=sigma_m, ds_m=ds_m)

@@ -41,12 +41,14 @@ Nothing is clipped or reordered; after 1000 rounds a ``ValueError`` is raised.
 from __future__ import annotations
 
 import math
+import sys
 from dataclasses import dataclass, field
 from functools import cached_property
 
 import numpy as np
 
-from .route import RawRoute, Route, SpeedZone, build_route, speed_limit_at, step_speed_limit
+from .readers import default_route
+from .route import DEFAULT_ROUTE_DIR, RawRoute, Route, SpeedZone, build_route, speed_limit_at, step_speed_limit
 
 STRATEGIES = ("combined", "fixed", "equal", "slope", "speed")
 """Names accepted by :func:`segment`."""
@@ -368,11 +370,7 @@ def synthetic_route(length_m: float = 180_450.0, seed: int = 0, sigma_m: float |
 
 def route_or_synthetic() -> Route:
     """The default route if its data folder is present, else :func:`synthetic_route` (with a note)."""
-    from .route import DEFAULT_ROUTE_DIR, default_route
-
     if (DEFAULT_ROUTE_DIR / "route.json").exists():
         return default_route()
-    import sys
-
     print(f"note: {DEFAULT_ROUTE_DIR} missing; using the synthetic route", file=sys.stderr)
     return synthetic_route()

@@ -318,7 +318,7 @@ def build_config_route(config: TrainConfig) -> Route:
         if raw.length_m < MIN_ROUTE_LENGTH_M:
             raise ValueError(f"{raw.source}: the route is {raw.length_m:g} m long; at least {MIN_ROUTE_LENGTH_M:g} m")
         return build_route(raw, sigma_m=sigma, ds_m=config.params.step_m)
-    from .route import default_route, load_route
+    from .readers import default_route, load_route
 
     if spec == "default" and config.route_srtm_dir is None:
         return default_route(sigma_m=sigma, ds_m=config.params.step_m)

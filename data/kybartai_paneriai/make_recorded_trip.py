@@ -41,7 +41,7 @@ import numpy as np
 
 from trainlib.calibration import Recording, recording_steps
 from trainlib.physics import KMH, TrainParams, simulate
-from trainlib.route import default_route
+from trainlib.readers import default_route
 
 HERE = Path(__file__).resolve().parent
 TRUE_MU = 0.00275
