@@ -30,6 +30,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from trainlib.training import load_config, train  # noqa: E402
+from trainlib.wrappers import wrapper_stack  # noqa: E402
 
 
 def main() -> int:
@@ -52,6 +53,7 @@ def main() -> int:
     steps = args.episodes * s["n_segments"]
     out = {
         "config": Path(args.config).name, "episodes": args.episodes, "torch_threads": args.threads,
+        "env_wrappers": wrapper_stack(cfg.env),
         "n_segments": s["n_segments"], "env_steps": steps,
         "loop_s": loop, "total_s_incl_setup": round(total, 2),
         "episodes_per_s": round(args.episodes / loop, 3),

@@ -8,7 +8,7 @@ from gymnasium.utils.env_checker import check_env
 
 from trainlib.env import ENV_ID, SLOPE_SCALE, EnvConfig, TrainPowerEnv
 from trainlib.segmentation import SegmentationConfig
-from trainlib.wrappers import ActionPreview, EnergyScale, TimeSlack, TimeTargetShield, make_env
+from trainlib.wrappers import ActionPreview, EnergyScale, TimeSlack, TimeTargetShield, make_env, wrapper_stack
 
 # check_env of a wrapped env is what is meant here (the wrappers are the options under test)
 pytestmark = pytest.mark.filterwarnings("ignore:.*different from the unwrapped version:UserWarning")
@@ -400,6 +400,7 @@ def test_fully_wrapped_env_passes_check_env_and_draws_what_the_thesis_env_draws(
         stack.append(type(e))
         e = e.env
     assert stack == [EnergyScale, ActionPreview, TimeSlack, TimeTargetShield]
+    assert wrapper_stack(cfg) == [w.__name__ for w in reversed(stack)]
     check_env(env, skip_render_check=True)
     plain = TrainPowerEnv(hilly_route(), cfg, boundaries_m=b)       # the thesis's env ignores the options
     assert env.observation_space.shape == (plain.obs_dim + 1 + 36,)

@@ -92,10 +92,13 @@ def test_recommendation_matches_an_independent_trip(tmp_path):
     assert rec["arrival_s"] == pytest.approx(trip.arrival_s, rel=1e-12)
     assert rec["energy_kwh"] == pytest.approx(trip.energy_kwh, rel=1e-12)
     assert [r["end_km"] for r in rec["rows"]] == pytest.approx(B[1:] / 1000.0)
-    if rec["optimum"] is not None:                       # the exact optimum never uses more energy on time
-        assert rec["optimum"]["arrival_s"] <= 1000.0 + 1e-6
-        if rec["arrival_s"] <= 1000.0:
-            assert rec["optimum"]["energy_kwh"] <= rec["energy_kwh"] + 1e-9
+    opt = rec["optimum"]                                 # the exact optimum never uses more energy on time
+    assert opt["arrival_s"] <= 1000.0 + 1e-6
+    opt_trip = simulate_trip(ROUTE, np.array([r["optimal_power_kw"] for r in rec["rows"]]) * 1000.0,
+                             run.config.params, boundaries_m=B, mass_kg=1.6e6)   # the optimum's column, re-driven
+    assert (opt_trip.energy_kwh, opt_trip.arrival_s) == pytest.approx((opt["energy_kwh"], opt["arrival_s"]), rel=1e-9)
+    if rec["arrival_s"] <= 1000.0:
+        assert opt["energy_kwh"] <= rec["energy_kwh"] + 1e-9
 
 
 def test_config_errors_name_file_and_key(tmp_path):

@@ -2,7 +2,7 @@
 
 One environment step is one route segment driven at one of the 9 power levels
 (``Discrete(9)``, 0..1600 kW), simulated with the compiled batch physics
-(:func:`trainlib.physics.simulate_steps`) on the route's 50 m steps split at the
+(:func:`trainlib.physics.simulate`) on the route's 50 m steps split at the
 segment boundaries.  An episode is one trip from a standing start (the 0.1 m/s
 floor) to the end of the route; it *terminates* after the last segment and is
 never truncated.
@@ -59,7 +59,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from .physics import FinalState, TrainParams, simulate_steps, simulate_steps_final
+from .physics import FinalState, TrainParams, simulate
 from .readers import default_route
 from .route import Route, Steps
 from .segmentation import Segmentation, SegmentationConfig, lookahead_slopes
@@ -319,10 +319,9 @@ class TrainPowerEnv(gym.Env):
 
     def final_states(self, v0_mps, power_w, sl: slice) -> FinalState:
         """End states of a batch of trips over the episode's steps ``sl`` (for the wrappers' look-aheads)."""
-        ep, p = self.episode, self.params
-        steps = ep.steps
-        return simulate_steps_final(v0_mps, power_w, steps.ds_m[sl], steps.dh_m[sl], ep.vmax_mps[sl], ep.mass_kg,
-                                    p.mu, p.cd, p.area_m2, p.v_floor_mps, p.g_mps2, p.rho_kgm3)
+        ep = self.episode
+        return simulate(v0_mps, power_w, ep.steps.ds_m[sl], ep.steps.dh_m[sl], ep.vmax_mps[sl], self.params,
+                        mass_kg=ep.mass_kg, final=True)
 
     def position_m(self) -> float:
         """Start S of the segment to be driven next (the route end once the trip is over)."""
@@ -376,14 +375,14 @@ class TrainPowerEnv(gym.Env):
 
     def step(self, action):
         self.check_action(action)
-        ep, cfg, p = self.episode, self.config, self.params
+        ep, cfg = self.episode, self.config
         i = ep.segment
         sl = ep.steps.segment(i)
         level = int(action)
         power_w = float(self.power_levels_w[level])
         # a batch of one runs the serial kernel (physics._SERIAL_MAX_BATCH): no thread-pool wake-up
-        res = simulate_steps(ep.v_mps, power_w, ep.steps.ds_m[sl], ep.steps.dh_m[sl], ep.vmax_mps[sl], ep.mass_kg,
-                             p.mu, p.cd, p.area_m2, p.v_floor_mps, p.g_mps2, p.rho_kgm3)
+        res = simulate(ep.v_mps, power_w, ep.steps.ds_m[sl], ep.steps.dh_m[sl], ep.vmax_mps[sl], self.params,
+                       mass_kg=ep.mass_kg)
         v_exit = res.v_mps[0]
         seg_time_s = float(res.t_s[0, -1])
         seg_energy_j = float(res.energy_j[0, -1])
@@ -460,7 +459,7 @@ def punishment_count(infos) -> int:
 
 
 @dataclass(frozen=True, eq=False)
-class Trip:
+class Rollout:
     """One episode driven by :func:`rollout`: the reward, the actions chosen, and every step's info."""
 
     reward: float
@@ -511,7 +510,7 @@ class Trip:
                 "infos": self.infos}
 
 
-def rollout(env, policy, mass_kg: float | None = None) -> Trip:
+def rollout(env, policy, mass_kg: float | None = None) -> Rollout:
     """Drive one trip through ``env`` (wrapped or not) at ``mass_kg`` (default nominal), boundary noise off.
 
     ``policy``: a callable ``obs -> action`` (e.g. a greedy Q-network), or a sequence of actions,
@@ -534,7 +533,7 @@ def rollout(env, policy, mass_kg: float | None = None) -> Trip:
         total += r
         infos.append(info)
         chosen.append(a)
-    return Trip(total, chosen, infos, arrived_in_window(infos[-1]["time_s"], base.config))
+    return Rollout(total, chosen, infos, arrived_in_window(infos[-1]["time_s"], base.config))
 
 
 def unavoidable_schedule_punishments(env, mass_kg: float | None = None) -> list[int]:
@@ -551,8 +550,8 @@ def unavoidable_schedule_punishments(env, mass_kg: float | None = None) -> list[
     b = env.nominal_boundaries_m
     steps, vmax = env._segments(env.segmentation)[:2]                  # the env's cached nominal steps
     m = p.mass_kg if mass_kg is None else float(mass_kg)
-    full = simulate_steps(p.v_floor_mps, np.full((1, steps.ds_m.size), env.p_max_w), steps.ds_m, steps.dh_m, vmax,
-                          m, p.mu, p.cd, p.area_m2, p.v_floor_mps, p.g_mps2, p.rho_kgm3)
+    full = simulate(p.v_floor_mps, np.full((1, steps.ds_m.size), env.p_max_w), steps.ds_m, steps.dh_m, vmax, p,
+                    mass_kg=m)
     t_end = full.t_s[0, steps.segment_edges[1:]]                        # elapsed time at each segment end
     late = t_end > (1.0 + cfg.schedule_tolerance) * cfg.t_max_s * b[1:] / env.length_m
     return [int(i) for i in np.flatnonzero(late)]

@@ -1,6 +1,10 @@
-"""DQN training with model selection, run directories and the train/evaluate/recommend commands.
+"""DQN training with model selection, run directories, and the trained run's evaluation and advice.
 
-The whole algorithm is :func:`train`, top to bottom (CleanRL style; thesis 2.4-2.5):
+The whole algorithm is :func:`train`, top to bottom (CleanRL style; thesis 2.4-2.5); what is not the
+algorithm is a small helper it calls (Stable-Baselines3 style): :func:`evaluate` (greedy trips by
+:func:`trainlib.env.rollout`), :func:`select_model` (Eq. 32), :func:`save_checkpoint` /
+:func:`load_checkpoint`, :class:`Stopwatch` (timing probes), :func:`write_run` and
+:func:`write_run_figures`.  The env is :func:`trainlib.wrappers.make_env` of the config's ``[env]``.
 
 1. seeding block: ``numpy.random.default_rng(seed)`` (exploration, replay sampling),
    ``torch.manual_seed(seed)`` (initial weights, dropout), ``env.reset(seed=seed)`` (mass,
@@ -51,7 +55,7 @@ from tqdm.auto import tqdm
 
 from .dqn import (NStepAccumulator, QNetwork, ReplayBuffer, epsilon_greedy, greedy_action, halflife_decay, learn_step,
                   soft_update, store_transition)
-from .env import EnvConfig, TrainPowerEnv, Trip, rollout
+from .env import EnvConfig, Rollout, TrainPowerEnv, rollout
 from .wrappers import make_env
 from .physics import TrainParams, check_t_max, simulate_trip
 from .route import RawRoute, Route, SpeedZone, build_route
@@ -442,7 +446,7 @@ def _config_diff(a: dict, b: dict, prefix: str = "") -> list[str]:
 # the helpers the loop calls: acting, storing, evaluation, checkpoints, model selection, timing
 # ---------------------------------------------------------------------------
 
-def greedy_trip(policy: QNetwork, env, mass_kg: float | None = None) -> Trip:
+def greedy_trip(policy: QNetwork, env, mass_kg: float | None = None) -> Rollout:
     """One greedy trip (:func:`trainlib.env.rollout`) at ``mass_kg`` (default nominal), no boundary noise (thesis 2.5)."""
     was_training = policy.training
     policy.eval()
@@ -452,7 +456,7 @@ def greedy_trip(policy: QNetwork, env, mass_kg: float | None = None) -> Trip:
         policy.train(was_training)
 
 
-def evaluate(policy: QNetwork, eval_env, cfg: TrainConfig) -> tuple[dict, Trip]:
+def evaluate(policy: QNetwork, eval_env, cfg: TrainConfig) -> tuple[dict, Rollout]:
     """The greedy evaluation of an evaluation episode: its history fields and the nominal trip (thesis 2.5).
 
     With ``selection_masses`` (beyond the thesis) also the mean reward over the nominal and those masses.

@@ -161,17 +161,28 @@ class EnergyScale(gym.Wrapper):
             truncated, info
 
 
+def _stack(config: EnvConfig) -> list[tuple[type, tuple, bool]]:
+    """(wrapper, its extra arguments, whether ``config`` asks for it), innermost first."""
+    return [(TimeTargetShield, (), config.shield),
+            (TimeSlack, (), config.time_slack),
+            (ActionPreview, (), config.action_preview),
+            (EnergyScale, (config.energy_scale,), config.energy_scale != 1.0 and config.reward == "energy")]
+
+
 def wrap(env: TrainPowerEnv, config: EnvConfig) -> gym.Env:
-    """``env`` wrapped with the options of ``config`` beyond the thesis (module doc for the order)."""
-    if config.shield:
-        env = TimeTargetShield(env)
-    if config.time_slack:
-        env = TimeSlack(env)
-    if config.action_preview:
-        env = ActionPreview(env)
-    if config.energy_scale != 1.0 and config.reward == "energy":   # k weighs Eq. (37) only
-        env = EnergyScale(env, config.energy_scale)
+    """``env`` wrapped with the options of ``config`` beyond the thesis (module doc for the order).
+
+    ``energy_scale`` weighs the energy reward only (the punctual reward has no energy term: no wrapper).
+    """
+    for wrapper, args, on in _stack(config):
+        if on:
+            env = wrapper(env, *args)
     return env
+
+
+def wrapper_stack(config: EnvConfig) -> list[str]:
+    """Names of the wrappers :func:`wrap` puts around the thesis's env for ``config``, innermost first."""
+    return [wrapper.__name__ for wrapper, _, on in _stack(config) if on]
 
 
 def make_env(route: Route | None = None, config: EnvConfig | None = None, params: TrainParams | None = None,
