@@ -265,7 +265,10 @@ def test_killed_study_continues(tmp_path):
             time.sleep(0.1)
             if not journal.exists():
                 continue
-            trials = journal_study(tmp_path, "killed").get_trials()
+            try:
+                trials = journal_study(tmp_path, "killed").get_trials()
+            except KeyError:                  # the journal file exists before the worker has written the study
+                continue
             done = [t for t in trials if t.state == TrialState.COMPLETE]
             running = [t for t in trials if t.state == TrialState.RUNNING and "worker" in t.user_attrs]
             if done and running:
