@@ -35,6 +35,7 @@ route_path = None    # None: the default route folder data/kybartai_paneriai
 
 # %%
 import numpy as np
+import pandas as pd
 
 import trainlib
 from trainlib import notebooks as nb
@@ -53,7 +54,8 @@ print(f"{raw.name}: {raw.distance_m.size} points, {raw.length_m / 1000:.2f} km, 
 
 # %%
 fig = plot_route_map(route, label="raw elevation, m")
-nb.save_figure(fig, "01_route_map.png", figures_dir);
+nb.save_figure(fig, "01_route_map.png", figures_dir)
+fig
 
 # %% [markdown]
 # ## Raw elevation (Fig. 11)
@@ -93,4 +95,4 @@ numbers = {
     "headline": nb.headline("route length", 180.45, raw.length_m / 1000.0, "km"),
 }
 nb.save_numbers("01_route_map", numbers, figures_dir)
-numbers
+pd.Series({k: v for k, v in numbers.items() if k not in ("maps", "headline")})

@@ -32,20 +32,20 @@ route_path = None    # None: the default route
 sigmas_m = None      # None: the thesis's range 200..1500 m
 
 # %%
-import matplotlib.pyplot as plt
 import numpy as np
+import pandas as pd
 
 import trainlib
 from trainlib import notebooks as nb
-from trainlib.plots.route import plot_smoothing
+from trainlib.plots.route import plot_smoothing, plot_smoothing_tradeoff
 from trainlib.route import profile_roughness_m, smoothing_study
 
 if sigmas_m is None:
     sigmas_m = [200, 500, 1000, 1500] if fast else list(range(200, 1501, 100))
 raw = trainlib.load_route(route_path).raw
 study = smoothing_study(raw, sigmas_m)
-for s, r, d in zip(study["sigma_m"], study["roughness_m"], study["deviation_m"]):
-    print(f"sigma {s:6.0f} m: roughness {r:.4f} m, deviation from the points {d:.2f} m")
+pd.DataFrame({"roughness_m": study["roughness_m"], "deviation_from_the_points_m": study["deviation_m"]},
+             index=pd.Index(study["sigma_m"], name="sigma_m")).round(4)
 
 # %% [markdown]
 # ## Fig. 12: the profile for several sigmas
@@ -53,22 +53,16 @@ for s, r, d in zip(study["sigma_m"], study["roughness_m"], study["deviation_m"])
 # %%
 shown = [r for r in study["routes"] if r.sigma_m in (200, 500, 1000, 1500)] or study["routes"]
 fig = plot_smoothing(raw, shown)
-nb.save_figure(fig, "02_height_smoothing.png", figures_dir);
+nb.save_figure(fig, "02_height_smoothing.png", figures_dir)
+fig
 
 # %% [markdown]
 # ## Roughness against fidelity
 
 # %%
-fig2, ax = plt.subplots(figsize=(7, 3.5))
-ax.plot(study["sigma_m"], study["roughness_m"], "o-", color="tab:blue", label="roughness")
-ax.set_xlabel("sigma, m")
-ax.set_ylabel("roughness (RMS 2nd difference), m", color="tab:blue")
-ax2 = ax.twinx()
-ax2.plot(study["sigma_m"], study["deviation_m"], "s--", color="tab:red", label="deviation")
-ax2.set_ylabel("RMS deviation from the points, m", color="tab:red")
-ax.axvline(1000, color="0.5", lw=0.8)
-ax.set_title("Smoothing trade-off")
-nb.save_figure(fig2, "02_smoothing_tradeoff.png", figures_dir);
+fig = plot_smoothing_tradeoff(study, chosen_sigma_m=1000.0)
+nb.save_figure(fig, "02_smoothing_tradeoff.png", figures_dir)
+fig
 
 # %% [markdown]
 # ## Try it: a slider for sigma
@@ -104,4 +98,4 @@ numbers = {
                             study["deviation_m"][i1000] if i1000 is not None else None, "m"),
 }
 nb.save_numbers("02_height_smoothing", numbers, figures_dir)
-{k: v for k, v in numbers.items() if k != "headline"}
+pd.Series({k: numbers[k] for k in ("n_points", "roughness_raw_points_m")})

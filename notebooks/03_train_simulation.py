@@ -30,6 +30,8 @@ power_kw = 800.0     # the reference trip's constant power
 t_max_s = 15000.0    # time target
 
 # %%
+import pandas as pd
+
 import trainlib
 from trainlib import baselines
 from trainlib import notebooks as nb
@@ -41,8 +43,8 @@ params = TrainParams()
 route = trainlib.load_route(route_path)
 trip = simulate_trip(route, power_kw * 1000.0, params, t_max_s=t_max_s)
 summary = trip.summary()
-print(f"arrival {trip.arrival_s:.0f} s (thesis {THESIS['arrival_s']:.0f} s), "
-      f"energy {trip.energy_kwh:.1f} kWh (thesis {THESIS['energy_kwh']} kWh), late {trip.late_s:+.0f} s")
+pd.DataFrame({"thesis": THESIS, "ours": {"arrival_s": trip.arrival_s, "energy_kwh": trip.energy_kwh,
+                                         "late_s": trip.late_s}}).round(1)
 
 # %% [markdown]
 # ## Fig. 14: time, power, height and speed
@@ -52,7 +54,8 @@ print(f"arrival {trip.arrival_s:.0f} s (thesis {THESIS['arrival_s']:.0f} s), "
 
 # %%
 fig = plot_trip(trip, route, title=f"Constant {power_kw:.0f} kW (thesis Fig. 14)")
-nb.save_figure(fig, "03_train_simulation.png", figures_dir);
+nb.save_figure(fig, "03_train_simulation.png", figures_dir)
+fig
 
 # %% [markdown]
 # ## Every power level
@@ -61,9 +64,7 @@ nb.save_figure(fig, "03_train_simulation.png", figures_dir);
 
 # %%
 levels = baselines.constant_levels(route, params, t_max_s)
-for s in levels:
-    print(f"{s['power_kw']:6.0f} kW: arrival {s['arrival_s']:8.0f} s, {s['energy_kwh']:8.1f} kWh, "
-          f"{'on time' if s['on_time'] else 'late'}")
+pd.DataFrame(levels).set_index("power_kw")[["arrival_s", "energy_kwh", "on_time"]].round(1)
 
 # %% [markdown]
 # ## Try it: a slider for the power level
@@ -99,4 +100,4 @@ numbers = {
                  nb.headline("800 kW energy", THESIS["energy_kwh"], trip.energy_kwh, "kWh")],
 }
 nb.save_numbers("03_train_simulation", numbers, figures_dir)
-summary
+pd.Series(summary)

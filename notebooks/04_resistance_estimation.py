@@ -35,6 +35,7 @@ cd_grid = None       # None: the thesis grid 0.1..1.5 step 0.05 (step 0.1 when f
 
 # %%
 import numpy as np
+import pandas as pd
 
 from trainlib import calibration
 from trainlib import notebooks as nb
@@ -53,10 +54,10 @@ true_mu, true_cd = result.truth()
 s = result.summary()
 print(f"{s['n_pairs']} pairs in {s['grid_seconds']:.1f} s over {s['n_scored']} scored segments "
       f"({result.n_braking} braking segments excluded)")
-print(f"reset-mode optimum:       mu = {result.mu:.5f}, C_d = {result.cd:.2f}, error {result.rmse_reset_mps:.3f} m/s")
-print(f"accumulated-mode optimum: mu = {result.mu_accumulated:.5f}, C_d = {result.cd_accumulated:.2f}, "
-      f"error {result.rmse_accumulated_min_mps:.3f} m/s")
-print(f"true:                     mu = {true_mu:.5f}, C_d = {true_cd:.2f}")
+pd.DataFrame({"mu": [result.mu, result.mu_accumulated, true_mu], "C_d": [result.cd, result.cd_accumulated, true_cd],
+              "error_mps": [result.rmse_reset_mps, result.rmse_accumulated_min_mps, None],
+              "thesis_error_mps": [THESIS["rmse_reset_mps"], THESIS["rmse_accumulated_mps"], None]},
+             index=["reset-mode optimum", "accumulated-mode optimum", "true"]).round(5)
 
 # %% [markdown]
 # ## The error surface
@@ -66,14 +67,19 @@ print(f"true:                     mu = {true_mu:.5f}, C_d = {true_cd:.2f}")
 
 # %%
 fig = plot_error_surface(result)
-nb.save_figure(fig, "04_error_surface.png", figures_dir);
+nb.save_figure(fig, "04_error_surface.png", figures_dir)
+fig
 
 # %% [markdown]
 # ## Fig. 15: reset at every segment
 
 # %%
-fig = plot_speed_comparison(route, recording, result.mu, result.cd, "reset", result.params)
-nb.save_figure(fig, "04_speed_reset.png", figures_dir);
+every_segment = np.arange(recording.n_segments)
+v_reset = calibration.reset_end_speeds(route, recording, result.mu, result.cd, result.params, segments=every_segment,
+                                     progress=False)[0]
+fig = plot_speed_comparison(route, recording, v_reset, result.mu, result.cd, "reset", result.params)
+nb.save_figure(fig, "04_speed_reset.png", figures_dir)
+fig
 
 # %% [markdown]
 # ## Fig. 16: errors accumulate
@@ -81,8 +87,11 @@ nb.save_figure(fig, "04_speed_reset.png", figures_dir);
 # braking force is not recorded.
 
 # %%
-fig = plot_speed_comparison(route, recording, result.mu, result.cd, "accumulated", result.params)
-nb.save_figure(fig, "04_speed_accumulated.png", figures_dir);
+v_accumulated = calibration.accumulated_speeds(route, recording, result.mu, result.cd, result.params,
+                                              progress=False)[0][1:]
+fig = plot_speed_comparison(route, recording, v_accumulated, result.mu, result.cd, "accumulated", result.params)
+nb.save_figure(fig, "04_speed_accumulated.png", figures_dir)
+fig
 
 # %% [markdown]
 # ## How well is each parameter determined?
@@ -91,14 +100,16 @@ nb.save_figure(fig, "04_speed_accumulated.png", figures_dir);
 # %%
 se = {mode: calibration.standard_errors(route, recording, result.mu, result.cd, mode=mode)
       for mode in ("reset", "accumulated")}
-for mode, e in se.items():
-    print(f"{mode:12s}: se(mu) = {e['se_mu']:.2e}, se(C_d) = {e['se_cd']:.3f}, corr {e['corr']:+.2f}")
 refined = None
 if not fast:
     refined = {mode: calibration.refine(route, recording, result, mode=mode).summary()
                for mode in ("reset", "accumulated")}
+table = pd.DataFrame({mode: {"se(mu)": e["se_mu"], "se(C_d)": e["se_cd"], "corr(mu, C_d)": e["corr"]}
+                      for mode, e in se.items()}).T
+if refined:
     for mode, r in refined.items():
-        print(f"refined {mode}: mu = {r['mu']:.5f}, C_d = {r['cd']:.3f}, error {r['rmse_mps']:.4f} m/s")
+        table.loc[mode, ["refined mu", "refined C_d", "refined error_mps"]] = [r["mu"], r["cd"], r["rmse_mps"]]
+table
 
 # %%
 mu_step = float(np.min(np.diff(mu_grid))) if mu_grid.size > 1 else 0.0
@@ -115,4 +126,4 @@ numbers = {
                                         f"({result.mu_accumulated:.5f}, {result.cd_accumulated:.2f})")],
 }
 nb.save_numbers("04_resistance_estimation", numbers, figures_dir)
-{k: numbers[k] for k in ("mu", "cd", "true_mu", "true_cd", "rmse_reset_mps", "rmse_accumulated_mps")}
+pd.Series({k: numbers[k] for k in ("mu", "cd", "true_mu", "true_cd", "rmse_reset_mps", "rmse_accumulated_mps")})

@@ -39,9 +39,11 @@ thresholds = None      # h'_thresh values for the count curve (None: 0.0005 .. 0
 # %%
 import matplotlib.pyplot as plt
 import numpy as np
+import pandas as pd
 
 from trainlib import notebooks as nb
 from trainlib import segmentation as sg
+from trainlib.plots.segmentation import plot_segmentation, plot_slope_crossings
 from trainlib.readers import default_route
 
 THESIS = {"speed": 29, "slope": 20, "union": 49, "split": 11, "boundaries": 60, "segments": 61}
@@ -50,68 +52,35 @@ speed = sg.segment(route, "speed")
 slope = sg.segment(route, "slope", slope_thresh=slope_thresh)
 combined = sg.segment(route, "combined", slope_thresh=slope_thresh, max_length_m=max_length_m)
 counts = combined.counts()
-print(f"speed-limit boundaries: {speed.n_segments - 1} (thesis {THESIS['speed']})")
-print(f"slope boundaries:       {slope.n_segments - 1} (thesis {THESIS['slope']})")
-print(f"combined: {counts.get('speed', 0)} speed + {counts.get('slope', 0)} slope = "
-      f"{counts.get('speed', 0) + counts.get('slope', 0)} (thesis {THESIS['union']}), + {counts.get('split', 0)} "
-      f"split (thesis {THESIS['split']}) -> {counts['boundaries']} boundaries, {counts['segments']} segments "
-      f"(thesis {THESIS['segments']})")
-print(f"longest combined segment {combined.lengths_m.max():.0f} m, shortest {combined.lengths_m.min():.0f} m")
+pd.DataFrame({"thesis": THESIS,
+              "ours": {"speed": speed.n_segments - 1, "slope": slope.n_segments - 1,
+                       "union": counts.get("speed", 0) + counts.get("slope", 0), "split": counts.get("split", 0),
+                       "boundaries": counts["boundaries"], "segments": counts["segments"]}}).rename_axis("boundaries")
 
+# %% [markdown]
+# Longest and shortest combined segment:
 
 # %%
-def _profile(ax, title):
-    ax.plot(route.x_m / 1000, route.elevation_m, color="tab:red", lw=1.2, label="smoothed height")
-    ax.set_ylabel("height, m")
-    ax.set_title(title)
+pd.Series({"longest_m": combined.lengths_m.max(), "shortest_m": combined.lengths_m.min()}).round(0)
 
-
-STAGE_COLORS = {"speed": "tab:blue", "slope": "tab:green", "split": "tab:red"}
-
-
-def _dots(ax, seg, label=None):
-    x = seg.interior_m
-    colors = [STAGE_COLORS.get(s, "k") for s in seg.stage]
-    ax.scatter(x / 1000, route.height_at(x), c=colors, s=22, zorder=3, edgecolor="k", lw=0.4)
-    for stage, color in STAGE_COLORS.items():
-        n = sum(1 for s in seg.stage if s == stage)
-        if n:
-            ax.scatter([], [], c=color, s=22, edgecolor="k", lw=0.4, label=f"{stage}: {n}")
-    ax.legend(fontsize=8, loc="upper left")
-
-
-fig17, ax = plt.subplots(figsize=(11, 3.5))
-_profile(ax, f"Segmentation on speed-limit changes (thesis Fig. 17): {speed.n_segments - 1} boundaries")
-_dots(ax, speed)
-ax2 = ax.twinx()
-ax2.step(route.x_m[:-1] / 1000, route.step_speed_limit_mps * 3.6, where="post", color="tab:orange", lw=0.8)
-ax2.set_ylabel("speed limit, km/h", color="tab:orange")
-ax.set_xlabel("distance, km")
-nb.save_figure(fig17, "05_fig17_speed_boundaries.png", figures_dir);
+# %%
+fig17 = plot_segmentation(speed, f"Segmentation on speed-limit changes (thesis Fig. 17): {speed.n_segments - 1} boundaries")
+nb.save_figure(fig17, "05_fig17_speed_boundaries.png", figures_dir)
+fig17
 
 # %%
 fig18, (ax, axs) = plt.subplots(2, 1, figsize=(11, 5.5), sharex=True)
-_profile(ax, f"Segmentation on slope threshold crossings (thesis Fig. 18): {slope.n_segments - 1} boundaries")
-_dots(ax, slope)
-axs.plot(route.x_m[1:] / 1000, route.slope, color="0.3", lw=0.8, label="slope h' (Eq. 19)")
-for s in (slope_thresh, -slope_thresh):
-    axs.axhline(s, color="tab:green", ls="--", lw=0.8)
-x_c, d_c = sg.slope_crossings(route, slope_thresh)
-axs.plot(x_c[d_c > 0] / 1000, np.full((d_c > 0).sum(), slope_thresh), "^", color="tab:green", ms=4,
-         label="crossing, dir +1")
-axs.plot(x_c[d_c < 0] / 1000, np.full((d_c < 0).sum(), -slope_thresh), "v", color="tab:purple", ms=4,
-         label="crossing, dir -1")
-axs.set_ylabel("slope")
-axs.set_xlabel("distance, km")
-axs.legend(fontsize=8, ncol=3)
-nb.save_figure(fig18, "05_fig18_slope_boundaries.png", figures_dir);
+plot_segmentation(slope, f"Segmentation on slope threshold crossings (thesis Fig. 18): {slope.n_segments - 1} boundaries",
+                  show_limits=False, ax=ax)
+plot_slope_crossings(route, slope_thresh, sg.slope_crossings(route, slope_thresh), ax=axs)
+nb.save_figure(fig18, "05_fig18_slope_boundaries.png", figures_dir)
+fig18
 
 # %%
-fig19, ax = plt.subplots(figsize=(11, 3.5))
-_profile(ax, f"Combined segmentation with length refinement (thesis Fig. 19): {combined.n_segments} segments")
-_dots(ax, combined)
-ax.set_xlabel("distance, km")
-nb.save_figure(fig19, "05_fig19_combined.png", figures_dir);
+fig19 = plot_segmentation(combined, f"Combined segmentation with length refinement (thesis Fig. 19): "
+                                    f"{combined.n_segments} segments", show_limits=False)
+nb.save_figure(fig19, "05_fig19_combined.png", figures_dir)
+fig19
 
 # %% [markdown]
 # ## How the slope threshold sets the count
@@ -122,8 +91,7 @@ curve = {"slope_thresh": thresholds,
          "slope_boundaries": [sg.segment(route, "slope", slope_thresh=h).n_segments - 1 for h in thresholds],
          "combined_segments": [sg.segment(route, "combined", slope_thresh=h, max_length_m=max_length_m).n_segments
                                for h in thresholds]}
-for h, a, b in zip(*curve.values()):
-    print(f"h'_thresh {h:.4f}: {a:3d} slope boundaries, {b:3d} combined segments")
+pd.DataFrame(curve).set_index("slope_thresh")
 
 # %% [markdown]
 # ## Try it: a slider for h'_thresh
@@ -136,11 +104,8 @@ import ipywidgets as widgets
 
 def _draw(slope_thresh):
     seg = sg.segment(route, "combined", slope_thresh=slope_thresh, max_length_m=max_length_m)
-    f, a = plt.subplots(figsize=(11, 3.5))
-    _profile(a, f"h'_thresh = {slope_thresh:.4f}: {seg.n_segments} segments {seg.counts()}")
-    _dots(a, seg)
-    a.set_xlabel("distance, km")
-    return f
+    return plot_segmentation(seg, f"h'_thresh = {slope_thresh:.4f}: {seg.n_segments} segments {seg.counts()}",
+                             show_limits=False)
 
 
 thresh_slider = widgets.FloatSlider(value=0.002, min=0.0005, max=0.006, step=0.0005, readout_format=".4f",
@@ -167,4 +132,4 @@ numbers = {
                  nb.headline("combined segments", THESIS["segments"], combined.n_segments)],
 }
 nb.save_numbers("05_route_segmentation", numbers, figures_dir)
-counts
+pd.Series(counts)

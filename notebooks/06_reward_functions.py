@@ -37,13 +37,13 @@ figures_dir = None   # None: notebooks/_executed/figures/ (ignored); make notebo
 t_max_s = 15000.0    # time target
 
 # %%
-import matplotlib.pyplot as plt
-import numpy as np
+import pandas as pd
 
 from trainlib import baselines
 from trainlib import notebooks as nb
 from trainlib.env import EnvConfig, TrainPowerEnv
 from trainlib.physics import TrainParams
+from trainlib.plots.rewards import plot_reward_terms
 from trainlib.readers import default_route
 
 params = TrainParams()
@@ -66,12 +66,10 @@ for trip_name, levels in TRIPS.items():
     rows[trip_name] = {reward: {k: v for k, v in nb.rollout(env, acts).items() if k != "infos"}
                        for reward, env in envs.items()}
 print(f"{n} segments, t_max {t_max_s:.0f} s; E_max = P_max t_max = {1600 * t_max_s / 3600:.0f} kWh")
-print(f"{'trip':30s} {'arrival s':>9s} {'kWh':>7s} | {'punctual':>8s} {'base':>6s} {'punish':>7s} {'goal':>4s} |"
-      f" {'energy':>7s} {'base':>6s}")
-for trip_name, r in rows.items():
-    p, e = r["punctual"], r["energy"]
-    print(f"{trip_name:30s} {p['arrival_s']:9.0f} {p['energy_kwh']:7.1f} | {p['total']:8.3f} {p['base']:6.3f} "
-          f"{p['punish']:7.3f} {p['goal']:4.0f} | {e['total']:7.3f} {e['base']:6.3f}")
+pd.DataFrame({trip_name: {"arrival_s": r["punctual"]["arrival_s"], "energy_kwh": r["punctual"]["energy_kwh"],
+                          **{(reward, term): r[reward][term] for reward in ("punctual", "energy")
+                             for term in ("total", "base", "punish", "goal")}}
+              for trip_name, r in rows.items()}).T.round(3)
 
 # %% [markdown]
 # ## The terms side by side
@@ -79,22 +77,9 @@ for trip_name, r in rows.items():
 # lateness; the energy base is the same fraction of E_max that the trip saves.
 
 # %%
-fig, axes = plt.subplots(1, 2, figsize=(13, 4.5), sharey=True)
-names = list(rows)
-y = np.arange(len(names))
-for ax, reward in zip(axes, ("punctual", "energy")):
-    left = np.zeros(len(names))
-    for term, color in (("base", "tab:blue"), ("punish", "tab:red"), ("goal", "tab:green")):
-        vals = np.array([rows[k][reward][term] for k in names])
-        ax.barh(y, vals, left=np.where(vals >= 0, left, 0), color=color, label=term)
-        left = left + np.maximum(vals, 0)
-    ax.plot([rows[k][reward]["total"] for k in names], y, "kD", label="total")
-    ax.set_yticks(y, names)
-    ax.axvline(0, color="0.4", lw=0.8)
-    ax.set_title(f"{reward} reward (Eq. 33)")
-    ax.legend(fontsize=8, loc="lower right")
-fig.tight_layout()
-nb.save_figure(fig, "06_reward_terms.png", figures_dir);
+fig = plot_reward_terms(rows, ("punctual", "energy"))
+nb.save_figure(fig, "06_reward_terms.png", figures_dir)
+fig
 
 # %%
 numbers = {
@@ -105,4 +90,4 @@ numbers = {
                             rows["punctual heuristic"]["punctual"]["total"]),
 }
 nb.save_numbers("06_reward_functions", numbers, figures_dir)
-{k: round(v["punctual"]["total"], 3) for k, v in rows.items()}
+pd.Series({k: v["punctual"]["total"] for k, v in rows.items()}, name="punctual reward").round(3)

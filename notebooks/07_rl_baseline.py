@@ -36,29 +36,29 @@ eval_every = None    # override the evaluation period
 seed = 0             # seed of every random draw of the run
 
 # %%
+import pandas as pd
+
 from trainlib import notebooks as nb
 
 runs = nb.runs_path(runs_dir, fast)
 budget = nb.rl_budget(fast, episodes, eval_every)
 base = nb.run_experiment("baseline", runs, overrides=budget, seed=seed, figures_dir=figures_dir,
                          prefix="07_baseline")
-print(f"{base['episodes']} episodes, {base['n_segments']} segments, {base['wall_s']:.0f} s")
-print(f"best evaluation reward {base['best_eval_reward']:.3f} (thesis 1.285); selected episode "
-      f"{base['selected_episode']}: reward {base['eval_reward']:.3f}, arrival {base['arrival_s']:.0f} s, "
-      f"{base['energy_kwh']:.1f} kWh, {base['punishments']} punished segments")
+print(f"{base['episodes']} episodes, {base['n_segments']} segments, {base['wall_s']:.0f} s; thesis best reward 1.285")
+nb.experiment_table({"baseline": base}, {"baseline": 1.285})
 
 # %% [markdown]
 # ## Fig. 20: loss and reward during training
 
 # %%
-nb.show_image(nb.figures_path(figures_dir) / "07_baseline_loss_reward.png")
+base["plots"]["loss_reward"]
 
 # %% [markdown]
 # ## Fig. 21: the selected model's trip
 # Blue dashes: the constant-speed on-time schedule; the reward punishes leaving its +-10 % band.
 
 # %%
-nb.show_image(nb.figures_path(figures_dir) / "07_baseline_trip.png")
+base["plots"]["trip"]
 
 # %%
 numbers = {
@@ -67,4 +67,4 @@ numbers = {
     "headline": nb.headline("baseline best reward", 1.285, base["best_eval_reward"]),
 }
 nb.save_numbers("07_rl_baseline", numbers, figures_dir)
-{k: base[k] for k in ("best_eval_reward", "arrival_s", "energy_kwh", "first_on_time_episode")}
+pd.Series({k: base[k] for k in ("best_eval_reward", "arrival_s", "energy_kwh", "first_on_time_episode")})

@@ -37,6 +37,8 @@ eval_every = None    # override the evaluation period
 seed = 0             # seed of every random draw of the runs
 
 # %%
+import pandas as pd
+
 from trainlib import notebooks as nb
 
 runs = nb.runs_path(runs_dir, fast)
@@ -44,39 +46,41 @@ budget = nb.rl_budget(fast, episodes, eval_every)
 EXPERIMENTS = [("iter1_no_regularisation", "Fig. 22", 1.352), ("iter1_boundary_noise", "Fig. 23", None),
                ("iter1_equal_lengths", "Fig. 24", None), ("iter1_simple_lookahead", "Fig. 25", 1.394),
                ("iter2_combined", "Figs. 26-27", 1.374)]
-base, results = nb.run_comparison(("baseline", "Fig. 20", 1.285), EXPERIMENTS, runs, overrides=budget,
+REFERENCE = ("baseline", "Fig. 20", 1.285)
+base, results = nb.run_comparison(REFERENCE, EXPERIMENTS, runs, overrides=budget,
                                   seed=seed, figures_dir=figures_dir, prefix="08")
+nb.experiment_table({"baseline": base, **results}, {name: thesis for name, _, thesis in [REFERENCE] + EXPERIMENTS})
 
 # %% [markdown]
 # ## Fig. 22: no state regularisation
 
 # %%
-nb.show_image(nb.figures_path(figures_dir) / "08_iter1_no_regularisation_loss_reward.png")
+results["iter1_no_regularisation"]["plots"]["loss_reward"]
 
 # %% [markdown]
 # ## Fig. 23: randomised segment boundaries
 
 # %%
-nb.show_image(nb.figures_path(figures_dir) / "08_iter1_boundary_noise_loss_reward.png")
+results["iter1_boundary_noise"]["plots"]["loss_reward"]
 
 # %% [markdown]
 # ## Fig. 24: equal segment lengths
 
 # %%
-nb.show_image(nb.figures_path(figures_dir) / "08_iter1_equal_lengths_loss_reward.png")
+results["iter1_equal_lengths"]["plots"]["loss_reward"]
 
 # %% [markdown]
 # ## Fig. 25: simple slope lookahead
 
 # %%
-nb.show_image(nb.figures_path(figures_dir) / "08_iter1_simple_lookahead_loss_reward.png")
+results["iter1_simple_lookahead"]["plots"]["loss_reward"]
 
 # %% [markdown]
 # ## Figs. 26-27: the kept changes combined, and its best trip
 
 # %%
-nb.show_image(nb.figures_path(figures_dir) / "08_iter2_combined_loss_reward.png")
-nb.show_image(nb.figures_path(figures_dir) / "08_iter2_combined_trip.png")
+nb.show(results["iter2_combined"]["plots"]["loss_reward"])
+nb.show(results["iter2_combined"]["plots"]["trip"])
 
 # %%
 numbers = {
@@ -88,4 +92,4 @@ numbers = {
                  nb.headline("combined best reward", 1.374, results["iter2_combined"]["best_eval_reward"])],
 }
 nb.save_numbers("08_iteration1_state", numbers, figures_dir)
-{k: round(v["best_eval_reward"], 3) for k, v in results.items()}
+pd.Series({k: v["best_eval_reward"] for k, v in results.items()}, name="best_eval_reward").round(3)

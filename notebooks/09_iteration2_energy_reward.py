@@ -30,6 +30,8 @@ eval_every = None    # override the evaluation period
 seed = 0             # seed of every random draw of the runs
 
 # %%
+import pandas as pd
+
 from trainlib import notebooks as nb
 
 runs = nb.runs_path(runs_dir, fast)
@@ -38,22 +40,20 @@ ref = nb.run_experiment("iter2_combined", runs, overrides=budget, seed=seed, fig
                         prefix="09_iter2_combined")
 energy = nb.run_experiment("iter2_energy_reward", runs, overrides=budget, seed=seed, reference=ref,
                            figures_dir=figures_dir, prefix="09_iter2_energy_reward")
-for name, r in (("punctual reward (reference)", ref), ("energy reward", energy)):
-    print(f"{name:28s}: best R {r['best_eval_reward']:.3f}, selected trip {r['arrival_s']:.0f} s, "
-          f"{r['energy_kwh']:.1f} kWh, {r['punishments']} punished segments")
+nb.experiment_table({"punctual reward (reference)": ref, "energy reward": energy}, {"energy reward": 1.451})
 
 # %% [markdown]
 # ## Fig. 28: loss and reward with the energy reward (grey: the punctual reference)
 
 # %%
-nb.show_image(nb.figures_path(figures_dir) / "09_iter2_energy_reward_loss_reward.png")
+energy["plots"]["loss_reward"]
 
 # %% [markdown]
 # ## Fig. 29: the best energy-efficient trip
 # Lower power downhill, higher uphill.
 
 # %%
-nb.show_image(nb.figures_path(figures_dir) / "09_iter2_energy_reward_trip.png")
+energy["plots"]["trip"]
 
 # %%
 numbers = {
@@ -63,4 +63,4 @@ numbers = {
     "headline": nb.headline("energy reward best", 1.451, energy["best_eval_reward"]),
 }
 nb.save_numbers("09_iteration2_energy_reward", numbers, figures_dir)
-{k: numbers["energy_reward"][k] for k in ("best_eval_reward", "arrival_s", "energy_kwh")}
+pd.Series({k: numbers["energy_reward"][k] for k in ("best_eval_reward", "arrival_s", "energy_kwh")})

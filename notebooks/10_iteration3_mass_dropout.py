@@ -34,39 +34,43 @@ eval_every = None    # override the evaluation period
 seed = 0             # seed of every random draw of the runs
 
 # %%
+import pandas as pd
+
 from trainlib import notebooks as nb
 
 runs = nb.runs_path(runs_dir, fast)
 budget = nb.rl_budget(fast, episodes, eval_every)
 EXPERIMENTS = [("iter3_mass_randomisation", "Fig. 30", 1.474), ("iter3_slope_segmentation", "Fig. 31", None),
                ("iter3_dropout", "Figs. 32-33", None), ("iter3_soft_update", "Fig. 34", None)]
-ref, results = nb.run_comparison(("iter2_energy_reward", "Fig. 28", 1.451), EXPERIMENTS, runs, overrides=budget,
+REFERENCE = ("iter2_energy_reward", "Fig. 28", 1.451)
+ref, results = nb.run_comparison(REFERENCE, EXPERIMENTS, runs, overrides=budget,
                                  seed=seed, figures_dir=figures_dir, prefix="10")
+nb.experiment_table({REFERENCE[0]: ref, **results}, {name: thesis for name, _, thesis in [REFERENCE] + EXPERIMENTS})
 
 # %% [markdown]
 # ## Fig. 30: randomised mass
 
 # %%
-nb.show_image(nb.figures_path(figures_dir) / "10_iter3_mass_randomisation_loss_reward.png")
+results["iter3_mass_randomisation"]["plots"]["loss_reward"]
 
 # %% [markdown]
 # ## Fig. 31: segmentation on slope changes
 
 # %%
-nb.show_image(nb.figures_path(figures_dir) / "10_iter3_slope_segmentation_loss_reward.png")
+results["iter3_slope_segmentation"]["plots"]["loss_reward"]
 
 # %% [markdown]
 # ## Figs. 32-33: dropout, and the selected trip
 
 # %%
-nb.show_image(nb.figures_path(figures_dir) / "10_iter3_dropout_loss_reward.png")
-nb.show_image(nb.figures_path(figures_dir) / "10_iter3_dropout_trip.png")
+nb.show(results["iter3_dropout"]["plots"]["loss_reward"])
+nb.show(results["iter3_dropout"]["plots"]["trip"])
 
 # %% [markdown]
 # ## Fig. 34: soft target updates
 
 # %%
-nb.show_image(nb.figures_path(figures_dir) / "10_iter3_soft_update_loss_reward.png")
+results["iter3_soft_update"]["plots"]["loss_reward"]
 
 # %%
 numbers = {
@@ -78,4 +82,4 @@ numbers = {
                  nb.headline("slope segmentation segments", 21, results["iter3_slope_segmentation"]["n_segments"])],
 }
 nb.save_numbers("10_iteration3_mass_dropout", numbers, figures_dir)
-{k: round(v["best_eval_reward"], 3) for k, v in results.items()}
+pd.Series({k: v["best_eval_reward"] for k, v in results.items()}, name="best_eval_reward").round(3)

@@ -33,6 +33,8 @@ eval_every = None    # override the evaluation period
 seed = 0             # seed of every random draw of the runs
 
 # %%
+import pandas as pd
+
 from trainlib import notebooks as nb
 
 runs = nb.runs_path(runs_dir, fast)
@@ -44,31 +46,29 @@ three = nb.run_experiment("iter4_three_stage", runs, overrides=budget, seed=seed
                           figures_dir=figures_dir, prefix="11_iter4_three_stage")
 final = nb.run_experiment("final", runs, overrides=long_budget, seed=seed, reference=three,
                           figures_dir=figures_dir, prefix="11_final")
-for name, r, thesis in (("iter4_combined", combined, None), ("iter4_three_stage", three, 1.485),
-                        ("final", final, 1.506)):
-    print(f"{name:18s}: {r['episodes']} episodes, {r['n_segments']} segments, best R {r['best_eval_reward']:.3f}"
-          f" (thesis {thesis if thesis else '-'}), trip {r['arrival_s']:.0f} s, {r['energy_kwh']:.1f} kWh")
+nb.experiment_table({"iter4_combined": combined, "iter4_three_stage": three, "final": final},
+                    {"iter4_three_stage": 1.485, "final": 1.506})
 
 # %% [markdown]
 # ## Figs. 35-36: the new baseline
 
 # %%
-nb.show_image(nb.figures_path(figures_dir) / "11_iter4_combined_loss_reward.png")
-nb.show_image(nb.figures_path(figures_dir) / "11_iter4_combined_trip.png")
+nb.show(combined["plots"]["loss_reward"])
+nb.show(combined["plots"]["trip"])
 
 # %% [markdown]
 # ## Figs. 37-38: three-stage segmentation
 
 # %%
-nb.show_image(nb.figures_path(figures_dir) / "11_iter4_three_stage_loss_reward.png")
-nb.show_image(nb.figures_path(figures_dir) / "11_iter4_three_stage_trip.png")
+nb.show(three["plots"]["loss_reward"])
+nb.show(three["plots"]["trip"])
 
 # %% [markdown]
 # ## Figs. 39-40: 5000 episodes (grey: 3000)
 
 # %%
-nb.show_image(nb.figures_path(figures_dir) / "11_final_loss_reward.png")
-nb.show_image(nb.figures_path(figures_dir) / "11_final_trip.png")
+nb.show(final["plots"]["loss_reward"])
+nb.show(final["plots"]["trip"])
 
 # %%
 numbers = {
@@ -81,4 +81,5 @@ numbers = {
                  nb.headline("three-stage segments", 61, three["n_segments"])],
 }
 nb.save_numbers("11_iteration4_segmentation", numbers, figures_dir)
-{k: round(numbers[k]["best_eval_reward"], 3) for k in ("iter4_combined", "iter4_three_stage", "final")}
+pd.Series({k: numbers[k]["best_eval_reward"] for k in ("iter4_combined", "iter4_three_stage", "final")},
+          name="best_eval_reward").round(3)

@@ -39,13 +39,15 @@ curve_points = None  # energy-time curve points (None: 3 fast, 12 full)
 mass_factors = None  # masses to try, as multiples of 1750 t (None: 0.95, 1, 1.05 fast; 0.9..1.1 full)
 
 # %%
-import matplotlib.pyplot as plt
 import numpy as np
+import pandas as pd
 
 from trainlib import baselines, optimal
 from trainlib import notebooks as nb
 from trainlib.main_job import compare, recommend_with_optimum
 from trainlib.physics import simulate_trip
+from trainlib.plots.optimal import plot_energy_time
+from trainlib.plots.trip import plot_trips
 from trainlib.training import evaluate_run, load_run
 
 runs = nb.runs_path(runs_dir, fast)
@@ -63,11 +65,9 @@ cmp["heuristic"] = {"energy_kwh": heur["energy_kwh"], "arrival_s": heur["arrival
                     "model_saving_pct": 100.0 * (1.0 - rec["energy_kwh"] / heur["energy_kwh"])}
 print(f"final model: {final['episodes']} episodes, {run.boundaries_m.size - 1} segments, "
       f"best evaluation reward {final['best_eval_reward']:.3f} (thesis 1.506)")
-for key in ("model", "constant_800kw", "best_constant_on_time", "lowest_level_on_time", "heuristic", "optimum"):
-    d = cmp.get(key, {})
-    if "energy_kwh" in d:
-        saving = f", model saves {d['model_saving_pct']:+.1f} %" if "model_saving_pct" in d else ""
-        print(f"{key:22s}: {d['energy_kwh']:7.1f} kWh, arrival {d['arrival_s']:6.0f} s{saving}")
+pd.DataFrame({key: {k: cmp[key].get(k) for k in ("energy_kwh", "arrival_s", "model_saving_pct")}
+              for key in ("model", "constant_800kw", "best_constant_on_time", "lowest_level_on_time", "heuristic",
+                          "optimum") if "energy_kwh" in cmp.get(key, {})}).T.round(1)
 
 # %% [markdown]
 # ## The model's trip beside the optimum's
@@ -79,19 +79,9 @@ if rec.get("optimum"):
     trips["exact optimum"] = simulate_trip(route, np.array([r["optimal_power_kw"] for r in rec["rows"]]) * 1e3,
                                            params, t_max_s=t_max, boundaries_m=run.boundaries_m)
 trips["constant 800 kW"] = simulate_trip(route, 800e3, params, t_max_s=t_max)
-fig, (ax_p, ax_v) = plt.subplots(2, 1, figsize=(12, 6), sharex=True)
-for (name, trip), color in zip(trips.items(), ("tab:blue", "tab:green", "0.5")):
-    ax_p.step(trip.x_m[:-1] / 1000, trip.power_w / 1000, where="post", color=color, lw=1.2,
-              label=f"{name}: {trip.energy_kwh:.0f} kWh, {trip.arrival_s:.0f} s")
-    ax_v.plot(trip.x_m / 1000, trip.v_mps * 3.6, color=color, lw=1.0)
-ax_v.fill_between(trips["constant 800 kW"].x_m[:-1] / 1000, 0, trips["constant 800 kW"].speed_limit_mps * 3.6,
-                  step="post", color="tab:orange", alpha=0.15)
-ax_p.set_ylabel("power, kW")
-ax_v.set_ylabel("speed, km/h")
-ax_v.set_xlabel("distance, km")
-ax_p.legend(fontsize=8)
-fig.tight_layout()
-nb.save_figure(fig, "12_model_vs_optimum.png", figures_dir);
+fig = plot_trips(trips)
+nb.save_figure(fig, "12_model_vs_optimum.png", figures_dir)
+fig
 
 # %% [markdown]
 # ## Energy against arrival time
@@ -102,20 +92,12 @@ nb.save_figure(fig, "12_model_vs_optimum.png", figures_dir);
 n_curve = curve_points or (3 if fast else 12)
 curve = optimal.tradeoff_curve(route, run.boundaries_m, params, t_max, n_points=n_curve, progress=False)
 levels = baselines.constant_levels(route, params, t_max)
-fig, ax = plt.subplots(figsize=(8, 5))
-ax.plot(curve["arrival_s"], curve["energy_kwh"], "o-", color="tab:green", label="least energy (optimum per target)")
-lv = [s for s in levels if s["arrival_s"] < 1.3 * t_max]
-ax.plot([s["arrival_s"] for s in lv], [s["energy_kwh"] for s in lv], "s--", color="0.5", label="constant levels")
-for key, marker, color in (("model", "*", "tab:blue"), ("heuristic", "^", "tab:purple"),
-                           ("best_constant_on_time", "v", "0.3"), ("optimum", "D", "tab:green")):
-    d = cmp.get(key, {})
-    if "energy_kwh" in d:
-        ax.plot(d["arrival_s"], d["energy_kwh"], marker, ms=11, color=color, label=key)
-ax.axvline(t_max, color="tab:red", lw=0.8, label="t_max")
-ax.set_xlabel("arrival, s")
-ax.set_ylabel("energy, kWh")
-ax.legend(fontsize=8)
-nb.save_figure(fig, "12_energy_time_curve.png", figures_dir);
+points = {label: cmp[key] for key, label in (("model", "DQN model"), ("best_constant_on_time", "best constant on time"))
+          if "energy_kwh" in cmp.get(key, {})}
+optimum = cmp["optimum"] if "energy_kwh" in cmp.get("optimum", {}) else None
+fig = plot_energy_time(curve, levels, cmp["heuristic"], t_max, optimum, points=points)
+nb.save_figure(fig, "12_energy_time_curve.png", figures_dir)
+fig
 
 # %% [markdown]
 # ## Other train masses
@@ -137,7 +119,7 @@ for f in factors:
         except ValueError as exc:
             row["optimum_error"] = str(exc)
     masses.append(row)
-    print({k: (round(v, 1) if isinstance(v, float) else v) for k, v in row.items()})
+pd.DataFrame(masses).set_index("mass_t").round(1)
 
 # %% [markdown]
 # ## Beyond the thesis: the shielded final model
@@ -162,7 +144,7 @@ for thesis_row in masses:                       # the thesis's final model at ea
         row["shielded_gap_pct"] = 100.0 * (ev_s["energy_kwh"] / thesis_row["optimum_kwh"] - 1.0)
         row["thesis_final_gap_pct"] = 100.0 * (thesis_row["model_kwh"] / thesis_row["optimum_kwh"] - 1.0)
     beyond.append(row)
-    print({k: (round(v, 1) if isinstance(v, float) else v) for k, v in row.items()})
+pd.DataFrame(beyond).set_index("mass_t").round(1)
 
 # %% [markdown]
 # ## The thesis's numbers next to ours
@@ -207,10 +189,7 @@ table = [
     ("exact optimum energy, kWh", None, (cmp.get("optimum") or {}).get("energy_kwh")),
     ("model above the optimum, %", None, (rec.get("optimum") or {}).get("gap_pct")),
 ]
-print(f"{'quantity':34s} {'thesis':>9s} {'ours':>9s}")
-for label, thesis, ours in table:
-    print(f"{label:34s} {thesis if thesis is not None else '-':>9} "
-          f"{(f'{ours:.3f}' if isinstance(ours, float) and abs(ours) < 100 else f'{ours:.1f}') if ours is not None else 'not run':>9}")
+pd.DataFrame(table, columns=["quantity", "thesis", "ours"]).set_index("quantity")
 
 # %%
 numbers = {
@@ -230,4 +209,5 @@ numbers = {
                              next(r["shielded_kwh"] for r in beyond if r["mass_t"] == params.mass_kg / 1000), "kWh")],
 }
 nb.save_numbers("12_evaluation", numbers, figures_dir)
-{k: cmp[k].get("energy_kwh") for k in cmp if isinstance(cmp[k], dict) and "energy_kwh" in cmp[k]}
+pd.Series({k: cmp[k].get("energy_kwh") for k in cmp if isinstance(cmp[k], dict) and "energy_kwh" in cmp[k]},
+          name="energy_kwh").round(1)

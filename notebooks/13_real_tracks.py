@@ -35,13 +35,14 @@ eval_every = None    # override the evaluation period
 seed = 0             # seed of the training runs
 
 # %%
-import matplotlib.pyplot as plt
 import numpy as np
+import pandas as pd
 
 import trainlib
 from trainlib import baselines, optimal, segmentation
 from trainlib import notebooks as nb
 from trainlib.physics import TrainParams
+from trainlib.plots.optimal import plot_energy_ratios
 from trainlib.route import DATA_DIR
 
 TRACK_DIR = DATA_DIR / "ttobench" / "tracks"
@@ -51,7 +52,7 @@ budget = nb.rl_budget(fast, episodes, eval_every)
 if "episodes" in budget and episodes is None:
     budget["episodes"] = int(budget["episodes"] * 5 / 3)
 params = TrainParams()
-results = {}
+results, agents = {}, {}
 for name in tracks:
     path = TRACK_DIR / f"{name}.json"
     route = trainlib.load_route(path)                    # exact profile: not smoothed
@@ -77,35 +78,29 @@ for name in tracks:
                     "levels_kw": opt.levels_kw.tolist(), "seconds": opt.seconds},
         "agent": nb.experiment_numbers(agent),
     }
-    r = results[name]
-    print(f"{name}: {r['length_km']:.1f} km, {seg.n_segments} segments, t_max {t_max:.0f} s")
-    for key in ("constant_800kw", "best_constant_on_time", "heuristic", "optimum"):
-        if r[key]:
-            print(f"  {key:22s}: {r[key]['energy_kwh']:7.1f} kWh, arrival {r[key]['arrival_s']:6.0f} s")
-    print(f"  {'DQN agent':22s}: {agent['energy_kwh']:7.1f} kWh, arrival {agent['arrival_s']:6.0f} s "
-          f"(best reward {agent['best_eval_reward']:.3f}, {agent['episodes']} episodes)")
+    agents[name] = agent
+pd.DataFrame({name: {"length_km": r["length_km"], "n_segments": r["n_segments"], "t_max_s": r["t_max_s"]}
+              for name, r in results.items()}).T.round(1)
+
+# %% [markdown]
+# Energy (kWh) and arrival (s) of each strategy on each track; the DQN agent's best evaluation reward
+# and episodes in the last columns.
+
+# %%
+STRATEGIES = ["constant_800kw", "best_constant_on_time", "heuristic", "agent", "optimum"]
+pd.DataFrame([{"track": name, "strategy": key, "energy_kwh": r[key]["energy_kwh"], "arrival_s": r[key]["arrival_s"],
+               **({"best_reward": r[key]["best_eval_reward"], "episodes": r[key]["episodes"]} if key == "agent" else {})}
+              for name, r in results.items() for key in STRATEGIES if r[key]]).set_index(["track", "strategy"]).round(1)
 
 # %% [markdown]
 # ## Energy of each strategy, relative to the exact optimum
 
 # %%
-fig, ax = plt.subplots(figsize=(9, 4))
-keys = ["constant_800kw", "best_constant_on_time", "heuristic", "agent", "optimum"]
-width = 0.8 / len(tracks)
-for k, name in enumerate(tracks):
-    r = results[name]
-    e_opt = r["optimum"]["energy_kwh"]
-    vals = [(r[key]["energy_kwh"] / e_opt if r[key] else np.nan) for key in keys]
-    ax.bar(np.arange(len(keys)) + k * width, vals, width, label=name)
-ax.set_xticks(np.arange(len(keys)) + 0.4 - width / 2, keys, rotation=15)
-ax.axhline(1.0, color="0.3", lw=0.8)
-ax.set_ylabel("energy / optimum")
-ax.set_ylim(0.8, None)
-ax.legend(fontsize=8)
-fig.tight_layout()
+fig = plot_energy_ratios(results, STRATEGIES)
 nb.save_figure(fig, "13_real_tracks.png", figures_dir)
+nb.show(fig)
 for name in tracks:
-    nb.show_image(nb.figures_path(figures_dir) / f"13_{name}_trip.png")
+    nb.show(agents[name]["plots"]["trip"])
 
 # %%
 first = results[tracks[0]]
@@ -116,5 +111,5 @@ numbers = {
                             if first["best_constant_on_time"] else None, "%"),
 }
 nb.save_numbers("13_real_tracks", numbers, figures_dir)
-{name: {k: (r[k] or {}).get("energy_kwh") for k in ("best_constant_on_time", "heuristic", "optimum")}
- for name, r in results.items()}
+pd.DataFrame({name: {k: (r[k] or {}).get("energy_kwh") for k in ("best_constant_on_time", "heuristic", "optimum")}
+              for name, r in results.items()}).T.round(1)

@@ -68,13 +68,15 @@ reference = [("default route (stand-in)", default_route())] + list(tracks.items(
 # %%
 shown = [generator.generate_route(s) for s in generator.TEST_SEEDS[:n_routes_shown]]
 fig = gplots.route_profiles(shown, reference)
-nb.save_figure(fig, "14_generated_routes.png", figures_dir);
+nb.save_figure(fig, "14_generated_routes.png", figures_dir)
+fig
 
 # %%
 stats = [generator.route_statistics(generator.generate_route(s)) for s in generator.TRAIN_SEEDS[:n_routes_stats]]
 ref_stats = [generator.route_statistics(r) for _, r in reference]
 fig = gplots.route_distributions(stats, ref_stats)
-nb.save_figure(fig, "14_route_distributions.png", figures_dir);
+nb.save_figure(fig, "14_route_distributions.png", figures_dir)
+nb.show(fig)
 pd.DataFrame(ref_stats).round(4)
 
 # %% [markdown]
@@ -124,7 +126,8 @@ pd.Series(summary)
 
 # %%
 fig = gplots.gap_histogram(table)
-nb.save_figure(fig, "14_gap_histogram.png", figures_dir);
+nb.save_figure(fig, "14_gap_histogram.png", figures_dir)
+fig
 
 # %% [markdown]
 # ## The worst instance, against its optimum
@@ -143,7 +146,8 @@ worst = table.loc[table["gap_pct"].idxmax()]
 worst_spec = suite[int(table["gap_pct"].idxmax())][1]
 course, trips = both_trips(gt.build_instance(worst_spec, policy.config.params))
 fig = gplots.trip_against_optimum(course, trips)
-nb.save_figure(fig, "14_worst_instance.png", figures_dir);
+nb.save_figure(fig, "14_worst_instance.png", figures_dir)
+fig
 
 # %% [markdown]
 # ## Try it: pick a route, a mass and a slack

@@ -48,7 +48,6 @@ seeds = None             # fast mode's seed study: None -> [0, 1]
 # %%
 from pathlib import Path
 
-import matplotlib.pyplot as plt
 import pandas as pd
 
 from trainlib import notebooks as nb
@@ -103,7 +102,7 @@ for name, fn, need in (("history", st.plot_history, 1), ("importances", st.plot_
         continue
     fig = fn(study)
     drawn[name] = str(nb.save_figure(fig, f"15_{name}.png", figures_dir))
-    plt.show()
+    nb.show(fig)
 
 # %% [markdown]
 # ## The best configuration, as a config `python -m trainlib train` accepts
@@ -138,7 +137,7 @@ print(f"{seed_spec.base.name}: {reached} of {len(seeds_table)} seeds reach the t
       f"range {gaps.min():.2f} - {gaps.max():.2f} %")
 fig = st.plot_seed_gaps(seeds_table)
 nb.save_figure(fig, "15_seed_study.png", figures_dir)
-plt.show()
+nb.show(fig)
 
 # %%
 numbers = {

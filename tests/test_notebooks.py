@@ -13,6 +13,7 @@ import re
 import shutil
 import sys
 import time
+from pathlib import Path
 
 import nbformat
 import numpy as np
@@ -192,6 +193,28 @@ def test_static_route_map_draws_every_point_and_names_the_stations():
     matplotlib.pyplot.close(fig)
     with pytest.raises(ValueError, match="lat/lon"):
         trainlib.plots.route.plot_route_map(_synthetic_raw(with_latlon=False))
+
+
+def test_smoothing_figures_draw_the_study():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    raw = _synthetic_raw()
+    study = trainlib.route.smoothing_study(raw, [100, 300, 1000])
+    fig = trainlib.plots.route.plot_smoothing(raw, study["routes"], highlight_sigma_m=300)
+    ax = fig.axes[0]
+    assert len(ax.collections[0].get_offsets()) == raw.distance_m.size          # every raw point
+    assert [ln.get_label() for ln in ax.lines] == ["sigma = 100 m", "sigma = 300 m", "sigma = 1000 m"]
+    for ln, r in zip(ax.lines, study["routes"]):
+        np.testing.assert_allclose(ln.get_xydata(), np.column_stack([r.x_m / 1000, r.elevation_m]))
+    assert [ln.get_linewidth() for ln in ax.lines] == [1.0, 2.2, 1.0]             # the chosen sigma stands out
+    matplotlib.pyplot.close(fig)
+    fig = trainlib.plots.route.plot_smoothing_tradeoff(study, chosen_sigma_m=300)
+    ax, ax2 = fig.axes
+    np.testing.assert_allclose(ax.lines[0].get_xydata(), np.column_stack([study["sigma_m"], study["roughness_m"]]))
+    np.testing.assert_allclose(ax2.lines[0].get_xydata(), np.column_stack([study["sigma_m"], study["deviation_m"]]))
+    assert ax.lines[1].get_xdata()[0] == 300
+    matplotlib.pyplot.close(fig)
 
 
 # ---------------------------------------------------------------------------
@@ -378,6 +401,22 @@ def _finite(*values):
     return all(isinstance(v, (int, float)) and math.isfinite(v) for v in values)
 
 
+def _png(path, width_in: float, height_in: float, dpi: int = 120, tight: bool = True):
+    """The figure file at ``path``: an image of a figure of width_in x height_in inches at ``dpi`` (a tight
+    bounding box trims the margins or takes in labels outside the axes, so then within -50 % .. +25 %), not blank."""
+    import matplotlib.image as mpimg
+
+    img = mpimg.imread(path)
+    h, w = img.shape[:2]
+    if tight:
+        assert 0.5 * width_in * dpi <= w <= 1.25 * width_in * dpi and 0.5 * height_in * dpi <= h <= 1.25 * height_in * dpi, \
+            f"{path.name}: {w} x {h} px for a {width_in} x {height_in} in figure"
+    else:
+        assert (w, h) == (round(width_in * dpi), round(height_in * dpi)), f"{path.name}: {w} x {h} px"
+    assert float(img[..., :3].std()) > 0.05, f"{path.name} is blank"
+    return img
+
+
 def check_01(n, fig_dir):
     assert n["n_points"] > 100
     assert n["length_km"] > 100
@@ -388,7 +427,7 @@ def check_01(n, fig_dir):
         html = (fig_dir / name).read_text()
         assert "leaflet" in html.lower() and html.count("L.circleMarker(") == n["n_points"] + n["n_stations"]
         assert _external_resources(html) == [], f"{name} loads scripts from the internet"
-    assert (fig_dir / n["static_map"]).stat().st_size > 10_000
+    _png(fig_dir / n["static_map"], 11, 4.2)
 
 
 def check_02(n, fig_dir):
@@ -397,7 +436,8 @@ def check_02(n, fig_dir):
     assert np.all(np.diff(r) < 0), "roughness must fall as sigma grows"
     assert np.all(np.diff(d) > 0), "deviation from the points must rise as sigma grows"
     assert n["roughness_raw_points_m"] > r[0]
-    assert (fig_dir / "02_height_smoothing.png").stat().st_size > 10_000
+    _png(fig_dir / "02_height_smoothing.png", 11, 4)
+    _png(fig_dir / "02_smoothing_tradeoff.png", 7, 3.5)
 
 
 def check_03(n, fig_dir):
@@ -413,7 +453,7 @@ def check_03(n, fig_dir):
     for s in lv:
         assert s["energy_kwh"] == pytest.approx(s["power_kw"] * s["arrival_s"] / 3600.0, rel=1e-9)
         assert s["on_time"] == (s["arrival_s"] <= 15000.0)
-    assert (fig_dir / "03_train_simulation.png").exists()
+    _png(fig_dir / "03_train_simulation.png", 11, 9)
 
 
 def check_04(n, fig_dir):
@@ -427,8 +467,9 @@ def check_04(n, fig_dir):
     assert 0 < n["n_scored"] < n["n_segments"]                         # braking segments excluded
     assert 0.1 < n["rmse_reset_mps"] < 0.6                             # noise is 0.2 m/s per point
     assert n["rmse_accumulated_min_mps"] <= n["rmse_accumulated_mps"] + 1e-12
-    for name in ("04_error_surface.png", "04_speed_reset.png", "04_speed_accumulated.png"):
-        assert (fig_dir / name).exists()
+    for name, size in (("04_error_surface.png", (17, 4.8)), ("04_speed_reset.png", (13, 6.5)),
+                       ("04_speed_accumulated.png", (13, 6.5))):
+        _png(fig_dir / name, *size)
 
 
 def check_05(n, fig_dir):
@@ -442,8 +483,9 @@ def check_05(n, fig_dir):
     curve = n["threshold_curve"]
     assert all(a >= b for a, b in zip(curve["slope_boundaries"], curve["slope_boundaries"][1:]))
     assert 0 < n["noise_shift_rms_m"] < 15.0                            # N(0, 5 m) shifts
-    for name in ("05_fig17_speed_boundaries.png", "05_fig18_slope_boundaries.png", "05_fig19_combined.png"):
-        assert (fig_dir / name).exists()
+    for name, size in (("05_fig17_speed_boundaries.png", (11, 4.2)), ("05_fig18_slope_boundaries.png", (11, 5.5)),
+                       ("05_fig19_combined.png", (11, 4.2))):
+        _png(fig_dir / name, *size)
 
 
 def check_06(n, fig_dir):
@@ -462,31 +504,62 @@ def check_06(n, fig_dir):
         assert by_reward["punctual"]["punish"] == pytest.approx(by_reward["energy"]["punish"], abs=1e-12)
     assert n["trips"]["1600 kW then coast (stalls)"]["punctual"]["speed_violated"] > 0
     assert n["trips"]["constant 800 kW (late)"]["punctual"]["already_late"] > 0
+    _png(fig_dir / "06_reward_terms.png", 13, 4.5)
 
 
-def _check_experiment(e):
-    levels = [200.0 * i for i in range(9)]
-    assert e["training_rewards_finite"]
-    assert _finite(e["best_eval_reward"], e["selected_eval_reward"], e["eval_reward"], e["arrival_s"], e["energy_kwh"])
-    assert e["best_eval_reward"] >= e["selected_eval_reward"] - 1e-12
-    assert len(e["levels_kw"]) == e["n_segments"] and all(v in levels for v in e["levels_kw"])
-    assert e["schedule_valid"]
-    assert e["energy_kwh"] >= 0 and e["arrival_s"] > 0
+def _check_experiment(e, fig_dir):
+    """A run_experiment result against its run folder and an independent simulation of its schedule."""
+    from trainlib.physics import simulate_trip
+    from trainlib.training import load_run, read_history
+
+    run = load_run(e["run_dir"])
+    cfg, params = run.config, run.config.params
+    assert (cfg.name, cfg.episodes, cfg.seed) == (e["config"], e["episodes"], e["seed"])
+    assert e["n_segments"] == run.boundaries_m.size - 1 == len(e["levels_kw"])
+    assert all(v in params.power_levels_kw for v in e["levels_kw"])
+    # the selected model's trip, simulated again from its levels, has the energy and arrival reported
+    trip = simulate_trip(run.route, np.asarray(e["levels_kw"]) * 1000.0, params, boundaries_m=run.boundaries_m)
+    assert e["energy_kwh"] == pytest.approx(trip.energy_kwh, rel=1e-9)
+    assert e["arrival_s"] == pytest.approx(trip.arrival_s, rel=1e-9)
+    t_max = cfg.env.t_max_s
+    assert e["in_window"] == (cfg.env.early_fraction * t_max <= trip.arrival_s <= t_max)
+    if getattr(cfg.env, "shield", False):                                 # the shield: never late
+        assert trip.arrival_s <= t_max + 1e-6
+    assert 0 <= e["punishments"] <= 3 * e["n_segments"]
+    # the history: the selected episode's greedy evaluation is the one reported, the best is its maximum
+    h = read_history(Path(e["run_dir"]) / "history.csv")
+    assert h["episode"].size == e["episodes"] and e["training_rewards_finite"] and np.all(np.isfinite(h["reward"]))
+    row = int(np.flatnonzero(h["episode"] == e["selected_episode"])[0])
+    assert h["eval_reward"][row] == pytest.approx(e["selected_eval_reward"], abs=1e-12)
+    assert h["eval_energy_kwh"][row] == pytest.approx(e["energy_kwh"], rel=1e-9)
+    assert h["eval_arrival_s"][row] == pytest.approx(e["arrival_s"], rel=1e-9)
+    assert e["eval_reward"] == pytest.approx(e["selected_eval_reward"], abs=1e-12)
+    assert e["best_eval_reward"] == pytest.approx(float(np.nanmax(h["eval_reward"])), abs=1e-12)
+    assert e["final_eval_reward"] == pytest.approx(float(h["eval_reward"][np.isfinite(h["eval_reward"])][-1]), abs=1e-12)
+    if e["first_on_time_episode"] is not None:
+        hit = h["eval_reward"][h["episode"] == e["first_on_time_episode"]]
+        assert hit.size == 1 and hit[0] >= 1.0
+        assert np.all(~(h["eval_reward"][h["episode"] < e["first_on_time_episode"]] >= 1.0))
+    else:
+        assert not np.any(h["eval_reward"] >= 1.0)
+    # its two figures, written at the size the training figures are drawn
+    curves, trip_png = sorted(e["figures"])
+    assert curves.endswith("_loss_reward.png") and trip_png == curves.replace("_loss_reward.png", "_trip.png")
     for f in e["figures"]:
-        assert f.endswith(".png")
+        _png(fig_dir / f, *((12, 4.2) if f.endswith("_loss_reward.png") else (11, 9)), tight=False)
 
 
 def check_07(n, fig_dir):
     b = n["baseline"]
-    _check_experiment(b)
+    _check_experiment(b, fig_dir)
     assert b["n_segments"] == 31                                        # 6000 m segments, last 450 m
-    assert (fig_dir / "07_baseline_loss_reward.png").exists() and (fig_dir / "07_baseline_trip.png").exists()
+    assert sorted(b["figures"]) == ["07_baseline_loss_reward.png", "07_baseline_trip.png"]
 
 
 def check_08(n, fig_dir):
-    _check_experiment(n["baseline"])
+    _check_experiment(n["baseline"], fig_dir)
     for e in n["experiments"].values():
-        _check_experiment(e)
+        _check_experiment(e, fig_dir)
     ex = n["experiments"]
     assert ex["iter1_no_regularisation"]["state"] == "raw" and ex["iter1_no_regularisation"]["obs_dim"] == 3
     assert ex["iter1_simple_lookahead"]["obs_dim"] == 4 + 4             # M = 4 lookahead slopes
@@ -494,8 +567,8 @@ def check_08(n, fig_dir):
 
 
 def check_09(n, fig_dir):
-    _check_experiment(n["reference"])
-    _check_experiment(n["energy_reward"])
+    _check_experiment(n["reference"], fig_dir)
+    _check_experiment(n["energy_reward"], fig_dir)
     assert n["energy_reward"]["reward"] == "energy" and n["reference"]["reward"] == "punctual"
 
 
@@ -503,22 +576,22 @@ def check_10(n, fig_dir):
     from trainlib import segmentation
     from trainlib.readers import default_route
 
-    _check_experiment(n["reference"])
+    _check_experiment(n["reference"], fig_dir)
     for e in n["experiments"].values():
-        _check_experiment(e)
+        _check_experiment(e, fig_dir)
     assert n["experiments"]["iter3_slope_segmentation"]["n_segments"] == \
         segmentation.segment(default_route(), "slope").n_segments
 
 
 def check_11(n, fig_dir):
     for k in ("iter4_combined", "iter4_three_stage", "final"):
-        _check_experiment(n[k])
+        _check_experiment(n[k], fig_dir)
     assert n["final"]["episodes"] > n["iter4_three_stage"]["episodes"]
     assert n["iter4_three_stage"]["lookahead"] == "metadata" and n["iter4_three_stage"]["obs_dim"] == 4 + 6
 
 
 def check_12(n, fig_dir):
-    _check_experiment(n["final"])
+    _check_experiment(n["final"], fig_dir)
     c = n["comparison"]
     opt = c["optimum"]
     t_max = 15000.0
@@ -542,8 +615,8 @@ def check_12(n, fig_dir):
     e800 = [m["constant_800kw_kwh"] for m in heavier]
     assert all(a < b for a, b in zip(e800, e800[1:])), "a heavier train at 800 kW takes longer, so more energy"
     assert len(n["table"]) >= 10
-    for name in ("12_model_vs_optimum.png", "12_energy_time_curve.png"):
-        assert (fig_dir / name).exists()
+    _png(fig_dir / "12_model_vs_optimum.png", 12, 6)
+    _png(fig_dir / "12_energy_time_curve.png", 8.5, 5)
 
 
 def check_13(n, fig_dir):
@@ -554,7 +627,7 @@ def check_13(n, fig_dir):
         assert r["optimum"]["energy_kwh"] <= r["best_constant_on_time"]["energy_kwh"] + 1e-6
         assert r["constant_800kw"]["arrival_s"] > r["t_max_s"]              # t_max = T(800 kW) / 1.036
         assert len(r["optimum"]["levels_kw"]) == r["n_segments"]
-        _check_experiment(r["agent"])
+        _check_experiment(r["agent"], fig_dir)
         assert r["agent"]["n_segments"] == r["n_segments"]
 
 
@@ -577,6 +650,11 @@ def test_notebook_executes_in_fast_mode(info, tmp_path, shared_runs):
     errors = [o for c in executed.cells if c.cell_type == "code" for o in c.get("outputs", [])
               if o.get("output_type") == "error"]
     assert not errors
+    # the notebook shows each figure it draws (the Figure itself): a cell that writes or shows one has an image
+    for c in executed.cells:
+        if c.cell_type == "code" and any(k in c.source for k in ("save_figure(", '["plots"]')):
+            assert any("image/png" in o.get("data", {}) for o in c.get("outputs", [])), \
+                f"{info.name}: no figure shown by the cell {c.source.strip().splitlines()[0]!r}"
     assert run.numbers.get("headline"), "every notebook reports a headline number"
     check = CHECKS.get(info.number)          # notebooks added later bring their checks here, or in their own tests
     if check is not None:
@@ -660,6 +738,30 @@ def test_rollout_splits_the_reward_into_the_terms_of_eq33():
     assert r["goal"] == (1.0 if 0.9 * t_max <= r["arrival_s"] <= t_max else 0.0)
     with pytest.raises(ValueError, match="5 segments"):
         nbs.rollout(env, [8] * 4)
+
+
+def test_reward_terms_figure_stacks_the_terms_of_each_trip():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from trainlib.plots.rewards import plot_reward_terms
+
+    rows = {"late": {"punctual": {"base": 0.4, "punish": -0.3, "goal": 0.0, "total": 0.1},
+                     "energy": {"base": 0.2, "punish": -0.3, "goal": 0.0, "total": -0.1}},
+            "on time": {"punctual": {"base": 0.5, "punish": 0.0, "goal": 1.0, "total": 1.5},
+                        "energy": {"base": 0.3, "punish": 0.0, "goal": 1.0, "total": 1.3}}}
+    fig = plot_reward_terms(rows)
+    for ax, reward in zip(fig.axes, ("punctual", "energy")):
+        assert ax.get_title() == f"{reward} reward (Eq. 33)"
+        bars = ax.patches                                 # base, punish, goal for each trip, in that order
+        assert len(bars) == 3 * len(rows)
+        for k, term in enumerate(("base", "punish", "goal")):
+            widths = [b.get_width() for b in bars[k * len(rows):(k + 1) * len(rows)]]
+            assert widths == pytest.approx([rows[t][reward][term] for t in rows])
+        goal_left = [b.get_x() for b in bars[2 * len(rows):]]
+        assert goal_left == pytest.approx([rows[t][reward]["base"] for t in rows])   # after the positive base
+        assert list(ax.lines[0].get_xdata()) == pytest.approx([rows[t][reward]["total"] for t in rows])
+    matplotlib.pyplot.close(fig)
 
 
 def test_first_episode_at_least_and_budget():

@@ -202,3 +202,20 @@ def test_energy_time_plot_draws_the_curve_and_the_points_given(hill):
     np.testing.assert_allclose(speed.get_ydata(), res.trip.v_mps * 3.6)
     assert f"{res.energy_kwh:.1f} kWh" in fig._suptitle.get_text()
     plt.close(fig)
+
+
+def test_energy_ratio_figure_has_one_bar_per_track_and_strategy():
+    import matplotlib.pyplot as plt
+
+    from trainlib.plots.optimal import plot_energy_ratios
+
+    results = {"A": {"optimum": {"energy_kwh": 100.0}, "constant": {"energy_kwh": 120.0}, "agent": None},
+               "B": {"optimum": {"energy_kwh": 50.0}, "constant": {"energy_kwh": 55.0}, "agent": {"energy_kwh": 60.0}}}
+    fig = plot_energy_ratios(results, ["constant", "agent", "optimum"])
+    ax = fig.axes[0]
+    heights = [b.get_height() for b in ax.patches]
+    assert heights[:3] == pytest.approx([1.2, np.nan, 1.0], nan_ok=True)          # track A; no agent there
+    assert heights[3:] == pytest.approx([1.1, 1.2, 1.0])
+    assert [t.get_text() for t in ax.get_xticklabels()] == ["constant", "agent", "optimum"]
+    assert [t.get_text() for t in ax.get_legend().get_texts()] == ["A", "B"]
+    plt.close(fig)

@@ -22,6 +22,12 @@ from pathlib import Path
 
 import numpy as np
 
+from .env import PUNISHMENTS, arrived_in_window
+from .env import rollout as env_rollout
+from .physics import simulate_trip
+from .plots import save
+from .plots.training import plot_learning_curves, plot_trip_profile
+
 REPO_DIR = Path(__file__).resolve().parent.parent
 NOTEBOOKS_DIR = REPO_DIR / "notebooks"
 """Folder holding the paired ``NN_name.py`` / ``NN_name.ipynb`` notebooks."""
@@ -78,10 +84,12 @@ def save_numbers(name: str, numbers: dict, figures_dir=None) -> Path:
 
 
 def save_figure(fig, filename: str, figures_dir=None, dpi: int = 120) -> Path:
-    """Save a matplotlib figure as PNG into the figures folder and return its path."""
-    path = figures_path(figures_dir) / filename
-    fig.savefig(path, dpi=dpi, bbox_inches="tight")
-    return path
+    """Write a figure as PNG (tight bounding box) into the figures folder and close it; return the path.
+
+    The notebook shows the Figure itself afterwards (the cell's last expression ``fig``, or
+    :func:`show`): a closed figure still displays, and is shown only once.
+    """
+    return save(fig, figures_path(figures_dir) / filename, dpi=dpi, bbox_inches="tight")
 
 
 def headline(label: str, thesis, ours, unit: str = "") -> dict:
@@ -90,7 +98,7 @@ def headline(label: str, thesis, ours, unit: str = "") -> dict:
 
 
 def show(widget) -> None:
-    """Display a widget in a notebook; a no-op outside IPython (headless-safe, never blocks)."""
+    """Display a widget or a matplotlib Figure in a notebook; a no-op outside IPython (headless-safe, never blocks)."""
     try:
         from IPython import get_ipython
         from IPython.display import display
@@ -165,45 +173,14 @@ def slider_figure(draw, control) -> SliderFigure:
     return sf
 
 
-def show_image(path) -> None:
-    """Display a PNG inside a notebook (no-op outside IPython)."""
-    try:
-        from IPython import get_ipython
-        from IPython.display import Image, display
-    except ImportError:  # pragma: no cover
-        return
-    if get_ipython() is not None:
-        display(Image(filename=str(path)))
-
-
 def rollout(env, actions, mass_kg: float | None = None) -> dict:
-    """Drive ``env`` (a :class:`trainlib.env.TrainPowerEnv`) through a fixed list of actions, one per segment.
+    """:func:`trainlib.env.rollout` of a fixed list of actions, one per segment, as the reward terms of Eq. (33).
 
-    Returns the reward split into the terms of thesis Eq. (33): ``base`` = sum of
-    c_frac r_base, ``punish`` = sum of c_frac r_punish, ``goal`` = r_goal, ``total``;
-    the counts of each punishment, arrival, energy and the per-segment infos.
+    ``base`` = sum of c_frac r_base, ``punish`` = sum of c_frac r_punish, ``goal`` = r_goal, ``total``;
+    the counts of each punishment, arrival, energy and the per-segment infos (:meth:`trainlib.env.Rollout.reward_terms`).
     Boundary noise is off and the mass nominal unless ``mass_kg`` is given.
     """
-    acts = [int(a) for a in np.asarray(actions).ravel()]
-    if len(acts) != env.n_segments:
-        raise ValueError(f"rollout: {len(acts)} actions for {env.n_segments} segments")
-    env.reset(options={"mass_kg": mass_kg, "noise": False})
-    total, infos = 0.0, []
-    for a in acts:
-        _, r, done, _, info = env.step(a)
-        total += r
-        infos.append(info)
-    if not done:  # pragma: no cover - guaranteed by the action count
-        raise ValueError("rollout: episode did not end after the last segment")
-    base = float(sum(i["c_frac"] * i["r_base"] for i in infos))
-    punish = float(sum(i["c_frac"] * i["r_punish"] for i in infos))
-    goal = float(sum(i["r_goal"] for i in infos))
-    return {"total": float(total), "base": base, "punish": punish, "goal": goal,
-            "not_on_schedule": int(sum(i["not_on_schedule"] for i in infos)),
-            "already_late": int(sum(i["already_late"] for i in infos)),
-            "speed_violated": int(sum(i["speed_violated"] for i in infos)),
-            "arrival_s": float(infos[-1]["time_s"]), "energy_kwh": float(infos[-1]["energy_j"]) / 3.6e6,
-            "levels_kw": [float(i["power_kw"]) for i in infos], "infos": infos}
+    return env_rollout(env, actions, mass_kg).reward_terms()
 
 
 def levels_to_actions(params, levels_kw) -> list[int]:
@@ -252,17 +229,16 @@ def run_experiment(config: str, runs_dir, *, overrides: dict | None = None, seed
     ``route_sigma_m`` train on another route), ``env_overrides`` EnvConfig fields
     (e.g. ``t_max_s``); ``reference`` is a
     previous :func:`run_experiment` result (or run folder) whose curves are overlaid.
-    The run's loss/reward and trip figures are copied into ``figures_dir`` as
+    The run's loss/reward curves and its selected model's trip are drawn and written into ``figures_dir`` as
     ``PREFIX_loss_reward.png`` and ``PREFIX_trip.png``.  Returns the numbers (JSON-able),
-    with ``run_dir``, ``history`` (arrays) and ``figures`` besides.
+    with ``run_dir``, ``history`` (arrays), ``figures`` (the file names) and ``plots`` (the two
+    matplotlib Figures, closed, for the notebook to show) besides.
 
     With ``reuse`` a finished run folder written by the same configuration (its
     config.json equal to this one) is read instead of trained again: training is
     seeded, so the result would be identical (notebooks share the baseline runs).
     """
-    import shutil
-
-    from .training import CONFIG_DIR, load_config, read_history, train
+    from .training import CONFIG_DIR, load_config, load_run, read_history, train
 
     path = Path(config) if str(config).endswith(".toml") else CONFIG_DIR / f"{config}.toml"
     cfg = load_config(path)
@@ -276,19 +252,13 @@ def run_experiment(config: str, runs_dir, *, overrides: dict | None = None, seed
     out = Path(runs_dir) / f"{cfg.name}{tag}_s{cfg.seed}_{cfg.episodes}ep"
     ref_dir = reference["run_dir"] if isinstance(reference, dict) else reference
     summary = None
-    if reuse and (out / "summary.json").exists() and (out / "config.json").exists() and \
-            (out / "figures" / "loss_reward.png").exists():
+    if reuse and (out / "summary.json").exists() and (out / "config.json").exists():
         same = json.loads((out / "config.json").read_text()) == \
             json.loads(json.dumps(cfg.to_dict(), default=float))
         if same:
             summary = json.loads((out / "summary.json").read_text())
-            if ref_dir is not None:      # redraw the curves against this reference
-                from .plots.training import plot_learning_curves
-
-                plot_learning_curves(read_history(out / "history.csv"), out / "figures" / "loss_reward.png",
-                                     reference=read_history(Path(ref_dir) / "history.csv"), title=cfg.name)
-    if summary is None:
-        summary = train(cfg, out, progress=False, reference_dir=ref_dir)
+    if summary is None:                  # the figures are drawn below, for the notebook
+        summary = train(cfg, out, progress=False, reference_dir=ref_dir, figures=False)
     history = read_history(out / "history.csv")
     ev = summary["eval"]
     levels = [float(v) for v in ev["levels_kw"]]
@@ -298,37 +268,40 @@ def run_experiment(config: str, runs_dir, *, overrides: dict | None = None, seed
     numbers = {
         "config": cfg.name, "episodes": cfg.episodes, "seed": cfg.seed, "n_segments": summary["n_segments"],
         "obs_dim": summary["obs_dim"], "reward": cfg.env.reward, "state": cfg.env.state,
-        "lookahead": cfg.env.lookahead, "segmentation": cfg.env.segmentation,
+        "lookahead": cfg.env.lookahead, "segmentation": cfg.env.segmentation.strategy,
         "best_eval_reward": summary["best_eval_reward"], "selected_eval_reward": summary["selected_eval_reward"],
         "selected_episode": summary["selected_episode"], "final_eval_reward": summary["final_eval_reward"],
         "final_loss": float(np.nanmean(history["loss"][-max(1, len(history["loss"]) // 10):]))
         if np.isfinite(history["loss"]).any() else None,
         "first_on_time_episode": first_episode_at_least(history, 1.0),
         "eval_reward": ev["reward"], "arrival_s": ev["arrival_s"], "energy_kwh": ev["energy_kwh"],
-        "in_window": bool(cfg.env.early_fraction * t_max <= ev["arrival_s"] <= t_max),
-        "punishments": int(ev["not_on_schedule"] + ev["already_late"] + ev["speed_violated"]),
+        "in_window": arrived_in_window(ev["arrival_s"], cfg.env),
+        "punishments": int(sum(ev[k] for k in PUNISHMENTS)),
         "levels_kw": levels, "schedule_valid": bool(valid),
         "training_rewards_finite": bool(np.all(np.isfinite(history["reward"]))),
         "wall_s": summary["wall_s"],
     }
-    figs = []
+    ref_path = Path(ref_dir) / "history.csv" if ref_dir is not None else None
+    run = load_run(out)
+    trip = simulate_trip(run.route, np.asarray(levels) * 1000.0, cfg.params, t_max_s=t_max,
+                         boundaries_m=run.boundaries_m)
+    plots = {"loss_reward": plot_learning_curves(history, title=cfg.name,
+                                                 reference=read_history(ref_path) if ref_path and ref_path.exists()
+                                                 else None),
+             "trip": plot_trip_profile(trip, route=run.route, t_max_s=t_max, title=f"{cfg.name}: selected model")}
     prefix = prefix or cfg.name
-    for name in ("loss_reward.png", "trip.png"):
-        src = out / "figures" / name
-        if src.exists():
-            dst = figures_path(figures_dir) / f"{prefix}_{name}"
-            shutil.copyfile(src, dst)
-            figs.append(str(dst.name))
-    return {**numbers, "figures": figs, "run_dir": str(out), "history": history}
+    figs = [save(fig, figures_path(figures_dir) / f"{prefix}_{name}.png").name for name, fig in plots.items()]
+    return {**numbers, "figures": figs, "run_dir": str(out), "history": history, "plots": plots}
 
 
 def run_comparison(reference, experiments, runs_dir, *, overrides: dict | None = None, seed: int = 0,
                    figures_dir=None, prefix: str = "") -> tuple[dict, dict]:
-    """Train a reference experiment and each experiment against it; print one table row each.
+    """Train a reference experiment and each experiment against it (its curves overlaid in grey).
 
     ``reference`` and every entry of ``experiments`` are ``(config name, thesis figure, thesis best
     reward or None)``; figures are written as ``{prefix}_{config name}_*``.  Returns the reference
-    result and a dict of results by config name (see :func:`run_experiment`).
+    result and a dict of results by config name (see :func:`run_experiment`, and
+    :func:`experiment_table` for the table).
     """
     def run(name, ref=None):
         return run_experiment(name, runs_dir, overrides=overrides, seed=seed, reference=ref,
@@ -336,13 +309,21 @@ def run_comparison(reference, experiments, runs_dir, *, overrides: dict | None =
 
     ref = run(reference[0])
     results = {name: run(name, ref) for name, _, _ in experiments}
-    print(f"{'experiment':26s} {'segments':>8s} {'best R':>7s} {'thesis':>7s} {'first on time':>13s} "
-          f"{'arrival s':>9s} {'kWh':>7s}")
-    for name, _, thesis in [reference] + list(experiments):
-        r = ref if name == reference[0] else results[name]
-        print(f"{name:26s} {r['n_segments']:8d} {r['best_eval_reward']:7.3f} {thesis if thesis else '-':>7} "
-              f"{str(r['first_on_time_episode']):>13s} {r['arrival_s']:9.0f} {r['energy_kwh']:7.1f}")
     return ref, results
+
+
+def experiment_table(results: dict, thesis: dict | None = None):
+    """A pandas DataFrame with one row per :func:`run_experiment` result (``results``: name -> result):
+    segments, episodes, best evaluation reward beside the thesis's (``thesis``: name -> value or None),
+    first episode on time, and the selected model's arrival, energy and punished segments."""
+    import pandas as pd
+
+    thesis = thesis or {}
+    rows = {name: {"segments": r["n_segments"], "episodes": r["episodes"], "best_reward": r["best_eval_reward"],
+                   "thesis_best_reward": thesis.get(name), "first_on_time_episode": r["first_on_time_episode"],
+                   "arrival_s": r["arrival_s"], "energy_kwh": r["energy_kwh"], "punishments": r["punishments"]}
+            for name, r in results.items()}
+    return pd.DataFrame.from_dict(rows, orient="index").rename_axis("experiment").round(3)
 
 
 def load_numbers(name: str, figures_dir=None) -> dict | None:
@@ -352,5 +333,5 @@ def load_numbers(name: str, figures_dir=None) -> dict | None:
 
 
 def experiment_numbers(result: dict) -> dict:
-    """The JSON-able part of a :func:`run_experiment` result (drops the history arrays)."""
-    return {k: v for k, v in result.items() if k != "history"}
+    """The JSON-able part of a :func:`run_experiment` result (drops the history arrays and the Figures)."""
+    return {k: v for k, v in result.items() if k not in ("history", "plots")}

@@ -16,17 +16,15 @@ from pathlib import Path
 
 import numpy as np
 
+from . import pyplot
+
 LEAFLET_DIR = Path(__file__).resolve().parent / "assets" / "leaflet"
 """Leaflet's dist files (leaflet.js, leaflet.css, images/) and its LICENSE, shipped with trainlib."""
 
 
 def plot_smoothing(raw, routes, ax=None, highlight_sigma_m: float | None = 1000.0):
     """Thesis Fig. 12: raw elevation points and the smoothed profiles for several sigmas."""
-    from . import use_agg_if_headless
-
-    use_agg_if_headless()
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     if ax is None:
         fig, ax = plt.subplots(figsize=(11, 4))
     else:
@@ -47,8 +45,6 @@ def plot_smoothing(raw, routes, ax=None, highlight_sigma_m: float | None = 1000.
 def plot_smoothing_tradeoff(study: dict, chosen_sigma_m: float | None = 1000.0, ax=None):
     """Roughness (left axis) and RMS deviation from the points (right axis) against sigma, from
     :func:`trainlib.route.smoothing_study`; a vertical line at the chosen sigma.  Returns the Figure."""
-    from . import pyplot
-
     if ax is None:
         fig, ax = pyplot().subplots(figsize=(7, 3.5))
     else:
@@ -97,15 +93,10 @@ def plot_route_map(route, ax=None, values=None, label: str = "raw elevation, m",
     entry per raw point (default: the raw elevation).  Longitude is scaled by
     cos(latitude) so distances look right.  Needs no network, unlike the folium maps.
     """
-    from . import use_agg_if_headless
-
-    use_agg_if_headless()
-    import matplotlib.pyplot as plt
-
     raw = _raw_of(route)
     lat, lon, vals = _checked_points(raw, values)
     if ax is None:
-        fig, ax = plt.subplots(figsize=(11, 4.2))
+        fig, ax = pyplot().subplots(figsize=(11, 4.2))
     else:
         fig = ax.figure
     ax.plot(lon, lat, color="0.75", lw=1.0, zorder=1)
