@@ -311,20 +311,8 @@ def _merge_overrides(path: str, base_raw: dict, overrides, study_dir: Path) -> d
     return out
 
 
-def load_study_file(path, *, name: str | None = None) -> StudySpec:
-    """Read and check a study file; every problem raises :class:`StudyFileError` naming file and key."""
-    path = Path(path)
-    src = str(path)
-    try:
-        with open(path, "rb") as fh:
-            d = tomllib.load(fh)
-    except FileNotFoundError:
-        raise StudyFileError(f"{src}: study file not found") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise StudyFileError(f"{src}: invalid TOML: {exc}") from None
-    for key in d:
-        if key not in _TOP_KEYS:
-            raise StudyFileError(f"{src}: unknown key {key!r} (known: {sorted(_TOP_KEYS)})")
+def _study_base(src: str, d: dict, path: Path) -> TrainConfig:
+    """The study's base training config: its file's own base chain, the study's overrides and episodes."""
     if "base" not in d or not isinstance(d["base"], str):
         raise StudyFileError(f"{src}: 'base' must name a training config (path relative to the study file)")
     base_path = Path(d["base"])
@@ -345,10 +333,11 @@ def load_study_file(path, *, name: str | None = None) -> StudySpec:
         base = TrainConfig.from_dict(merged, source=f"{src}: base {base_path.name}")
     except ValueError as exc:
         raise StudyFileError(str(exc)) from None
+    return base
 
-    study_name = name or d.get("name", path.stem)
-    if not (isinstance(study_name, str) and study_name and all(c.isalnum() or c in "-_." for c in study_name)):
-        raise StudyFileError(f"{src}: 'name' must be letters, digits, '-', '_' or '.', got {study_name!r}")
+
+def _study_space(src: str, d: dict, base: TrainConfig) -> list:
+    """The knobs of [space] (an [space.env.X] table is the env knob env.X)."""
     space = d.get("space", {})
     if not isinstance(space, dict):
         raise StudyFileError(f"{src}: 'space' must be a table of knobs")
@@ -359,23 +348,13 @@ def load_study_file(path, *, name: str | None = None) -> StudySpec:
                 knobs.append(_parse_knob(src, f"{knob}.{sub}", skd, base))
         else:
             knobs.append(_parse_knob(src, knob, kd, base))
-    has_seed = any(k.name == "seed" for k in knobs)
-    if has_seed and "seeds" in d:
-        raise StudyFileError(f"{src}: 'seeds' and 'space.seed' exclude each other (a seed knob is one seed per trial)")
-    seeds = d.get("seeds", [base.seed])
-    if not (isinstance(seeds, list) and seeds and all(_is_int(s) for s in seeds)):
-        raise StudyFileError(f"{src}: 'seeds' must be a non-empty list of integers, got {seeds!r}")
-    if len(set(seeds)) != len(seeds):
-        raise StudyFileError(f"{src}: 'seeds' has duplicates: {seeds}")
-    masses = d.get("masses", [0.9, 1.0, 1.1])
-    if not (isinstance(masses, list) and masses and all(_is_num(m) and 0.5 <= m <= 2.0 for m in masses)):
-        raise StudyFileError(f"{src}: 'masses' must be a non-empty list of mass factors in [0.5, 2], got {masses!r}")
-    if 1.0 not in masses:
-        raise StudyFileError(f"{src}: 'masses' must contain the nominal mass 1.0, got {masses!r}")
-    objective = d.get("objective", "gap_to_optimum_pct")
-    if objective not in OBJECTIVES:
-        raise StudyFileError(f"{src}: 'objective' must be one of {OBJECTIVES}, got {objective!r}")
+    if not knobs:
+        raise StudyFileError(f"{src}: 'space' names no knob")
+    return knobs
 
+
+def _study_pruner(src: str, d: dict) -> dict:
+    """[pruner]: kind and its known integer options, report_every (evaluations between reports)."""
     pruner = dict(d.get("pruner", {"kind": "median"}))
     pk = pruner.get("kind", "median")
     pruner["kind"] = pk
@@ -398,6 +377,11 @@ def load_study_file(path, *, name: str | None = None) -> StudySpec:
             raise StudyFileError(f"{src}: pruner.{key} must be an integer >= 0, got {value!r}")
     pruner.setdefault("report_every", 1)
 
+    return pruner
+
+
+def _study_sampler(src: str, d: dict) -> dict:
+    """[sampler]: kind and its known integer options."""
     sampler = dict(d.get("sampler", {"kind": "tpe"}))
     sk = sampler.get("kind", "tpe")
     sampler["kind"] = sk
@@ -413,10 +397,13 @@ def load_study_file(path, *, name: str | None = None) -> StudySpec:
         if not (_is_int(value) and value >= 0):
             raise StudyFileError(f"{src}: sampler.{key} must be an integer >= 0, got {value!r}")
     sampler.setdefault("seed", 0)
-    if not knobs:
-        raise StudyFileError(f"{src}: 'space' names no knob")
+    return sampler
+
+
+def _study_trials(src: str, d: dict, knobs: list, sampler_kind: str) -> int:
+    """The number of trials: default the grid's size (grid sampler) or 16; never more than the grid holds."""
     grid_size = None
-    if sk == "grid":
+    if sampler_kind == "grid":
         grid_size = 1
         for k in knobs:
             try:
@@ -428,6 +415,48 @@ def load_study_file(path, *, name: str | None = None) -> StudySpec:
         raise StudyFileError(f"{src}: 'trials' must be a positive integer, got {trials!r}")
     if grid_size is not None and trials > grid_size:
         raise StudyFileError(f"{src}: 'trials' ({trials}) exceeds the grid's {grid_size} points")
+    return trials
+
+
+def load_study_file(path, *, name: str | None = None) -> StudySpec:
+    """Read and check a study file; every problem raises :class:`StudyFileError` naming file and key."""
+    path = Path(path)
+    src = str(path)
+    try:
+        with open(path, "rb") as fh:
+            d = tomllib.load(fh)
+    except FileNotFoundError:
+        raise StudyFileError(f"{src}: study file not found") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise StudyFileError(f"{src}: invalid TOML: {exc}") from None
+    for key in d:
+        if key not in _TOP_KEYS:
+            raise StudyFileError(f"{src}: unknown key {key!r} (known: {sorted(_TOP_KEYS)})")
+    base = _study_base(src, d, path)
+    study_name = name or d.get("name", path.stem)
+    if not (isinstance(study_name, str) and study_name and all(c.isalnum() or c in "-_." for c in study_name)):
+        raise StudyFileError(f"{src}: 'name' must be letters, digits, '-', '_' or '.', got {study_name!r}")
+    knobs = _study_space(src, d, base)
+    has_seed = any(k.name == "seed" for k in knobs)
+    if has_seed and "seeds" in d:
+        raise StudyFileError(f"{src}: 'seeds' and 'space.seed' exclude each other (a seed knob is one seed per trial)")
+    seeds = d.get("seeds", [base.seed])
+    if not (isinstance(seeds, list) and seeds and all(_is_int(s) for s in seeds)):
+        raise StudyFileError(f"{src}: 'seeds' must be a non-empty list of integers, got {seeds!r}")
+    if len(set(seeds)) != len(seeds):
+        raise StudyFileError(f"{src}: 'seeds' has duplicates: {seeds}")
+    masses = d.get("masses", [0.9, 1.0, 1.1])
+    if not (isinstance(masses, list) and masses and all(_is_num(m) and 0.5 <= m <= 2.0 for m in masses)):
+        raise StudyFileError(f"{src}: 'masses' must be a non-empty list of mass factors in [0.5, 2], got {masses!r}")
+    if 1.0 not in masses:
+        raise StudyFileError(f"{src}: 'masses' must contain the nominal mass 1.0, got {masses!r}")
+    objective = d.get("objective", "gap_to_optimum_pct")
+    if objective not in OBJECTIVES:
+        raise StudyFileError(f"{src}: 'objective' must be one of {OBJECTIVES}, got {objective!r}")
+
+    pruner = _study_pruner(src, d)
+    sampler = _study_sampler(src, d)
+    trials = _study_trials(src, d, knobs, sampler["kind"])
     for key in ("heartbeat_s", "max_retry"):
         if key in d and not (_is_int(d[key]) and d[key] >= (1 if key == "heartbeat_s" else 0)):
             raise StudyFileError(f"{src}: {key!r} must be a {'positive' if key == 'heartbeat_s' else 'non-negative'} "
