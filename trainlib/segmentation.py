@@ -41,7 +41,7 @@ Nothing is clipped or reordered; after 1000 rounds a ``ValueError`` is raised.
 from __future__ import annotations
 
 import math
-import sys
+import warnings
 from dataclasses import dataclass, field
 from functools import cached_property
 
@@ -369,8 +369,8 @@ def synthetic_route(length_m: float = 180_450.0, seed: int = 0, sigma_m: float |
 
 
 def route_or_synthetic() -> Route:
-    """The default route if its data folder is present, else :func:`synthetic_route` (with a note)."""
+    """The default route if its data folder is present, else :func:`synthetic_route` (with a warning: a library prints nothing)."""
     if (DEFAULT_ROUTE_DIR / "route.json").exists():
         return default_route()
-    print(f"note: {DEFAULT_ROUTE_DIR} missing; using the synthetic route", file=sys.stderr)
+    warnings.warn(f"{DEFAULT_ROUTE_DIR} missing; using the synthetic route", stacklevel=2)
     return synthetic_route()
