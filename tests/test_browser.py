@@ -249,7 +249,10 @@ def test_notebooks_in_jupyterlab_offline(lab, browser_page):
             box = cell.locator(".widget-slider .slider-container, .widget-slider .noUi-target").first.bounding_box()
             assert box and box["width"] >= 300, f"slider only {box} wide"
 
+        timings[f"{number}_checks_s"] = round(time.perf_counter() - t0 - run_s, 1)
+        t2 = time.perf_counter()
         _save(page, panel)
+        timings[f"{number}_save_s"] = round(time.perf_counter() - t2, 1)
         saved = json.loads((repo / "notebooks" / f"{info.name}.ipynb").read_text())
         errors = [o for c in saved["cells"] for o in c.get("outputs", []) if o.get("output_type") == "error"]
         assert not errors, f"{info.name}: {errors}"
@@ -258,9 +261,11 @@ def test_notebooks_in_jupyterlab_offline(lab, browser_page):
         timings[f"{number}_run_all_s"] = round(run_s, 1)
         timings[f"{number}_total_s"] = round(time.perf_counter() - t0, 1)
         (SHOTS_DIR / "timings.json").write_text(json.dumps(timings, indent=1) + "\n")
+        t3 = time.perf_counter()
         _menu(page, "File", "Close and Shut Down Notebook")          # frees the kernel's CPU for the next
         page.locator(".jp-Dialog button.jp-mod-accept").first.click(timeout=10_000)
         page.locator(".lm-TabBar-tab", has_text=f"{info.name}.ipynb").wait_for(state="detached", timeout=30_000)
+        timings[f"{number}_close_s"] = round(time.perf_counter() - t3, 1)
     # a whole session with outputs saved leaves nothing to commit and nothing in `git status`
     time.sleep(1.0)
     assert _git(repo, "status", "--porcelain") == ""
