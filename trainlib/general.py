@@ -38,7 +38,7 @@ from gymnasium import spaces
 
 from . import generator, physics
 from .dqn import QNetwork
-from .physics import TrainParams, simulate_steps_final
+from .physics import TrainParams, simulate
 from .route import Route, SpeedZone
 from .segmentation import segment
 
@@ -120,8 +120,7 @@ class Course:
     def final(self, v0_mps, power_w, sl: slice):
         p = self.params
         st = self.steps
-        return simulate_steps_final(v0_mps, power_w, st.ds_m[sl], st.dh_m[sl], self.vmax[sl], self.mass_kg,
-                                    p.mu, p.cd, p.area_m2, p.v_floor_mps, p.g_mps2, p.rho_kgm3)
+        return simulate(v0_mps, power_w, st.ds_m[sl], st.dh_m[sl], self.vmax[sl], p, mass_kg=self.mass_kg, final=True)
 
     def full_power_time_s(self, i: int, v_mps: float) -> float:
         """Time of full power from boundary i at speed v to the end."""
@@ -497,8 +496,7 @@ def preview_batch(courses, segments, speeds_mps) -> list[dict]:
         power[rows, :k] = c.levels_w[:, None]
         mass[rows] = c.mass_kg
     p = courses[0].params
-    f = simulate_steps_final(np.repeat(np.asarray(speeds_mps, float), L), power, ds, dh, vmax, mass, p.mu, p.cd,
-                             p.area_m2, p.v_floor_mps, p.g_mps2, p.rho_kgm3)
+    f = simulate(np.repeat(np.asarray(speeds_mps, float), L), power, ds, dh, vmax, p, mass_kg=mass, final=True)
     out = []
     for e, (c, i) in enumerate(zip(courses, segments)):
         r = slice(e * L, (e + 1) * L)

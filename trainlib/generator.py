@@ -28,7 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .physics import TrainParams, simulate_steps_final
+from .physics import TrainParams, simulate
 from .route import DEFAULT_LIMIT_KMH, RawRoute, Route, SpeedZone, build_route
 
 TRAIN_SEEDS = range(0, 1_000_000)
@@ -157,9 +157,8 @@ def full_power_time_s(route: Route, params: TrainParams | None = None, mass_kg: 
     p = params or TrainParams()
     steps = route.steps()
     vmax = np.minimum(steps.vmax_mps, p.max_speed_mps)
-    f = simulate_steps_final(p.v_floor_mps if v0_mps is None else v0_mps, np.full((1, steps.n_steps), p.power_levels_w[-1]),
-                             steps.ds_m, steps.dh_m, vmax, p.mass_kg if mass_kg is None else mass_kg,
-                             p.mu, p.cd, p.area_m2, p.v_floor_mps, p.g_mps2, p.rho_kgm3)
+    f = simulate(p.v_floor_mps if v0_mps is None else v0_mps, np.full((1, steps.n_steps), p.power_levels_w[-1]),
+                 steps.ds_m, steps.dh_m, vmax, p, mass_kg=mass_kg, final=True)
     return float(f.t_s[0])
 
 
