@@ -294,6 +294,44 @@ def test_killed_study_continues(tmp_path):
     assert counts["retried"] == 1 and counts["complete"] == 3
 
 
+def test_retried_trial_resumes_from_the_dead_attempts_checkpoint(tmp_path):
+    """A worker that died mid-training loses only the episodes after its last checkpoint: the retried
+    trial copies the dead attempt's folder and resumes, and ends exactly where an uninterrupted trial ends."""
+    def seed_study(name):
+        d = smoke_dict(pruner={"kind": "none"}, sampler={"kind": "grid", "seed": 0})
+        d.update(space={"seed": {"type": "categorical", "choices": [0]}}, trials=1)
+        del d["seeds"]
+        d["overrides"]["checkpoint_every"] = 4
+        path = tmp_path / f"{name}.toml"
+        path.write_text(st.to_toml(d))
+        return st.load_study_file(path)
+
+    whole = seed_study("whole")
+    st.run_study(whole, root=tmp_path, progress=False)
+    reference = journal_study(tmp_path, "whole").get_trials()[0]
+
+    broken = seed_study("broken")                     # its first attempt trained 8 of 16 episodes, then died
+    study = st.open_study(broken, None, tmp_path)
+    trial = study.ask()
+    dead = subprocess.Popen(["true"])                 # a process that has exited: a dead worker
+    dead.wait()
+    trial.set_user_attr("worker", f"{socket.gethostname()}:{dead.pid}:1")
+    cfg = broken.trial_config({}, 0, "broken_t0_s0")
+    train(cfg, tmp_path / "broken" / "trials" / "00000" / "seed0", stop_after=8, progress=False, figures=False)
+    st.run_study(broken, root=tmp_path, progress=False)
+
+    trials = journal_study(tmp_path, "broken").get_trials()
+    assert [t.state for t in trials] == [TrialState.FAIL, TrialState.COMPLETE]
+    retry = trials[1].user_attrs["seeds"][0]
+    assert retry["resumed"] == {"from_trial": 0, "episode": 8}
+    assert trials[1].value == reference.value                         # bit-identical continuation
+    assert retry["first_eval"] == reference.user_attrs["seeds"][0]["first_eval"]
+    histories = [read_history(Path(s["run_dir"]) / "history.csv") for s in (retry, reference.user_attrs["seeds"][0])]
+    assert histories[0].keys() == histories[1].keys()
+    for key in histories[0]:                                          # the same episodes, the same numbers
+        np.testing.assert_array_equal(histories[0][key], histories[1][key], err_msg=key)
+
+
 def _pg_bin() -> Path | None:
     for name in ("pg_ctl", "initdb"):
         if shutil.which(name) is None and not glob.glob(f"/usr/lib/postgresql/*/bin/{name}"):

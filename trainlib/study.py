@@ -27,7 +27,9 @@ processes on one machine share safely (Optuna advises against SQLite for paralle
 ``--storage postgresql://USER@HOST:PORT/DB`` runs the same study from many machines.  A worker records
 ``host:pid:start`` on its running trial; before each trial, running trials of dead processes on this
 host are failed and re-queued with the same parameters (Optuna's ``RetryHeartbeatStaleTrialCallback``);
-on a database, heartbeats do the same for other machines.  ``study`` with the same name continues a
+on a database, heartbeats do the same for other machines.  The retried trial continues each seed from
+the dead attempt's last ``checkpoint.pt`` (``checkpoint_every`` episodes), bit-identically, so a killed
+worker loses at most the episodes since its last checkpoint.  ``study`` with the same name continues a
 study; a different study file under the same name is refused.
 """
 from __future__ import annotations
@@ -806,6 +808,13 @@ def assess_run(run_dir, masses, cache: OptimumCache) -> dict:
             "saving_vs_800kw_pct": 100.0 * (1.0 - nominal["energy_kwh"] / float(c800))}
 
 
+def torch_load_history(path: Path) -> list:
+    """The history rows a training checkpoint holds (one per episode done)."""
+    import torch
+
+    return json.loads(torch.load(path, weights_only=True)["history"])
+
+
 class Objective:
     """``objective(trial)``: train the trial's config at each seed, return the mean gap to the optimum."""
 
@@ -831,6 +840,31 @@ class Objective:
     def run_dir(self, number: int, seed: int) -> Path:
         return self.folder / "trials" / f"{number:05d}" / f"seed{seed}"
 
+    def carry_over(self, number: int, retry_history, seed: int) -> dict | None:
+        """A retried trial (its worker died) continues the dead attempt's training at ``seed``.
+
+        The latest earlier attempt (``retry_history``) whose run folder holds a ``checkpoint.pt`` is
+        copied into this trial's folder, so ``train(..., resume=True)`` carries on bit-identically from
+        the last checkpoint instead of from episode 0.  Returns what the resumed ``on_eval`` needs
+        (evaluations already done, the first of them), or None when there is nothing to continue.
+        """
+        import shutil
+
+        new = self.run_dir(number, seed)
+        for prior in reversed(list(retry_history)):
+            old = self.run_dir(int(prior), seed)
+            if not (old / "checkpoint.pt").exists() or new.exists():
+                continue
+            shutil.copytree(old, new)
+            ck = torch_load_history(new / "checkpoint.pt")
+            evals = [r for r in ck if not math.isnan(float(r.get("eval_energy_kwh", math.nan)))]
+            first = None if not evals else {"episode": int(evals[0]["episode"]),
+                                            "energy_kwh": float(evals[0]["eval_energy_kwh"]),
+                                            "arrival_s": float(evals[0]["eval_arrival_s"]),
+                                            "reward": float(evals[0]["eval_reward"])}
+            return {"from_trial": int(prior), "episode": len(ck), "n_eval": len(evals), "first_eval": first}
+        return None
+
     def __call__(self, trial) -> float:
         import optuna
 
@@ -844,8 +878,10 @@ class Objective:
         spec = self.spec
         seeds = spec.trial_seeds(params)
         knobs = {k: v for k, v in params.items() if k != "seed"}
+        system = trial.storage.get_trial_system_attrs(trial._trial_id)
+        attempt = int(system.get("failed_trial", trial.number))   # a retry keeps its first attempt's name
         try:
-            configs = [spec.trial_config(knobs, s, f"{spec.name}_t{trial.number}_s{s}") for s in seeds]
+            configs = [spec.trial_config(knobs, s, f"{spec.name}_t{attempt}_s{s}") for s in seeds]
         except (TypeError, ValueError) as exc:
             trial.set_user_attr("invalid", str(exc))
             raise TrialFailed(f"trial {trial.number}: impossible combination: {exc}") from None
@@ -855,6 +891,12 @@ class Objective:
             info = {"seed": seed, "run_dir": str(self.run_dir(trial.number, seed))}
             per_seed.append(info)
             state = {"n_eval": 0, "optimum": None}
+            carried = self.carry_over(trial.number, system.get("retry_history", []), seed)
+            if carried is not None:
+                info["resumed"] = {k: carried[k] for k in ("from_trial", "episode")}
+                state["n_eval"] = carried["n_eval"]
+                if carried["first_eval"] is not None:
+                    info["first_eval"] = carried["first_eval"]
 
             def on_eval(episode, row, policy, eval_env, cfg=cfg, info=info, state=state, i=i):
                 state["n_eval"] += 1
@@ -877,7 +919,8 @@ class Objective:
                     trial.set_user_attr("seeds", per_seed)
                     raise optuna.TrialPruned(f"gap {g:.2f} % at step {step}")
 
-            train(cfg, self.run_dir(trial.number, seed), progress=False, figures=False, on_eval=on_eval)
+            train(cfg, self.run_dir(trial.number, seed), progress=False, figures=False, on_eval=on_eval,
+                  resume=carried is not None)
             res = assess_run(self.run_dir(trial.number, seed), spec.masses, self.cache)
             info.update(res)
             late += [f"seed {seed} mass x{r['mass_factor']:g}: arrival {r['arrival_s']:.0f} s > t_max "
