@@ -19,8 +19,10 @@ $(STAMP): $(PY) pyproject.toml
 run: $(STAMP)
 	$(PY) -m trainlib main --resume $(if $(EPISODES),--episodes $(EPISODES),)
 
+# Every core: the notebooks, the browser test and the study workers are long single tests, so
+# work-stealing keeps both workers busy to the end. Plain `pytest` (one process) runs the same tests.
 test: $(STAMP)
-	$(PY) -m pytest
+	$(PY) -m pytest -n auto --dist worksteal
 
 bench: $(STAMP)
 	$(PY) bench/physics.py

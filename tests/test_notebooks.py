@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import re
 import shutil
 import sys
@@ -636,8 +637,13 @@ CHECKS = {n.number: globals()[f"check_{n.number}"] for n in runner.NOTEBOOKS if 
 
 @pytest.fixture(scope="session")
 def shared_runs(tmp_path_factory):
-    """One runs folder for all notebooks, so a run shared by two notebooks is trained once."""
-    return tmp_path_factory.mktemp("notebook_runs")
+    """One runs folder for all notebooks, so a run shared by two notebooks is trained once: under
+    pytest-xdist the session's folder common to all workers (run_experiment locks each run)."""
+    if not os.environ.get("PYTEST_XDIST_WORKER"):
+        return tmp_path_factory.mktemp("notebook_runs")
+    path = tmp_path_factory.getbasetemp().parent / "notebook_runs"
+    path.mkdir(exist_ok=True)
+    return path
 
 
 @pytest.mark.notebooks

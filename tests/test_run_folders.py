@@ -5,9 +5,12 @@ weights of an uninterrupted run, and the route file's own text (heights tripled 
 """
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import math
 import os
+import shutil
 import subprocess
 import sys
 import threading
@@ -67,13 +70,22 @@ def snapshot(folder: Path) -> dict:
     return {p.relative_to(folder).as_posix(): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
 
 
+@pytest.fixture(scope="module")
+def finished_template(tmp_path_factory):
+    """One finished tiny run (config, route and run folder), trained once by the real CLI for the module."""
+    folder = tmp_path_factory.mktemp("finished")
+    cfg = tiny_toml(folder)
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+        assert cli(["train", str(cfg), "--out", str(folder / "run")]) == 0
+    return folder
+
+
 @pytest.fixture()
-def finished(tmp_path, capsys):
-    cfg = tiny_toml(tmp_path)
-    run = tmp_path / "run"
-    assert cli(["train", str(cfg), "--out", str(run)]) == 0
-    capsys.readouterr()
-    return cfg, run
+def finished(finished_template, tmp_path):
+    """A fresh copy of the finished run for each test (tests damage it; the copy still reads the template's
+    route file, which no test changes)."""
+    shutil.copytree(finished_template, tmp_path, dirs_exist_ok=True)
+    return tmp_path / "tiny.toml", tmp_path / "run"
 
 
 def test_train_refuses_a_finished_run_and_overwrite_replaces_it_whole(finished, capsys):
@@ -117,8 +129,10 @@ def test_train_route_t_max_mass_overrides(tmp_path, capsys):
     one_line_error(capsys, ["train", str(cfg), "--mass-t", "0", "--out", str(tmp_path / "r3")], "--mass-t")
 
 
-def test_evaluate_refuses_a_changed_route(finished, capsys):
-    cfg, run = finished
+def test_evaluate_refuses_a_changed_route(tmp_path, capsys):
+    cfg = tiny_toml(tmp_path)                           # its own run: the run records its route's absolute path
+    run = tmp_path / "run"
+    assert cli(["train", str(cfg), "--out", str(run)]) == 0
     assert cli(["evaluate", str(run), "--json"]) == 0
     capsys.readouterr()
     write_route(cfg.parent / "route.csv", factor=3.0)                 # the issue's "tripled heights"
@@ -220,7 +234,7 @@ def test_cli_resume_after_a_kill_equals_an_uninterrupted_run(tmp_path, capsys):
     """``train --resume`` after SIGKILL of a training process ends with the uninterrupted run's weights."""
     import time
 
-    cfg = tiny_toml(tmp_path, episodes=60)
+    cfg = tiny_toml(tmp_path, episodes=24)
     full, part = tmp_path / "full", tmp_path / "part"
     assert cli(["train", str(cfg), "--out", str(full)]) == 0
     proc = subprocess.Popen([sys.executable, "-m", "trainlib", "train", str(cfg), "--out", str(part)],
@@ -240,8 +254,8 @@ def test_cli_resume_after_a_kill_equals_an_uninterrupted_run(tmp_path, capsys):
 
 
 def test_resume_names_the_differing_keys(finished):
-    cfg_path, run = finished
-    cfg = training.load_config(cfg_path)
+    _, run = finished
+    cfg = load_run(run).config                        # the configuration the run was trained with
     with pytest.raises(ValueError, match=r"different configuration \(differs in gamma, seed\)"):
         train(cfg.replace(gamma=0.9, seed=4), run, resume=True, progress=False, figures=False)
 

@@ -270,7 +270,8 @@ def test_killed_study_continues(tmp_path):
             except KeyError:                  # the journal file exists before the worker has written the study
                 continue
             done = [t for t in trials if t.state == TrialState.COMPLETE]
-            running = [t for t in trials if t.state == TrialState.RUNNING and "worker" in t.user_attrs]
+            running = [t for t in trials if t.state == TrialState.RUNNING and "worker" in t.user_attrs
+                       and len(t.params) == len(spec.knobs)]              # training, its parameters all drawn
             if done and running:
                 os.kill(proc.pid, signal.SIGKILL)                     # mid-trial
                 proc.join()

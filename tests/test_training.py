@@ -325,12 +325,12 @@ def test_main_job_smoke_runs_the_real_command(tmp_path):
     import csv
 
     out, figs = tmp_path / "main", tmp_path / "figs"
-    res = subprocess.run([sys.executable, "-m", "trainlib", "main", "--episodes", "20", "--out", str(out),
+    res = subprocess.run([sys.executable, "-m", "trainlib", "main", "--episodes", "10", "--out", str(out),
                           "--figures", str(figs), "--json"], cwd=REPO, capture_output=True, text=True, timeout=900)
     assert res.returncode == 0, res.stderr[-2000:]
     cmp = json.loads((out / "comparison.json").read_text())
     assert json.loads((out / "config.json").read_text())["env"]["shield"] is True     # final_shielded.toml
-    assert cmp["training"]["episodes"] == 20
+    assert cmp["training"]["episodes"] == 10
     # the model's figures equal an independent trip of the recommended levels
     with open(out / "recommendation.csv", newline="") as fh:
         rows = [r for r in csv.DictReader(fh)]

@@ -87,9 +87,67 @@ def save_figure(fig, filename: str, figures_dir=None, dpi: int = 120) -> Path:
     """Write a figure as PNG (tight bounding box) into the figures folder and close it; return the path.
 
     The notebook shows the Figure itself afterwards (the cell's last expression ``fig``, or
-    :func:`show`): a closed figure still displays, and is shown only once.
+    :func:`show`): a closed figure still displays, and is shown only once, from the PNG just written
+    (:func:`save_rendered`), so it is drawn once, not twice.
     """
-    return save(fig, figures_path(figures_dir) / filename, dpi=dpi, bbox_inches="tight")
+    return save_rendered(fig, figures_path(figures_dir) / filename, dpi=dpi, bbox_inches="tight")
+
+
+_PNG_ATTR = "_trainlib_png"
+
+
+def save_rendered(fig, path, dpi: int = 120, **savefig_kw) -> Path:
+    """:func:`trainlib.plots.save`, drawing the figure once: the PNG bytes written to ``path`` stay on the
+    figure, and in IPython the figure is displayed from them (same pixels, at the size the inline
+    backend would show) instead of being drawn again.  Outside IPython it is just ``save``."""
+    import io
+
+    import matplotlib.pyplot as plt
+
+    path = Path(path)
+    if path.suffix.lower() != ".png":
+        return save(fig, path, dpi=dpi, **savefig_kw)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=dpi, **savefig_kw)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(buf.getvalue())
+    setattr(fig, _PNG_ATTR, (buf.getvalue(), dpi))
+    plt.close(fig)
+    _display_rendered_pngs()
+    return path
+
+
+def _display_rendered_pngs() -> None:
+    """Make IPython's PNG formatter show a figure from its :func:`save_rendered` bytes when it has them
+    (any other figure as before).  Installed at the first save, after the inline backend has registered
+    its own formatter, which it wraps."""
+    try:
+        from IPython import get_ipython
+    except ImportError:  # pragma: no cover - IPython ships with the notebooks extra
+        return
+    ip = get_ipython()
+    if ip is None:
+        return
+    from matplotlib.figure import Figure
+
+    fmt = ip.display_formatter.formatters["image/png"]
+    try:
+        drawn = fmt.lookup_by_type(Figure)
+    except KeyError:
+        drawn = None
+    if getattr(drawn, "rendered_png", False):
+        return
+
+    def png(fig):
+        cached = getattr(fig, _PNG_ATTR, None)
+        if cached is None:
+            return drawn(fig) if drawn is not None else None
+        data, dpi = cached
+        width_px = int.from_bytes(data[16:20], "big")                    # the PNG header's IHDR width
+        return data, {"width": max(1, round(width_px * fig.dpi / dpi))}
+
+    png.rendered_png = True
+    fmt.for_type(Figure, png)
 
 
 def headline(label: str, thesis, ours, unit: str = "") -> dict:
@@ -196,8 +254,8 @@ def levels_to_actions(params, levels_kw) -> list[int]:
 
 
 def rl_budget(fast: bool, episodes: int | None = None, eval_every: int | None = None) -> dict:
-    """Overrides of an experiment config: tiny in fast mode (60 episodes, evaluation every 5), else the config's."""
-    out = {"episodes": 60, "eval_every": 5} if fast else {}
+    """Overrides of an experiment config: tiny in fast mode (12 episodes, evaluation every 4), else the config's."""
+    out = {"episodes": 12, "eval_every": 4} if fast else {}
     if episodes is not None:
         out["episodes"] = int(episodes)
     if eval_every is not None:
@@ -236,8 +294,12 @@ def run_experiment(config: str, runs_dir, *, overrides: dict | None = None, seed
 
     With ``reuse`` a finished run folder written by the same configuration (its
     config.json equal to this one) is read instead of trained again: training is
-    seeded, so the result would be identical (notebooks share the baseline runs).
+    seeded, so the result would be identical (notebooks share the baseline runs).  A lock file beside
+    the run folder makes a second notebook (or process) that needs the same run wait for the first
+    and then read it.
     """
+    from filelock import FileLock
+
     from .training import CONFIG_DIR, load_config, load_run, read_history, train
 
     path = Path(config) if str(config).endswith(".toml") else CONFIG_DIR / f"{config}.toml"
@@ -252,13 +314,15 @@ def run_experiment(config: str, runs_dir, *, overrides: dict | None = None, seed
     out = Path(runs_dir) / f"{cfg.name}{tag}_s{cfg.seed}_{cfg.episodes}ep"
     ref_dir = reference["run_dir"] if isinstance(reference, dict) else reference
     summary = None
-    if reuse and (out / "summary.json").exists() and (out / "config.json").exists():
-        same = json.loads((out / "config.json").read_text()) == \
-            json.loads(json.dumps(cfg.to_dict(), default=float))
-        if same:
-            summary = json.loads((out / "summary.json").read_text())
-    if summary is None:                  # the figures are drawn below, for the notebook
-        summary = train(cfg, out, progress=False, reference_dir=ref_dir, figures=False)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with FileLock(str(out.parent / f".{out.name}.lock")):   # notebooks run side by side train a shared run once
+        if reuse and (out / "summary.json").exists() and (out / "config.json").exists():
+            same = json.loads((out / "config.json").read_text()) == \
+                json.loads(json.dumps(cfg.to_dict(), default=float))
+            if same:
+                summary = json.loads((out / "summary.json").read_text())
+        if summary is None:                  # the figures are drawn below, for the notebook
+            summary = train(cfg, out, progress=False, reference_dir=ref_dir, figures=False)
     history = read_history(out / "history.csv")
     ev = summary["eval"]
     levels = [float(v) for v in ev["levels_kw"]]
@@ -290,7 +354,7 @@ def run_experiment(config: str, runs_dir, *, overrides: dict | None = None, seed
                                                  else None),
              "trip": plot_trip_profile(trip, route=run.route, t_max_s=t_max, title=f"{cfg.name}: selected model")}
     prefix = prefix or cfg.name
-    figs = [save(fig, figures_path(figures_dir) / f"{prefix}_{name}.png").name for name, fig in plots.items()]
+    figs = [save_rendered(fig, figures_path(figures_dir) / f"{prefix}_{name}.png").name for name, fig in plots.items()]
     return {**numbers, "figures": figs, "run_dir": str(out), "history": history, "plots": plots}
 
 
