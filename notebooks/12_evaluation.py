@@ -29,13 +29,13 @@
 # then trace the least-energy / arrival-time curve and try the model on other train masses.
 
 # %% tags=["parameters"]
-fast = True          # True: 20 training episodes, 3 curve points, optimum at the nominal mass only
+fast = True          # True: 20 training episodes, 2 curve points, optimum at the nominal mass only
 figures_dir = None   # None: notebooks/_executed/figures/ (ignored); make notebooks writes figures/
 runs_dir = None      # None: runs/notebooks[_fast]/ (ignored by git)
 episodes = None      # override the final model's episodes (config: 5000)
 eval_every = None    # override the evaluation period
 seed = 0             # seed of the training run
-curve_points = None  # energy-time curve points (None: 3 fast, 12 full)
+curve_points = None  # energy-time curve points (None: 2 fast, 12 full)
 mass_factors = None  # masses to try, as multiples of 1750 t (None: 0.95, 1, 1.05 fast; 0.9..1.1 full)
 
 # %%
@@ -89,7 +89,7 @@ fig
 # and where the model and the baselines sit.
 
 # %%
-n_curve = curve_points or (3 if fast else 12)
+n_curve = curve_points or (2 if fast else 12)
 curve = optimal.tradeoff_curve(route, run.boundaries_m, params, t_max, n_points=n_curve, progress=False)
 levels = baselines.constant_levels(route, params, t_max)
 points = {label: cmp[key] for key, label in (("model", "DQN model"), ("best_constant_on_time", "best constant on time"))
@@ -112,7 +112,9 @@ for f in factors:
     row = {"mass_t": m / 1000, "model_kwh": ev["energy_kwh"], "model_arrival_s": ev["arrival_s"],
            "model_in_window": ev["in_window"], "model_reward": ev["reward"],
            "constant_800kw_kwh": baselines.constant_power(route, 800.0, params, t_max, mass_kg=m)["energy_kwh"]}
-    if not fast or f == 1.0:
+    if f == 1.0 and "energy_kwh" in cmp.get("optimum", {}):      # the nominal instance, solved above
+        row.update(optimum_kwh=cmp["optimum"]["energy_kwh"], optimum_arrival_s=cmp["optimum"]["arrival_s"])
+    elif not fast:
         try:
             opt = optimal.solve(route, run.boundaries_m, params, t_max, mass_kg=m, progress=False)
             row.update(optimum_kwh=opt.energy_kwh, optimum_arrival_s=opt.arrival_s)
