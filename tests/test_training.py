@@ -320,6 +320,7 @@ def test_selection_over_several_masses(tmp_path):
         tiny_config(selection_masses=(0.1,))
 
 
+@pytest.mark.slow
 def test_main_job_smoke_runs_the_real_command(tmp_path):
     """CleanRL-style smoke test: ``python -m trainlib main`` with a tiny budget, end to end."""
     import csv
