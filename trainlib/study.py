@@ -808,6 +808,12 @@ def assess_run(run_dir, masses, cache: OptimumCache) -> dict:
             "saving_vs_800kw_pct": 100.0 * (1.0 - nominal["energy_kwh"] / float(c800))}
 
 
+def _eval_record(episode, row) -> dict:
+    """The greedy evaluation of one history row (``first_eval`` of a trial's seed)."""
+    return {"episode": int(episode), "energy_kwh": float(row["eval_energy_kwh"]),
+            "arrival_s": float(row["eval_arrival_s"]), "reward": float(row["eval_reward"])}
+
+
 def torch_load_history(path: Path) -> list:
     """The history rows a training checkpoint holds (one per episode done)."""
     import torch
@@ -858,10 +864,7 @@ class Objective:
             shutil.copytree(old, new)
             ck = torch_load_history(new / "checkpoint.pt")
             evals = [r for r in ck if not math.isnan(float(r.get("eval_energy_kwh", math.nan)))]
-            first = None if not evals else {"episode": int(evals[0]["episode"]),
-                                            "energy_kwh": float(evals[0]["eval_energy_kwh"]),
-                                            "arrival_s": float(evals[0]["eval_arrival_s"]),
-                                            "reward": float(evals[0]["eval_reward"])}
+            first = _eval_record(evals[0]["episode"], evals[0]) if evals else None
             return {"from_trial": int(prior), "episode": len(ck), "n_eval": len(evals), "first_eval": first}
         return None
 
@@ -901,9 +904,7 @@ class Objective:
             def on_eval(episode, row, policy, eval_env, cfg=cfg, info=info, state=state, i=i):
                 state["n_eval"] += 1
                 if state["n_eval"] == 1:
-                    info["first_eval"] = {"episode": int(episode), "energy_kwh": float(row["eval_energy_kwh"]),
-                                          "arrival_s": float(row["eval_arrival_s"]),
-                                          "reward": float(row["eval_reward"])}
+                    info["first_eval"] = _eval_record(episode, row)
                     trial.set_user_attr("seeds", per_seed)
                 if state["n_eval"] % report_every:
                     return
