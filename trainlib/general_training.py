@@ -104,9 +104,16 @@ class GeneralTrainConfig:
         policy = PolicyConfig(hidden=int(pol.get("hidden", 256)), obs=obs, params=params)
         dist = d.pop("distribution", None)
         if isinstance(dist, dict):
-            gen = generator.GeneratorConfig(**{k: tuple(v) if isinstance(v, list) else v
-                                               for k, v in dist.pop("generator", {}).items()})
-            dist = generator.InstanceDistribution(**{k: tuple(v) for k, v in dist.items()}, generator=gen)
+            dist = dict(dist)
+            gen = _generator_config(dist.pop("generator", {}), f"{source}: distribution.generator")
+            wide = dist.pop("wide", None)
+            wide = None if wide is None else _generator_config(wide, f"{source}: distribution.wide")
+            known_d = {f.name for f in dataclasses.fields(generator.InstanceDistribution)}
+            if set(dist) - known_d:
+                raise ValueError(f"{source}: distribution: unknown key(s) {sorted(set(dist) - known_d)}; "
+                                 f"known: {sorted(known_d)}")
+            dist = generator.InstanceDistribution(**{k: tuple(v) if isinstance(v, list) else v for k, v in dist.items()},
+                                                  generator=gen, wide=wide)
         cfg = cls(**d, policy=policy, **({"distribution": dist} if dist is not None else {}))
         for name in ("rounds", "first_instances", "instances_per_round", "states_per_trip", "epochs",
                      "batch_size", "validation_instances", "workers"):
@@ -116,6 +123,14 @@ class GeneralTrainConfig:
         if not (isinstance(cfg.lr, (int, float)) and math.isfinite(cfg.lr) and cfg.lr > 0):
             raise ValueError(f"{source}: lr must be a positive number, got {cfg.lr!r}")
         return cfg
+
+
+def _generator_config(d: dict, where: str) -> generator.GeneratorConfig:
+    known = {f.name for f in dataclasses.fields(generator.GeneratorConfig)}
+    if not isinstance(d, dict) or set(d) - known:
+        bad = sorted(set(d) - known) if isinstance(d, dict) else d
+        raise ValueError(f"{where}: unknown key(s) {bad}; known: {sorted(known)}")
+    return generator.GeneratorConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
 
 
 def load_config(path) -> GeneralTrainConfig:
@@ -285,6 +300,7 @@ def train_general(cfg: GeneralTrainConfig, out_dir=None, progress: bool = True) 
     from tqdm.auto import tqdm
 
     t_wall = time.perf_counter()
+    commit = _commit()                            # the code that trains (HEAD may move during training)
     torch.set_num_threads(1)
     # --- seeding ---------------------------------------------------------------------------------
     rng = np.random.default_rng(cfg.seed)
@@ -331,7 +347,7 @@ def train_general(cfg: GeneralTrainConfig, out_dir=None, progress: bool = True) 
     wall = time.perf_counter() - t_wall
     if best[1] is not None:
         policy.net.load_state_dict(best[1])
-    summary = {"name": cfg.name, "seed": cfg.seed, "rounds": cfg.rounds, "selected_round": best[2],
+    summary = {"commit": commit, "name": cfg.name, "seed": cfg.seed, "rounds": cfg.rounds, "selected_round": best[2],
                "selected_val_mean_gap_pct": best[0], "labels": int(y.size), "env_steps": env_steps,
                "expert_calls": expert_calls, "wall_s": round(wall, 1),
                "validation": {"seeds": "trainlib.generator.VALIDATION_SEEDS", "instances": n_val},
@@ -367,7 +383,7 @@ def save_policy(policy: Policy, out_dir, cfg: GeneralTrainConfig, summary: dict,
     tmp.replace(out / "policy.pt")
     (out / "config.json").write_text(json.dumps(policy.config.to_dict(), indent=2) + "\n")
     info = {"command": " ".join(["python", "-m", "trainlib"] + sys.argv[1:]) if sys.argv[0].endswith("trainlib")
-            or "trainlib" in sys.argv[0] else " ".join(sys.argv), "commit": _commit(),
+            or "trainlib" in sys.argv[0] else " ".join(sys.argv), "commit": summary.get("commit") or _commit(),
             "train_config": cfg.to_dict(), "sha256_policy_pt": _sha256(out / "policy.pt"),
             **{k: v for k, v in summary.items() if k != "policy"}}
     (out / "training.json").write_text(json.dumps(info, indent=2, default=float) + "\n")

@@ -63,6 +63,9 @@ class GeneratorConfig:
     """Limits a zone may have, km/h (all below the line limit)."""
     line_limit_kmh: float = DEFAULT_LIMIT_KMH
     """Line speed limit outside the zones (90 km/h, thesis 3.1)."""
+    line_limits_kmh: tuple[float, ...] = ()
+    """If not empty, each route's line limit is drawn from these instead (uniformly; a zone limit is
+    then drawn among those below the route's line limit).  Empty: every route has ``line_limit_kmh``."""
     ds_m: float = 50.0
     """Simulation step of the route grid, m (thesis 3.2)."""
 
@@ -75,8 +78,11 @@ class GeneratorConfig:
             raise ValueError("GeneratorConfig: lengths must be positive")
         if not 0 < self.max_slope < 0.1:
             raise ValueError(f"GeneratorConfig.max_slope must lie in (0, 0.1), got {self.max_slope}")
-        if any(not 0 < v < self.line_limit_kmh for v in self.zone_limits_kmh):
+        if any(not 0 < v < self.line_limit_kmh for v in self.zone_limits_kmh) and not self.line_limits_kmh:
             raise ValueError("GeneratorConfig.zone_limits_kmh must lie below the line limit")
+        if self.line_limits_kmh and not (min(self.zone_limits_kmh) > 0
+                                         and min(self.line_limits_kmh) > min(self.zone_limits_kmh)):
+            raise ValueError("GeneratorConfig.line_limits_kmh: every line limit must lie above the lowest zone limit")
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -114,8 +120,12 @@ def slope_profile(rng: np.random.Generator, n_steps: int, config: GeneratorConfi
     return sm
 
 
-def speed_zones(rng: np.random.Generator, length_m: float, config: GeneratorConfig) -> tuple[SpeedZone, ...]:
-    """0-8 non-overlapping zones of 40-80 km/h, away from each other by at least 1 km."""
+def speed_zones(rng: np.random.Generator, length_m: float, config: GeneratorConfig,
+                line_limit_kmh: float | None = None) -> tuple[SpeedZone, ...]:
+    """0-8 non-overlapping zones of 40-80 km/h, away from each other by at least 1 km (limits below
+    ``line_limit_kmh``, default ``config.line_limit_kmh``)."""
+    line = config.line_limit_kmh if line_limit_kmh is None else line_limit_kmh
+    limits = tuple(v for v in config.zone_limits_kmh if v < line)
     n = int(rng.integers(config.zones[0], config.zones[1] + 1))
     zones: list[SpeedZone] = []
     for _ in range(n):
@@ -127,7 +137,7 @@ def speed_zones(rng: np.random.Generator, length_m: float, config: GeneratorConf
             b = a + zl
             if all(b + 1000.0 <= z.start_m or a >= z.end_m + 1000.0 for z in zones):
                 zones.append(SpeedZone(float(round(a, 1)), float(round(b, 1)),
-                                       float(rng.choice(config.zone_limits_kmh))))
+                                       float(rng.choice(limits))))
                 break
     return tuple(sorted(zones, key=lambda z: z.start_m))
 
@@ -144,9 +154,10 @@ def generate_route(seed: int, config: GeneratorConfig | None = None, length_km: 
     slopes = slope_profile(rng, n_steps, config)
     x = np.arange(n_steps + 1) * config.ds_m
     h = 100.0 + rng.uniform(0.0, 200.0) + np.concatenate([[0.0], np.cumsum(slopes * config.ds_m)])
-    zones = speed_zones(rng, length_m, config)
+    line = float(rng.choice(config.line_limits_kmh)) if config.line_limits_kmh else config.line_limit_kmh
+    zones = speed_zones(rng, length_m, config, line)
     raw = RawRoute(name=f"generated-{seed}", source=f"trainlib.generator (seed {seed})", distance_m=x,
-                   elevation_m=h, zones=zones, default_limit_kmh=config.line_limit_kmh,
+                   elevation_m=h, zones=zones, default_limit_kmh=line,
                    needs_smoothing=False, meta={"generator_seed": int(seed), "generator": config.to_dict()})
     return build_route(raw, sigma_m=None, ds_m=config.ds_m)
 
@@ -200,6 +211,14 @@ class InstanceDistribution:
     """Train mass as a multiple of the nominal 1750 t, uniform."""
     generator: GeneratorConfig = GeneratorConfig()
     """Route ranges."""
+    wide: GeneratorConfig | None = None
+    """A second set of route ranges (e.g. faster lines, steeper and shorter routes), or None."""
+    p_wide: float = 0.0
+    """Share of the routes drawn from ``wide`` (0: every route from ``generator``)."""
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.p_wide <= 1.0 or (self.p_wide > 0 and self.wide is None):
+            raise ValueError(f"InstanceDistribution.p_wide must lie in [0, 1] and needs ``wide``, got {self.p_wide!r}")
 
 
 def draw_instance(rng: np.random.Generator, seeds: range, dist: InstanceDistribution | None = None,
@@ -207,7 +226,10 @@ def draw_instance(rng: np.random.Generator, seeds: range, dist: InstanceDistribu
     """A random instance: a route seed from ``seeds``, a mass and a slack from ``dist``."""
     dist = dist or InstanceDistribution()
     seed = int(rng.integers(seeds.start, seeds.stop))
-    route = generate_route(seed, dist.generator)
+    gen = dist.generator
+    if dist.p_wide > 0 and rng.random() < dist.p_wide:
+        gen = dist.wide
+    route = generate_route(seed, gen)
     return make_instance(route, float(rng.uniform(*dist.slack)), float(rng.uniform(*dist.mass_factor)), params)
 
 
