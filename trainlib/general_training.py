@@ -251,12 +251,18 @@ def solve_instance(inst, params: TrainParams | None = None, config: optimal.Solv
     return course, opt
 
 
+GAP_FLOOR_KWH = 1.0
+"""Denominator floor of the validation gap: a steep, short generated descent can need no energy at
+all (optimum 0 kWh); there the gap is the policy's energy in percent of 1 kWh."""
+
+
 def gaps_pct(policy, courses, optima_kwh) -> np.ndarray:
-    """Gap in percent of the policy's (shielded) trips to the optima; +inf where late."""
+    """Gap in percent of the policy's (shielded) trips to the optima, 100 (E - E*) / max(E*, 1 kWh);
+    +inf where late."""
     out = []
     for c, e in zip(courses, optima_kwh):
         r = drive(policy, c)
-        out.append(100.0 * (r["energy_kwh"] / e - 1.0) if r["on_time"] else math.inf)
+        out.append(100.0 * (r["energy_kwh"] - e) / max(e, GAP_FLOOR_KWH) if r["on_time"] else math.inf)
     return np.asarray(out)
 
 
