@@ -651,7 +651,10 @@ def shared_runs(tmp_path_factory):
 def test_notebook_executes_in_fast_mode(info, tmp_path, shared_runs):
     fig_dir = tmp_path / "figures"
     params = {"runs_dir": str(shared_runs)} if int(info.number) >= 7 else {}
-    run = runner.run_notebook(info.name, tmp_path, params, figures_dir=fig_dir, fast=True)
+    if info.number == "03":                  # run once, as a plain papermill run (its own checks too)
+        run, fig_dir = _plain_papermill_run_of_03(tmp_path)
+    else:
+        run = runner.run_notebook(info.name, tmp_path, params, figures_dir=fig_dir, fast=True)
     executed = nbformat.read(run.output_path, as_version=4)
     errors = [o for c in executed.cells if c.cell_type == "code" for o in c.get("outputs", [])
               if o.get("output_type") == "error"]
@@ -667,18 +670,19 @@ def test_notebook_executes_in_fast_mode(info, tmp_path, shared_runs):
         check(run.numbers, fig_dir)
 
 
-@pytest.mark.notebooks
-def test_a_plain_papermill_run_writes_no_tracked_file_and_shows_the_slider_figure(tmp_path):
-    """Point 2 and 4 of issue 13: figures_dir=None writes into the ignored folder; the slider cell has a plot."""
+def _plain_papermill_run_of_03(tmp_path):
+    """Notebook 03 as a plain papermill run (only ``fast``): issue 13's points 2 and 4. It writes into
+    the ignored folder, not the tracked figures/, and its slider cell shows an ordinary figure."""
     info = runner.get_notebook("03")
     tracked = nbs.FIGURES_DIR / f"{info.name}.json"
     before = tracked.read_bytes() if tracked.exists() else None
     t0 = time.time()
-    runner.execute(info.ipynb_path, tmp_path / "out.ipynb", {"fast": True}, name=info.name,
-                cell_timeout_s=runner.FAST_CELL_TIMEOUT_S)
+    output = tmp_path / "out.ipynb"
+    runner.execute(info.ipynb_path, output, {"fast": True}, name=info.name, cell_timeout_s=runner.FAST_CELL_TIMEOUT_S)
     assert (tracked.read_bytes() if tracked.exists() else None) == before
-    assert (nbs.DEFAULT_OUT_DIR / f"{info.name}.json").stat().st_mtime >= t0 - 1
-    executed = nbformat.read(tmp_path / "out.ipynb", as_version=4)
+    json_path = nbs.DEFAULT_OUT_DIR / f"{info.name}.json"
+    assert json_path.stat().st_mtime >= t0 - 1
+    executed = nbformat.read(output, as_version=4)
     texts = [o.get("text", "") + str(o.get("data", {}).get("text/plain", ""))
              for c in executed.cells if c.cell_type == "code" for o in c.outputs]
     assert not any("PosixPath" in t for t in texts)
@@ -686,6 +690,7 @@ def test_a_plain_papermill_run_writes_no_tracked_file_and_shows_the_slider_figur
     kinds = [sorted(o.get("data", {})) for o in slider_cell.outputs]
     assert any("image/png" in k for k in kinds), "the default figure is an ordinary output"
     assert any("application/vnd.jupyter.widget-view+json" in k for k in kinds)
+    return runner.NotebookRun(info.name, output, json_path, json.loads(json_path.read_text()), 0.0), nbs.DEFAULT_OUT_DIR
 
 
 def test_kernel_is_the_current_interpreter():
@@ -777,3 +782,25 @@ def test_first_episode_at_least_and_budget():
     assert nbs.rl_budget(False) == {}
     assert nbs.rl_budget(True)["episodes"] < 3000
     assert nbs.rl_budget(False, episodes=7) == {"episodes": 7}
+
+
+def test_the_runner_gives_every_training_notebook_a_runs_folder_but_15_keeps_its_studies_in_full_mode(
+        tmp_path, monkeypatch):
+    """``tools/notebooks.py --full --only 15`` continues the studies in runs/studies (the CLI's folder),
+    instead of starting them again under the output folder; fast mode stays isolated."""
+    seen = {}
+
+    def fake_execute(ipynb, output, params, **kw):
+        seen[Path(ipynb).stem] = dict(params)
+        (Path(params["figures_dir"]) / f"{Path(ipynb).stem}.json").write_text("{}")
+        return 0.0
+
+    monkeypatch.setattr(runner, "execute", fake_execute)
+    for number, fast in (("07", True), ("07", False), ("15", True), ("15", False)):
+        run = runner.run_notebook(number, tmp_path / f"{number}{fast}", fast=fast)
+        p = seen[run.name]
+        assert p["fast"] is fast
+        if number == "15" and not fast:
+            assert "runs_dir" not in p
+        else:
+            assert p["runs_dir"] == str(tmp_path / f"{number}{fast}" / "runs")

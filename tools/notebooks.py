@@ -328,6 +328,11 @@ def execute(ipynb_path, output_path, parameters: dict, *, name: str | None = Non
     return time.perf_counter() - t0
 
 
+OWN_RUNS_IN_FULL_MODE = {"15"}
+"""Notebooks whose full mode keeps its own runs folder (15: the studies in runs/studies, where
+``python -m trainlib study`` continues them) instead of one under the output folder."""
+
+
 def run_notebook(name: str, out_dir, parameters: dict | None = None, *, figures_dir=None,
                  fast: bool = True, kernel_name: str | None = None, timeout_s: float | None = None,
                  start_timeout_s: float = START_TIMEOUT_S, log_output: bool = False) -> NotebookRun:
@@ -350,7 +355,7 @@ def run_notebook(name: str, out_dir, parameters: dict | None = None, *, figures_
     params = {"fast": bool(fast)}
     params.update(parameters or {})
     params["figures_dir"] = str(fig_dir)
-    if info.number >= "07":
+    if info.number >= "07" and (fast or info.number not in OWN_RUNS_IN_FULL_MODE):
         params.setdefault("runs_dir", str(out / "runs"))
     output = out / info.ipynb_path.name
     if timeout_s is None:

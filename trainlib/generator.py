@@ -59,6 +59,9 @@ class GeneratorConfig:
     """Number of speed-limit zones, uniform over the integers in the range (both ends included)."""
     zone_km: tuple[float, float] = (0.5, 8.0)
     """Length range of one speed-limit zone, km."""
+    zone_gap_km: float = 1.0
+    """Least distance between two zones, and between a zone and either end of the route, km (0: zones
+    may touch each other, as on lines whose limit changes every few hundred metres)."""
     zone_limits_kmh: tuple[float, ...] = (40.0, 50.0, 60.0, 70.0, 80.0)
     """Limits a zone may have, km/h (all below the line limit)."""
     line_limit_kmh: float = DEFAULT_LIMIT_KMH
@@ -74,6 +77,8 @@ class GeneratorConfig:
             lo, hi = getattr(self, name)
             if not (0 <= lo <= hi):
                 raise ValueError(f"GeneratorConfig.{name}: need 0 <= low <= high, got {(lo, hi)}")
+        if not (math.isfinite(self.zone_gap_km) and self.zone_gap_km >= 0):
+            raise ValueError(f"GeneratorConfig.zone_gap_km must be >= 0, got {self.zone_gap_km!r}")
         if self.length_km[0] <= 0 or self.stretch_km[0] <= 0 or self.zone_km[0] <= 0:
             raise ValueError("GeneratorConfig: lengths must be positive")
         if not 0 < self.max_slope < 0.1:
@@ -122,20 +127,21 @@ def slope_profile(rng: np.random.Generator, n_steps: int, config: GeneratorConfi
 
 def speed_zones(rng: np.random.Generator, length_m: float, config: GeneratorConfig,
                 line_limit_kmh: float | None = None) -> tuple[SpeedZone, ...]:
-    """0-8 non-overlapping zones of 40-80 km/h, away from each other by at least 1 km (limits below
-    ``line_limit_kmh``, default ``config.line_limit_kmh``)."""
+    """0-8 non-overlapping zones of 40-80 km/h, away from each other and from the ends by at least
+    ``zone_gap_km`` (1 km; limits below ``line_limit_kmh``, default ``config.line_limit_kmh``)."""
     line = config.line_limit_kmh if line_limit_kmh is None else line_limit_kmh
     limits = tuple(v for v in config.zone_limits_kmh if v < line)
     n = int(rng.integers(config.zones[0], config.zones[1] + 1))
+    gap = 1000.0 * config.zone_gap_km
     zones: list[SpeedZone] = []
     for _ in range(n):
         for _try in range(20):                        # a few tries to place a zone that does not overlap
             zl = rng.uniform(*config.zone_km) * 1000.0
-            if zl >= length_m - 2000.0:
+            if zl >= length_m - 2 * gap:
                 break
-            a = rng.uniform(1000.0, length_m - zl - 1000.0)
+            a = rng.uniform(gap, length_m - zl - gap)
             b = a + zl
-            if all(b + 1000.0 <= z.start_m or a >= z.end_m + 1000.0 for z in zones):
+            if all(b + gap <= z.start_m or a >= z.end_m + gap for z in zones):
                 zones.append(SpeedZone(float(round(a, 1)), float(round(b, 1)),
                                        float(rng.choice(limits))))
                 break

@@ -79,8 +79,16 @@ def save_numbers(name: str, numbers: dict, figures_dir=None) -> Path:
     repository are written relative to it.
     """
     path = figures_path(figures_dir) / f"{Path(name).stem}.json"
-    path.write_text(json.dumps(_jsonable(numbers), indent=1, allow_nan=False) + "\n")
+    _write_atomic(path, (json.dumps(_jsonable(numbers), indent=1, allow_nan=False) + "\n").encode())
     return path
+
+
+def _write_atomic(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` through a temporary file and a rename: a reader (another notebook
+    writing the same ignored folder) never sees half a file."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_bytes(data)
+    tmp.replace(path)
 
 
 def save_figure(fig, filename: str, figures_dir=None, dpi: int = 120) -> Path:
@@ -110,7 +118,7 @@ def save_rendered(fig, path, dpi: int = 120, **savefig_kw) -> Path:
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=dpi, **savefig_kw)
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_bytes(buf.getvalue())
+    _write_atomic(path, buf.getvalue())
     setattr(fig, _PNG_ATTR, (buf.getvalue(), dpi))
     plt.close(fig)
     _display_rendered_pngs()
