@@ -76,12 +76,44 @@ def test_observation_never_reveals_the_route():
     b = np.array([0, 4000, 12_000, 20_000, 26_000, 30_000, 34_000, 40_000, 46_000, 52_000, 60_000.0])
     ca = general.Course(ra, 5000.0, P.mass_kg, P, boundaries_m=b)
     cb = general.Course(rb, 5000.0, P.mass_kg, P, boundaries_m=b)
-    cfg = general.ObsConfig()
-    oa, _ = general.observe(ca, 3, 15.0, 1200.0, cfg)
-    ob, _ = general.observe(cb, 3, 15.0, 1200.0, cfg)
-    np.testing.assert_allclose(oa, ob, rtol=1e-6, atol=1e-6)
-    # ...while behind the cut they differ (the observation does describe the route ahead)
-    assert not np.allclose(general.observe(ca, 1, 15.0, 300.0, cfg)[0], general.observe(cb, 1, 15.0, 300.0, cfg)[0])
+    for cfg in (general.ObsConfig(), general.ObsConfig(windows_km=WINDOWS_KM)):
+        oa, _ = general.observe(ca, 3, 15.0, 1200.0, cfg)
+        ob, _ = general.observe(cb, 3, 15.0, 1200.0, cfg)
+        assert oa.shape == (general.obs_dim(9, cfg),)
+        np.testing.assert_allclose(oa, ob, rtol=1e-6, atol=1e-6)
+        # ...while behind the cut they differ (the observation does describe the route ahead)
+        assert not np.allclose(general.observe(ca, 1, 15.0, 300.0, cfg)[0],
+                               general.observe(cb, 1, 15.0, 300.0, cfg)[0])
+
+
+WINDOWS_KM = (0.5, 1.0, 2.0, 4.0, 8.0, 16.0, 32.0)
+
+
+def test_distance_windows_hold_share_mean_slope_and_lowest_limit_of_the_route_ahead():
+    """Checked against a plain evaluation on a 1 m grid of the route's own limits and heights."""
+    r = generator.generate_route(7, generator.GeneratorConfig(length_km=(30.0, 30.0), zone_gap_km=0.0, zones=(6, 6),
+                                                               zone_km=(0.05, 3.0)))
+    c = general.Course(r, 5000.0, P.mass_kg, P)
+    w = general.route_windows(c, WINDOWS_KM).reshape(c.n + 1, len(WINDOWS_KM), 3)
+    edges = 1000.0 * np.concatenate([[0.0], WINDOWS_KM])
+    x1 = np.arange(0.0, r.length_m, 1.0) + 0.5                     # 1 m cells, each in the step the physics drives
+    cap1 = c.vmax[np.searchsorted(c.steps.x_m, x1, side="right") - 1]
+    for i in (0, 1, c.n // 2, c.n - 1, c.n):
+        x0 = c.boundaries_m[i]
+        for k in range(len(WINDOWS_KM)):
+            a, b = min(x0 + edges[k], r.length_m), min(x0 + edges[k + 1], r.length_m)
+            share, slope, cap = w[i, k]
+            assert share == pytest.approx((b - a) / (edges[k + 1] - edges[k]), abs=1e-12)
+            if b - a > 1.0:
+                assert slope * general.SLOPE_REF == pytest.approx((r.height_at(b) - r.height_at(a)) / (b - a), rel=1e-9)
+                assert cap * general.V_REF_MPS == pytest.approx(cap1[(x1 > a) & (x1 < b)].min(), abs=1e-9)
+            else:
+                assert slope == cap == 0.0
+    with pytest.raises(ValueError, match="windows_km"):
+        general.ObsConfig(windows_km=(2.0, 1.0))
+    cfg = general.PolicyConfig(obs=general.ObsConfig(windows_km=WINDOWS_KM))
+    assert general.PolicyConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
+    assert "windows_km" not in general.PolicyConfig().to_dict()["obs"]  # older policy configs are unchanged
 
 
 def test_preview_fast_path_matches_the_plain_kernel_call(course):
@@ -313,3 +345,22 @@ def test_frozen_numpy_policy_decides_like_the_torch_network(tiny_policy):
         ref = pol.net(torch.as_tensor(X)).numpy()
     np.testing.assert_allclose(np.stack([fast.scores(x) for x in X]), ref, rtol=1e-4, atol=1e-5)
     assert [fast.act(x) for x in X] == list(ref.argmax(axis=1))
+
+
+def test_the_shipped_training_config_loads_and_bad_distribution_keys_name_file_and_key(tmp_path, capsys):
+    from trainlib import cli
+
+    cfg = gt.load_config(gt.REPO_DIR / "configs" / "general.toml")
+    assert cfg.distribution.p_wide == 0.5 and cfg.distribution.wide.line_limits_kmh == (90.0, 100.0, 120.0, 140.0)
+    assert cfg.distribution.generator == generator.GeneratorConfig()       # the other half: the defaults
+    assert gt.GeneralTrainConfig.from_dict(cfg.to_dict()) == cfg            # training.json round-trips
+    cases = {"[distribution.wide]\nzone_gaps_km = 0.0\n": "distribution.wide: unknown key",
+             "[distribution]\np_wide = 2.0\n": "p_wide",
+             "[distribution]\nq = 1\n": "distribution: unknown key",
+             "[distribution.wide]\nzone_gap_km = -1.0\n": "zone_gap_km"}
+    for text, message in cases.items():
+        path = tmp_path / "bad.toml"
+        path.write_text(text)
+        assert cli.main(["train-general", str(path), "--out", str(tmp_path / "out")]) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("error: ") and str(path) in err and message in err and "\n" not in err, err

@@ -90,3 +90,66 @@ def test_bad_seed_and_config_are_refused():
         generator.GeneratorConfig(max_slope=0.5)
     with pytest.raises(ValueError, match="line limit"):
         generator.GeneratorConfig(zone_limits_kmh=(120.0,))
+
+
+WIDE = generator.GeneratorConfig(length_km=(5.0, 80.0), stretch_km=(0.5, 6.0), max_slope=0.035, zones=(0, 14),
+                                 zone_km=(0.05, 6.0), zone_gap_km=0.0, line_limits_kmh=(90.0, 100.0, 120.0, 140.0),
+                                 zone_limits_kmh=(40.0, 50.0, 60.0, 70.0, 80.0, 90.0, 100.0, 110.0))
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_wide_ranges_drawn_line_limits_and_touching_zones(seed):
+    """The wide ranges of configs/general.toml: each route's line limit is one of the listed ones,
+    every zone lies below it, and zones never overlap (they may touch: zone_gap_km = 0)."""
+    r = generator.generate_route(seed, WIDE)
+    assert r.default_limit_kmh in WIDE.line_limits_kmh
+    assert 5000 - 50 <= r.length_m <= 80000 + 50
+    assert np.abs(r.slope).max() <= WIDE.max_slope + 1e-12
+    assert len(r.zones) <= 14
+    for z, nxt in zip(r.zones, r.zones[1:] + (None,)):
+        assert z.limit_kmh in WIDE.zone_limits_kmh and z.limit_kmh < r.default_limit_kmh
+        assert 0 <= z.start_m < z.end_m <= r.length_m
+        if nxt is not None:
+            assert z.end_m <= nxt.start_m
+    again = generator.generate_route(seed, WIDE)
+    assert again.zones == r.zones and again.default_limit_kmh == r.default_limit_kmh
+
+
+def test_wide_ranges_use_every_line_limit_and_short_touching_zones():
+    routes = [generator.generate_route(s, WIDE) for s in range(40)]
+    assert {r.default_limit_kmh for r in routes} == set(WIDE.line_limits_kmh)
+    gaps = [b.start_m - a.end_m for r in routes for a, b in zip(r.zones, r.zones[1:])]
+    assert min(gaps) < 1000.0                                 # closer than the default 1 km gap
+    assert min(z.end_m - z.start_m for r in routes for z in r.zones) < 500.0
+    # the default gap keeps zones 1 km apart and 1 km from the ends
+    for s in range(40):
+        r = generator.generate_route(s)
+        assert all(b.start_m - a.end_m >= 1000.0 - 1e-6 for a, b in zip(r.zones, r.zones[1:]))
+        assert all(z.start_m >= 1000.0 - 1e-6 and z.end_m <= r.length_m - 1000.0 + 1e-6 for z in r.zones)
+
+
+def test_a_mixture_draws_its_share_of_routes_from_the_wide_ranges():
+    narrow = generator.InstanceDistribution()
+    mixed = generator.InstanceDistribution(wide=WIDE, p_wide=0.5)
+    only_wide = generator.InstanceDistribution(wide=WIDE, p_wide=1.0)
+    rng = np.random.default_rng(3)
+    limits = [generator.draw_instance(rng, generator.TRAIN_SEEDS, only_wide).route.default_limit_kmh
+              for _ in range(12)]
+    assert set(limits) > {90.0}                               # every route from the wide ranges
+    rng = np.random.default_rng(4)
+    wide_share = np.mean([generator.draw_instance(rng, generator.TRAIN_SEEDS, mixed).route.raw.meta["generator"]
+                          ["line_limits_kmh"] != () for _ in range(60)])
+    assert 0.3 < wide_share < 0.7
+    # without a wide half the draws are those of the plain distribution (p_wide = 0 draws nothing extra)
+    a = generator.draw_instance(np.random.default_rng(5), generator.TRAIN_SEEDS, narrow)
+    b = generator.draw_instance(np.random.default_rng(5), generator.TRAIN_SEEDS,
+                                generator.InstanceDistribution(wide=WIDE, p_wide=0.0))
+    assert a.route.name == b.route.name and a.t_max_s == b.t_max_s and a.mass_kg == b.mass_kg
+    with pytest.raises(ValueError, match="p_wide"):
+        generator.InstanceDistribution(p_wide=0.5)
+    with pytest.raises(ValueError, match="p_wide"):
+        generator.InstanceDistribution(wide=WIDE, p_wide=1.5)
+    with pytest.raises(ValueError, match="zone_gap_km"):
+        generator.GeneratorConfig(zone_gap_km=-1.0)
+    with pytest.raises(ValueError, match="line_limits_kmh"):
+        generator.GeneratorConfig(line_limits_kmh=(40.0,))

@@ -65,14 +65,30 @@ class ObsConfig:
     """Number of upcoming segments described in the observation."""
     slack_clip: float = 4.0
     """Time slacks (remaining time / full-power time - 1) are clipped to [-1, slack_clip]."""
+    windows_km: tuple[float, ...] = ()
+    """Far ends of distance windows ahead of the train, km, increasing (the first starts at the train):
+    per window the share of it inside the route, its mean slope and its lowest speed cap.  They do
+    not depend on the segmentation, so a route cut into many short segments is seen as far ahead as
+    one cut into few.  Empty: no windows (the first shipped policy)."""
+
+    def __post_init__(self) -> None:
+        w = tuple(float(v) for v in self.windows_km)
+        if any(not (math.isfinite(v) and v > 0) for v in w) or any(b <= a for a, b in zip(w, w[1:])):
+            raise ValueError(f"ObsConfig.windows_km must be positive and increasing, got {self.windows_km!r}")
+        object.__setattr__(self, "windows_km", w)
 
     def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
+        d = dataclasses.asdict(self)
+        if not self.windows_km:              # configs saved before the windows existed stay byte-identical
+            del d["windows_km"]
+        else:
+            d["windows_km"] = list(self.windows_km)
+        return d
 
 
 def obs_dim(n_levels: int, config: ObsConfig) -> int:
     """Length of the observation vector."""
-    return 5 + 7 * config.horizon + 3 + 4 * n_levels
+    return 5 + 7 * config.horizon + 3 + 3 * len(config.windows_km) + 4 * n_levels
 
 
 class Course:
@@ -246,6 +262,35 @@ def route_ahead(course: Course, horizon: int) -> np.ndarray:
     return out
 
 
+def route_windows(course: Course, windows_km: tuple[float, ...]) -> np.ndarray:
+    """(n+1, 3 W): at each boundary, per distance window ahead (:attr:`ObsConfig.windows_km`) the share
+    of the window inside the route, its mean slope and its lowest speed cap (zeros past the end)."""
+    c = course
+    key = ("windows", windows_km)
+    hit = c._segment_args.get(key)
+    if hit is not None:
+        return hit
+    edges = 1000.0 * np.concatenate([[0.0], windows_km])
+    L = c.route.length_m
+    x0 = c.boundaries_m[:, None]
+    lo, hi = x0 + edges[None, :-1], x0 + edges[None, 1:]
+    a, b = np.minimum(lo, L), np.minimum(hi, L)
+    inside = b - a
+    share = inside / (hi - lo)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        slope = np.where(inside > 1.0, (c.route.height_at(b) - c.route.height_at(a)) / inside, 0.0)
+    xs = c.steps.x_m
+    j0 = np.clip(np.searchsorted(xs, a, side="right") - 1, 0, c.vmax.size - 1)
+    j1 = np.clip(np.searchsorted(xs, b, side="left"), 1, c.vmax.size)
+    cap = np.zeros_like(share)
+    for k in np.ndindex(share.shape):
+        if inside[k] > 1.0:
+            cap[k] = c.vmax[j0[k]:max(j1[k], j0[k] + 1)].min()
+    out = np.stack([share, slope / SLOPE_REF, cap / V_REF_MPS], axis=-1).reshape(c.n + 1, -1)
+    c._segment_args[key] = out
+    return out
+
+
 def observe(course: Course, i: int, v_mps: float, t_s: float, config: ObsConfig) -> tuple[np.ndarray, dict]:
     """Route-agnostic observation at boundary i with speed v and elapsed time t; and the preview."""
     pv = course.preview(i, v_mps)
@@ -267,7 +312,10 @@ def observation(course: Course, i: int, v_mps: float, t_s: float, pv: dict, conf
         slack_after = (t_left - t_seg) / np.maximum(pv["t_full_after_s"], 1.0) - 1.0
     else:
         slack_after = (t_left - t_seg) / max(seg_t_full, 1.0)
-    obs = np.concatenate([head, route_ahead(c, config.horizon)[i], pv["v_mps"] / V_REF_MPS,
+    ahead = route_ahead(c, config.horizon)[i]
+    if config.windows_km:
+        ahead = np.concatenate([ahead, route_windows(c, config.windows_km)[i]])
+    obs = np.concatenate([head, ahead, pv["v_mps"] / V_REF_MPS,
                           pv["energy_j"] / (c.p_max_w * seg_t_full), pv["v_min_mps"] / V_REF_MPS,
                           np.clip(slack_after, lo, hi)]).astype(np.float32)
     return obs

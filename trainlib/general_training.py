@@ -112,8 +112,11 @@ class GeneralTrainConfig:
             if set(dist) - known_d:
                 raise ValueError(f"{source}: distribution: unknown key(s) {sorted(set(dist) - known_d)}; "
                                  f"known: {sorted(known_d)}")
-            dist = generator.InstanceDistribution(**{k: tuple(v) if isinstance(v, list) else v for k, v in dist.items()},
-                                                  generator=gen, wide=wide)
+            try:
+                dist = generator.InstanceDistribution(**{k: tuple(v) if isinstance(v, list) else v
+                                                         for k, v in dist.items()}, generator=gen, wide=wide)
+            except (TypeError, ValueError) as exc:
+                raise ValueError(f"{source}: distribution: {exc}") from None
         cfg = cls(**d, policy=policy, **({"distribution": dist} if dist is not None else {}))
         for name in ("rounds", "first_instances", "instances_per_round", "states_per_trip", "epochs",
                      "batch_size", "validation_instances", "workers"):
@@ -130,7 +133,10 @@ def _generator_config(d: dict, where: str) -> generator.GeneratorConfig:
     if not isinstance(d, dict) or set(d) - known:
         bad = sorted(set(d) - known) if isinstance(d, dict) else d
         raise ValueError(f"{where}: unknown key(s) {bad}; known: {sorted(known)}")
-    return generator.GeneratorConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+    try:
+        return generator.GeneratorConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{where}: {exc}") from None
 
 
 def load_config(path) -> GeneralTrainConfig:
