@@ -115,6 +115,13 @@ def test_wide_ranges_drawn_line_limits_and_touching_zones(seed):
     assert again.zones == r.zones and again.default_limit_kmh == r.default_limit_kmh
 
 
+def test_a_long_net_descent_is_lifted_above_sea_level():
+    """Seed 874 865 of the wide ranges descends ~700 m; its heights are lifted, its slopes unchanged."""
+    r = generator.generate_route(874_865, WIDE)
+    assert r.elevation_m.min() >= 0.0 and r.elevation_m[0] - r.elevation_m.min() > 500.0
+    assert np.abs(r.slope).max() <= WIDE.max_slope + 1e-12
+
+
 def test_wide_ranges_use_every_line_limit_and_short_touching_zones():
     routes = [generator.generate_route(s, WIDE) for s in range(40)]
     assert {r.default_limit_kmh for r in routes} == set(WIDE.line_limits_kmh)

@@ -23,6 +23,17 @@ def test_trainlib_has_no_import_circle_and_cli_is_imported_by_nothing():
     assert "trainlib.readers" not in graph["trainlib.route"]["top"] + graph["trainlib.route"]["in_functions"]
 
 
+def test_commands_without_a_network_start_without_torch():
+    """route, simulate, segment, baselines, optimum and calibrate never import torch (~3 s a start);
+    train and the other network commands do, when they run."""
+    probe = ("import sys, trainlib.cli as c; c.build_parser(); "
+             "print(sorted(m for m in ('torch', 'optuna', 'trainlib.training', 'trainlib.study') if m in sys.modules))")
+    run = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, cwd=REPO, check=True)
+    assert run.stdout.strip() == "[]", run.stdout
+    graph = ig.import_graph()["trainlib.cli"]
+    assert "trainlib.training" not in graph["top"] and "trainlib.training" in graph["in_functions"]
+
+
 def _package(root: Path, files: dict[str, str]) -> Path:
     pkg = root / "pkg"
     for name, text in files.items():

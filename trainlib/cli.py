@@ -21,9 +21,10 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import torch
 
-from . import baselines, calibration, general_training, main_job, optimal, segmentation, study, training
+# the commands that need torch (train, evaluate, recommend, main, drive, train-general, study) import
+# their modules when they run, so the others (route, simulate, segment, ...) start without it
+from . import baselines, calibration, optimal, segmentation
 from .physics import TrainParams, check_t_max, simulate_trip
 from .plots import FIGURES_DIR, save
 from .readers import default_route, load_route
@@ -453,6 +454,8 @@ def _mass_kg(args) -> float | None:
 
 def apply_overrides(cfg: training.TrainConfig, args) -> training.TrainConfig:
     """``--episodes --seed --route --srtm --t-max --mass-t`` of ``train``/``main`` applied to a config."""
+    from . import training
+
     changes = {}
     if getattr(args, "episodes", None) is not None:
         if args.episodes < 1:
@@ -477,6 +480,8 @@ def apply_overrides(cfg: training.TrainConfig, args) -> training.TrainConfig:
 
 
 def _cmd_train(args) -> int:
+    from . import training
+
     if args.resume and args.overwrite:
         raise ValueError("--resume and --overwrite exclude each other")
     cfg = apply_overrides(training.load_config(args.config), args)
@@ -496,6 +501,8 @@ def _cmd_train(args) -> int:
 
 
 def _cmd_evaluate(args) -> int:
+    from . import training
+
     res = training.evaluate_run(training.load_run(args.run_dir), _mass_kg(args))
     if args.json:
         print_json(res)
@@ -506,6 +513,8 @@ def _cmd_evaluate(args) -> int:
 
 
 def _cmd_recommend(args) -> int:
+    from . import training
+
     mass = _mass_kg(args)
     if args.csv:
         check_new_file(args.csv, args.force, "--csv")
@@ -559,6 +568,8 @@ def _add_training_commands(subparsers) -> None:
 # ---------------------------------------------------------------------------
 
 def _cmd_main(args) -> int:
+    from . import main_job
+
     cmp = main_job.main_job(args.episodes, args.out, figures_dir=args.figures, seed=args.seed,
                             from_run=args.from_run, config=args.config, resume=args.resume,
                             overwrite=args.overwrite)
@@ -601,6 +612,9 @@ def _add_main_command(subparsers) -> None:
 # ---------------------------------------------------------------------------
 
 def _cmd_drive(args) -> int:
+    import torch
+    from . import general_training
+
     torch.set_num_threads(1)                 # a batch of one: no thread-pool wake-ups per decision
     out = general_training.drive_command(args)
     if args.csv is not None:
@@ -623,6 +637,8 @@ def _cmd_drive(args) -> int:
 
 
 def _cmd_train_general(args) -> int:
+    from . import general_training
+
     cfg = general_training.load_config(args.config)
     if args.seed is not None:
         cfg = dataclasses.replace(cfg, seed=int(args.seed))
@@ -663,6 +679,8 @@ def _add_general_commands(subparsers) -> None:
 # ---------------------------------------------------------------------------
 
 def _cmd_study(args) -> int:
+    from . import study
+
     if args.seeds is not None:
         spec = study.seed_study_spec(args.config, args.seeds, episodes=args.episodes, name=args.name)
     else:
@@ -683,6 +701,8 @@ def _cmd_study(args) -> int:
 
 
 def _cmd_study_report(args) -> int:
+    from . import study
+
     import pandas as pd
 
     res = study.report(args.name, storage=args.storage, root=args.dir, out=args.out, figures_dir=args.figures,

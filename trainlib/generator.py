@@ -10,6 +10,10 @@ heights.  The slope never exceeds ``max_slope`` (1.7 %, the steepest of the TTOB
 ``data/ttobench``).  Speed-limit zones of 40-80 km/h (steps of 10) lie below the 90 km/h line
 limit, 0-8 of them, 0.5-8 km long, never overlapping.  The result is an ordinary
 :class:`trainlib.route.Route` on the thesis's 50 m grid, so every function of the library takes it.
+These are the defaults (and the ranges of the benchmark's generated test routes); a
+:class:`GeneratorConfig` can widen them: a line limit drawn per route (``line_limits_kmh``), zones
+that touch each other (``zone_gap_km = 0``), steeper and shorter routes.  configs/general.toml
+trains on a mixture (:class:`InstanceDistribution` ``wide`` / ``p_wide``).
 
 An :class:`Instance` is (route, train mass, time target).  The time target is a *slack* over the
 fastest possible trip (full power throughout from the standing start):
@@ -160,6 +164,8 @@ def generate_route(seed: int, config: GeneratorConfig | None = None, length_km: 
     slopes = slope_profile(rng, n_steps, config)
     x = np.arange(n_steps + 1) * config.ds_m
     h = 100.0 + rng.uniform(0.0, 200.0) + np.concatenate([[0.0], np.cumsum(slopes * config.ds_m)])
+    if h.min() < 0.0:                     # a long net descent: lifted to stay above sea level (dh unchanged)
+        h += 100.0 - h.min()
     line = float(rng.choice(config.line_limits_kmh)) if config.line_limits_kmh else config.line_limit_kmh
     zones = speed_zones(rng, length_m, config, line)
     raw = RawRoute(name=f"generated-{seed}", source=f"trainlib.generator (seed {seed})", distance_m=x,
