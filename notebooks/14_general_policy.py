@@ -63,7 +63,10 @@ reference = [("default route (stand-in)", default_route())] + list(tracks.items(
 # Stretches of level track, climbs and dips (1-12 km, |slope| up to 1.7 %, the steepest TTOBench
 # track in data/), smoothed; 0-8 speed-limit zones of 40-80 km/h below the 90 km/h line limit;
 # 20-200 km long.  Training draws from `TRAIN_SEEDS`, model selection from `VALIDATION_SEEDS`, the
-# benchmark from `TEST_SEEDS`; the three never overlap.
+# benchmark from `TEST_SEEDS`; the three never overlap.  These are the generator's defaults and the
+# ranges of the test routes; half of the training and validation routes of `configs/general.toml`
+# come from wider ranges (5-80 km, slopes up to 3.5 %, line limits 90-140 km/h, up to 14 zones of
+# 50 m - 6 km that may touch; `data/README.md`).
 
 # %%
 shown = [generator.generate_route(s) for s in generator.TEST_SEEDS[:n_routes_shown]]
@@ -101,8 +104,8 @@ pd.DataFrame(training["history"])
 # %% [markdown]
 # ## The test suite: routes it never saw
 # Generated routes from `TEST_SEEDS`, the default route at 15 000 s, and every TTOBench track at
-# slacks 0.1 / 0.3 / 0.6 and masses 0.9 / 1.0 / 1.1 x 1750 t (fast mode: the Swiss tracks at
-# nominal mass only).  Each trip beside the exact optimum, the best on-time constant power and the
+# slacks 0.1 / 0.3 / 0.6 and masses 0.9 / 1.0 / 1.1 x 1750 t (fast mode: three generated routes
+# and the Swiss tracks at nominal mass and slack 0.3, no default route).  Each trip beside the exact optimum, the best on-time constant power and the
 # punctual heuristic.  `python bench/generalisation.py` runs the same suite.
 
 # %%
@@ -110,7 +113,8 @@ from tqdm.auto import tqdm
 
 suite = gt.benchmark_suite(n_generated)
 if fast:
-    suite = [(g, s) for g, s in suite if g != "ttobench" or (s[3] == 1.0 and "CH_" in s[1] and s[2] == 0.3)]
+    suite = [(g, s) for g, s in suite if g == "generated" or (g == "ttobench" and s[3] == 1.0 and "CH_" in s[1]
+                                                                and s[2] == 0.3)]
 rows = [gt.evaluate_instance((g, spec, policy)) for g, spec in tqdm(suite, desc="suite")]
 table = pd.DataFrame(rows)
 table[["group", "instance", "length_km", "slack", "mass_t", "energy_kwh", "optimum_kwh", "gap_pct",

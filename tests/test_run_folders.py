@@ -90,14 +90,16 @@ def finished(finished_template, tmp_path):
 
 def test_train_refuses_a_finished_run_and_overwrite_replaces_it_whole(finished, capsys):
     cfg, run = finished
+    assert (run / "figures" / "loss_reward.png").exists() and (run / "figures" / "trip.png").exists()
     before = snapshot(run)
     one_line_error(capsys, ["train", str(cfg), "--out", str(run), "--seed", "5"], run, "already holds a run",
                    "--resume", "--overwrite")
     assert snapshot(run) == before                                   # nothing touched
-    assert cli(["train", str(cfg), "--out", str(run), "--seed", "5", "--overwrite"]) == 0
+    assert cli(["train", str(cfg), "--out", str(run), "--seed", "5", "--overwrite", "--no-figures"]) == 0
     capsys.readouterr()
     assert json.loads((run / "config.json").read_text())["seed"] == 5
     assert load_run(run).config.seed == 5                            # a whole run: its files belong together
+    assert not (run / "figures").exists()                           # the old run's figures went with it
     assert not [p for p in run.iterdir() if p.name.endswith(".tmp")]  # no temporary file left behind
 
 
@@ -120,8 +122,9 @@ def test_train_route_t_max_mass_overrides(tmp_path, capsys):
     other = write_route(tmp_path / "other.csv", factor=2.0)
     run = tmp_path / "r"
     assert cli(["train", str(cfg), "--route", str(other), "--t-max", "900", "--mass-t", "1600",
-                "--out", str(run)]) == 0
+                "--out", str(run), "--no-figures"]) == 0
     capsys.readouterr()
+    assert not (run / "figures").exists() and (run / "model.pt").exists()   # --no-figures: the run, no figures
     d = json.loads((run / "config.json").read_text())
     assert (d["route"], d["env"]["t_max_s"], d["params"]["mass_kg"]) == (str(other.resolve()), 900.0, 1.6e6)
     one_line_error(capsys, ["train", str(cfg), "--t-max", "100", "--out", str(tmp_path / "r2")],
@@ -236,8 +239,8 @@ def test_cli_resume_after_a_kill_equals_an_uninterrupted_run(tmp_path, capsys):
 
     cfg = tiny_toml(tmp_path, episodes=24)
     full, part = tmp_path / "full", tmp_path / "part"
-    assert cli(["train", str(cfg), "--out", str(full)]) == 0
-    proc = subprocess.Popen([sys.executable, "-m", "trainlib", "train", str(cfg), "--out", str(part)],
+    assert cli(["train", str(cfg), "--out", str(full), "--no-figures"]) == 0
+    proc = subprocess.Popen([sys.executable, "-m", "trainlib", "train", str(cfg), "--out", str(part), "--no-figures"],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=REPO)
     t0 = time.time()
     while not (part / "checkpoint.pt").exists() and proc.poll() is None and time.time() - t0 < 300:
@@ -247,7 +250,7 @@ def test_cli_resume_after_a_kill_equals_an_uninterrupted_run(tmp_path, capsys):
     assert not (part / "summary.json").exists(), "the training finished before it was killed"
     capsys.readouterr()
     one_line_error(capsys, ["train", str(cfg), "--out", str(part)], "already holds a run", "--resume")
-    assert cli(["train", str(cfg), "--out", str(part), "--resume"]) == 0
+    assert cli(["train", str(cfg), "--out", str(part), "--resume", "--no-figures"]) == 0
     assert (full / "history.csv").read_text() == (part / "history.csv").read_text()
     wf, wp = torch.load(full / "model.pt", weights_only=True), torch.load(part / "model.pt", weights_only=True)
     assert all(torch.equal(wf[k], wp[k]) for k in wf)

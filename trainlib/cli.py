@@ -489,7 +489,8 @@ def _cmd_train(args) -> int:
         raise ValueError(f"--episodes {cfg.episodes} gives no evaluation: {args.config} evaluates every "
                          f"{cfg.eval_every} episodes (eval_every); train at least {cfg.eval_every}")
     out = Path(args.out) if args.out else training.RUNS_DIR / cfg.name
-    summary = training.train(cfg, out, resume=args.resume, reference_dir=args.reference, overwrite=args.overwrite)
+    summary = training.train(cfg, out, resume=args.resume, reference_dir=args.reference, overwrite=args.overwrite,
+                             figures=not args.no_figures)
     if args.json:
         print_json(summary)
     else:
@@ -544,6 +545,7 @@ def _add_training_commands(subparsers) -> None:
     p.add_argument("--resume", action="store_true", help="continue from the run directory's checkpoint")
     p.add_argument("--overwrite", action="store_true", help="replace the run the directory already holds")
     p.add_argument("--reference", default=None, help="run directory whose curves are overlaid")
+    p.add_argument("--no-figures", action="store_true", help="write no figures/ into the run directory")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_train)
 

@@ -1,0 +1,70 @@
+"""Route-general policies side by side on the *validation* instances of a training config (issue 12).
+
+    python bench/validation.py POLICY_DIR [POLICY_DIR ...] [--config configs/general.toml] [--workers 2]
+
+How a policy is chosen without looking at the test suite: every candidate drives the same
+validation instances (route seeds from :data:`trainlib.generator.VALIDATION_SEEDS`, drawn from the
+config's training distribution by :func:`trainlib.general_training.validation_instance`, never
+trained on and never part of ``bench/generalisation.py``'s suite), each against its exact optimum
+(``trainlib.optimal``, default settings, as in the suite).  Prints a table per policy; the last line
+is JSON: {policy: {"mean_gap_pct", "median_gap_pct", "p95_gap_pct", "max_gap_pct", "on_time_share"}}.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from trainlib import general_training as gt  # noqa: E402
+from trainlib.general import Course  # noqa: E402
+
+
+def _optimum(task) -> float:
+    cfg_dict, k = task
+    cfg = gt.GeneralTrainConfig.from_dict(cfg_dict)
+    return gt.solve_instance(gt.validation_instance(cfg, k), cfg.policy.params)[1].energy_kwh
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("policies", nargs="+", help="policy folders (as models/general)")
+    ap.add_argument("--config", default=str(REPO / "configs" / "general.toml"))
+    ap.add_argument("--instances", type=int, default=None, help="validation instances (default: the config's)")
+    ap.add_argument("--workers", type=int, default=2)
+    args = ap.parse_args(argv)
+    from tqdm.auto import tqdm
+
+    cfg = gt.load_config(args.config)
+    n = args.instances or cfg.validation_instances
+    policies = {p: gt.load_policy(p) for p in args.policies}
+    tasks = [(cfg.to_dict(), k) for k in range(n)]
+    if args.workers > 1:
+        import multiprocessing as mp
+
+        with mp.get_context("spawn").Pool(args.workers) as pool:
+            optima = list(tqdm(pool.imap(_optimum, tasks), total=n, desc="validation optima"))
+    else:
+        optima = [_optimum(t) for t in tqdm(tasks, desc="validation optima")]
+    out = {}
+    for name, pol in policies.items():
+        courses = [Course.from_instance(gt.validation_instance(cfg, k), pol.config.params) for k in range(n)]
+        g = gt.gaps_pct(pol, courses, optima)
+        finite = np.isfinite(g)
+        out[name] = {"mean_gap_pct": float(np.mean(g)) if finite.all() else math.inf,
+                     "median_gap_pct": float(np.median(g)), "p95_gap_pct": float(np.quantile(g, 0.95)),
+                     "max_gap_pct": float(np.max(g)), "on_time_share": float(finite.mean())}
+        print(f"{name}: " + ", ".join(f"{k} {v:.3f}" for k, v in out[name].items()))
+    print(json.dumps({k: {m: (v if math.isfinite(v) else None) for m, v in d.items()} for k, d in out.items()},
+                     allow_nan=False))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
