@@ -78,13 +78,16 @@ def general_env(args, single_route_steps_per_s: float) -> dict:
     """Environment steps per second of the route-general environment, single and vectorised."""
     import torch
 
-    from trainlib.general import GeneralPowerEnv, GeneralPowerVectorEnv
-    from trainlib.general_training import SHIPPED_POLICY_DIR, load_policy
+    from trainlib.general import GeneralEnvConfig, GeneralPowerEnv, GeneralPowerVectorEnv
+    from trainlib.general_training import SHIPPED_POLICY_DIR, load_config, load_policy
 
     torch.set_num_threads(args.threads)
     policy = load_policy(args.policy)
     n = args.general_steps
-    env = GeneralPowerEnv()
+    # the policy's own observation, on the training distribution of configs/general.toml
+    train_cfg = load_config(Path(__file__).resolve().parents[1] / "configs" / "general.toml")
+    env_cfg = GeneralEnvConfig(obs=policy.config.obs, distribution=train_cfg.distribution)
+    env = GeneralPowerEnv(env_cfg)
     obs, _ = env.reset(seed=0)
     t0 = time.perf_counter()
     for _ in range(n):
@@ -92,7 +95,7 @@ def general_env(args, single_route_steps_per_s: float) -> dict:
         if done:
             obs, _ = env.reset()
     single = n / (time.perf_counter() - t0)
-    venv = GeneralPowerVectorEnv(args.num_envs)
+    venv = GeneralPowerVectorEnv(args.num_envs, env_cfg)
     obs, _ = venv.reset(seed=0)
     t0 = time.perf_counter()
     for _ in range(max(1, n // args.num_envs)):

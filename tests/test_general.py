@@ -364,3 +364,26 @@ def test_the_shipped_training_config_loads_and_bad_distribution_keys_name_file_a
         assert cli.main(["train-general", str(path), "--out", str(tmp_path / "out")]) == 2
         err = capsys.readouterr().err.strip()
         assert err.startswith("error: ") and str(path) in err and message in err and "\n" not in err, err
+
+
+def test_validation_bench_scores_policies_on_the_configs_validation_instances(good_policy, tmp_path, capsys):
+    """bench/validation.py (how the shipped policy was chosen): its gaps are the policy's trips on
+    validation_instance(cfg, k) against their exact optima, computed here independently."""
+    sys.path.insert(0, str(gt.REPO_DIR / "bench"))
+    import validation
+
+    cfg_path = tmp_path / "val.toml"
+    cfg_path.write_text("validation_instances = 2\n[distribution.generator]\nlength_km = [20.0, 25.0]\n")
+    assert validation.main([str(good_policy), "--config", str(cfg_path), "--workers", "1"]) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])[str(good_policy)]
+    cfg = gt.load_config(cfg_path)
+    pol = gt.load_policy(good_policy)
+    gaps = []
+    for k in range(2):
+        inst = gt.validation_instance(cfg, k)
+        assert inst.route.raw.meta["generator_seed"] in generator.VALIDATION_SEEDS
+        course, opt = gt.solve_instance(inst, pol.config.params)
+        trip = general.drive(pol, course)
+        gaps.append(100.0 * (trip["energy_kwh"] - opt.energy_kwh) / max(opt.energy_kwh, 1.0))
+    assert out["median_gap_pct"] == pytest.approx(float(np.median(gaps)), rel=1e-9)
+    assert out["max_gap_pct"] == pytest.approx(max(gaps), rel=1e-9) and out["on_time_share"] == 1.0
