@@ -44,6 +44,21 @@ def test_env_passes_check_env_and_is_registered():
     assert seed in generator.TRAIN_SEEDS
 
 
+def test_env_with_the_shipped_training_config_passes_check_env_and_fits_the_shipped_policy():
+    """The environment of configs/general.toml (wide half, distance windows) drives the shipped policy."""
+    train = gt.load_config(gt.REPO_DIR / "configs" / "general.toml")
+    shipped = gt.load_policy()
+    assert shipped.config.obs == train.policy.obs
+    env = general.GeneralPowerEnv(general.GeneralEnvConfig(obs=shipped.config.obs, distribution=train.distribution))
+    check_env(env, skip_render_check=True)
+    obs, _ = env.reset(seed=5)
+    assert obs.shape == (general.obs_dim(9, shipped.config.obs),)
+    done = False
+    while not done:
+        obs, _, done, _, info = env.step(shipped.act(obs))
+    assert info["time_s"] <= env.course.t_max_s                  # shielded: on time
+
+
 def test_env_trip_is_on_time_and_rewards_add_up_to_the_energy():
     env = general.GeneralPowerEnv()
     rng = np.random.default_rng(0)
