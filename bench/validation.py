@@ -26,12 +26,6 @@ from trainlib import general_training as gt  # noqa: E402
 from trainlib.general import Course  # noqa: E402
 
 
-def _optimum(task) -> float:
-    cfg_dict, k = task
-    cfg = gt.GeneralTrainConfig.from_dict(cfg_dict)
-    return gt.solve_instance(gt.validation_instance(cfg, k), cfg.policy.params)[1].energy_kwh
-
-
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("policies", nargs="+", help="policy folders (as models/general)")
@@ -49,17 +43,14 @@ def main(argv=None) -> int:
         import multiprocessing as mp
 
         with mp.get_context("spawn").Pool(args.workers) as pool:
-            optima = list(tqdm(pool.imap(_optimum, tasks), total=n, desc="validation optima"))
+            optima = list(tqdm(pool.imap(gt.validation_optimum, tasks), total=n, desc="validation optima"))
     else:
-        optima = [_optimum(t) for t in tqdm(tasks, desc="validation optima")]
+        optima = [gt.validation_optimum(t) for t in tqdm(tasks, desc="validation optima")]
     out = {}
     for name, pol in policies.items():
         courses = [Course.from_instance(gt.validation_instance(cfg, k), pol.config.params) for k in range(n)]
         g = gt.gaps_pct(pol, courses, optima)
-        finite = np.isfinite(g)
-        out[name] = {"mean_gap_pct": float(np.mean(g)) if finite.all() else math.inf,
-                     "median_gap_pct": float(np.median(g)), "p95_gap_pct": float(np.quantile(g, 0.95)),
-                     "max_gap_pct": float(np.max(g)), "on_time_share": float(finite.mean())}
+        out[name] = {**gt.gap_summary(g), "on_time_share": float(np.isfinite(g).mean())}
         print(f"{name}: " + ", ".join(f"{k} {v:.3f}" for k, v in out[name].items()))
     print(json.dumps({k: {m: (v if math.isfinite(v) else None) for m, v in d.items()} for k, d in out.items()},
                      allow_nan=False))

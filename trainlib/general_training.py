@@ -105,18 +105,11 @@ class GeneralTrainConfig:
         dist = d.pop("distribution", None)
         if isinstance(dist, dict):
             dist = dict(dist)
-            gen = _generator_config(dist.pop("generator", {}), f"{source}: distribution.generator")
+            gen = _from_table(generator.GeneratorConfig, dist.pop("generator", {}), f"{source}: distribution.generator")
             wide = dist.pop("wide", None)
-            wide = None if wide is None else _generator_config(wide, f"{source}: distribution.wide")
-            known_d = {f.name for f in dataclasses.fields(generator.InstanceDistribution)}
-            if set(dist) - known_d:
-                raise ValueError(f"{source}: distribution: unknown key(s) {sorted(set(dist) - known_d)}; "
-                                 f"known: {sorted(known_d)}")
-            try:
-                dist = generator.InstanceDistribution(**{k: tuple(v) if isinstance(v, list) else v
-                                                         for k, v in dist.items()}, generator=gen, wide=wide)
-            except (TypeError, ValueError) as exc:
-                raise ValueError(f"{source}: distribution: {exc}") from None
+            if wide is not None:
+                wide = _from_table(generator.GeneratorConfig, wide, f"{source}: distribution.wide")
+            dist = _from_table(generator.InstanceDistribution, dist, f"{source}: distribution", generator=gen, wide=wide)
         cfg = cls(**d, policy=policy, **({"distribution": dist} if dist is not None else {}))
         for name in ("rounds", "first_instances", "instances_per_round", "states_per_trip", "epochs",
                      "batch_size", "validation_instances", "workers"):
@@ -128,13 +121,15 @@ class GeneralTrainConfig:
         return cfg
 
 
-def _generator_config(d: dict, where: str) -> generator.GeneratorConfig:
-    known = {f.name for f in dataclasses.fields(generator.GeneratorConfig)}
+def _from_table(cls, d: dict, where: str, **given):
+    """A frozen config dataclass from a TOML table (lists become tuples); an unknown key or a bad value
+    raises ValueError naming ``where``.  ``given``: fields already built (nested tables)."""
+    known = {f.name for f in dataclasses.fields(cls)}
     if not isinstance(d, dict) or set(d) - known:
         bad = sorted(set(d) - known) if isinstance(d, dict) else d
         raise ValueError(f"{where}: unknown key(s) {bad}; known: {sorted(known)}")
     try:
-        return generator.GeneratorConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}, **given)
     except (TypeError, ValueError) as exc:
         raise ValueError(f"{where}: {exc}") from None
 
@@ -272,6 +267,14 @@ def gaps_pct(policy, courses, optima_kwh) -> np.ndarray:
     return np.asarray(out)
 
 
+def gap_summary(gaps) -> dict:
+    """Mean (+inf if any trip was late), median, 95th percentile and largest of :func:`gaps_pct` values."""
+    g = np.asarray(gaps, float)
+    return {"mean_gap_pct": float(np.mean(g)) if np.all(np.isfinite(g)) else math.inf,
+            "median_gap_pct": float(np.median(g)), "p95_gap_pct": float(np.quantile(g, 0.95)),
+            "max_gap_pct": float(np.max(g))}
+
+
 # --- training ----------------------------------------------------------------------------------------
 
 def fit(net: nn.Module, X: np.ndarray, y: np.ndarray, epochs: int, batch_size: int, lr: float,
@@ -344,11 +347,11 @@ def train_general(cfg: GeneralTrainConfig, out_dir=None, progress: bool = True) 
                 expert_calls += res["expert_calls"]
             loss = fit(policy.net, X, y, cfg.epochs, cfg.batch_size, cfg.lr, gen)
             g = gaps_pct(policy, val_courses, val_opt)
-            mean_gap = float(np.mean(g)) if np.all(np.isfinite(g)) else math.inf
-            history.append({"round": r, "labels": int(y.size), "loss": loss, "val_mean_gap_pct": mean_gap,
-                            "val_median_gap_pct": float(np.median(g)), "val_p95_gap_pct": float(np.quantile(g, 0.95)),
-                            "val_max_gap_pct": float(np.max(g)), "env_steps": env_steps,
-                            "expert_calls": expert_calls, "wall_s": round(time.perf_counter() - t_wall, 1)})
+            val = gap_summary(g)
+            mean_gap = val["mean_gap_pct"]
+            history.append({"round": r, "labels": int(y.size), "loss": loss, **{f"val_{k}": v for k, v in val.items()},
+                            "env_steps": env_steps, "expert_calls": expert_calls,
+                            "wall_s": round(time.perf_counter() - t_wall, 1)})
             rounds.set_postfix(labels=y.size, loss=f"{loss:.3f}", val_gap=f"{mean_gap:.2f}%", refresh=False)
             if mean_gap < best[0]:
                 best = (mean_gap, {k: v.clone() for k, v in policy.net.state_dict().items()}, r)
