@@ -367,12 +367,14 @@ def test_the_shipped_training_config_loads_and_bad_distribution_keys_name_file_a
 
     cfg = gt.load_config(gt.REPO_DIR / "configs" / "general.toml")
     assert cfg.distribution.p_wide == 0.5 and cfg.distribution.wide.line_limits_kmh == (90.0, 100.0, 120.0, 140.0)
+    assert cfg.distribution.wide.trend_slope == 0.01
     assert cfg.distribution.generator == generator.GeneratorConfig()       # the other half: the defaults
     assert gt.GeneralTrainConfig.from_dict(cfg.to_dict()) == cfg            # training.json round-trips
     cases = {"[distribution.wide]\nzone_gaps_km = 0.0\n": "distribution.wide: unknown key",
              "[distribution]\np_wide = 2.0\n": "p_wide",
              "[distribution]\nq = 1\n": "distribution: unknown key",
-             "[distribution.wide]\nzone_gap_km = -1.0\n": "zone_gap_km"}
+             "[distribution.wide]\nzone_gap_km = -1.0\n": "zone_gap_km",
+             "[distribution.wide]\ntrend_slope = 0.5\n": "trend_slope"}
     for text, message in cases.items():
         path = tmp_path / "bad.toml"
         path.write_text(text)

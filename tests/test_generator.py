@@ -160,3 +160,34 @@ def test_a_mixture_draws_its_share_of_routes_from_the_wide_ranges():
         generator.GeneratorConfig(zone_gap_km=-1.0)
     with pytest.raises(ValueError, match="line_limits_kmh"):
         generator.GeneratorConfig(line_limits_kmh=(40.0,))
+
+
+def test_a_grade_trend_makes_lines_that_descend_or_climb_throughout():
+    """trend_slope shifts every stretch of a route by one drawn grade: net grades spread to about the
+    trend's range, slopes stay bounded, and trend_slope = 0 leaves the routes exactly as they were."""
+    import dataclasses
+    trend = dataclasses.replace(WIDE, trend_slope=0.01)
+    net = []
+    for s in range(60):
+        r = generator.generate_route(s, trend)
+        assert np.abs(r.slope).max() <= trend.max_slope + 1e-12
+        assert r.elevation_m.min() >= 0.0
+        net.append((r.elevation_m[-1] - r.elevation_m[0]) / r.length_m)
+    plain = [(lambda r: (r.elevation_m[-1] - r.elevation_m[0]) / r.length_m)(generator.generate_route(s, WIDE))
+             for s in range(60)]
+    net, plain = np.asarray(net), np.asarray(plain)
+    assert np.abs(net).mean() > 1.5 * np.abs(plain).mean()    # the trend dominates the net grade
+    assert net.min() < -0.007 and net.max() > 0.007 and np.abs(net).max() <= 0.01 + 0.035
+    # no trend (the default): not even a draw, so the benchmark's test routes are those generated before
+    # the field existed (values recorded with the generator of commit 51ad9c8)
+    for seed, length_m, end_m, total_m, first_zone in [(0, 195150.0, 386.607053, 1100211.884, (131371.3, 70.0)),
+                                                       (2_000_000, 26600.0, 157.046009, 91886.753, (1536.9, 80.0)),
+                                                       (2_000_049, 164550.0, 748.641883, 1636203.62, (11254.2, 80.0))]:
+        r = generator.generate_route(seed)
+        assert r.length_m == length_m and (r.zones[0].start_m, r.zones[0].limit_kmh) == first_zone
+        assert r.elevation_m[-1] == pytest.approx(end_m, abs=1e-5)
+        assert r.elevation_m.sum() == pytest.approx(total_m, abs=1e-2)
+    with pytest.raises(ValueError, match="trend_slope"):
+        generator.GeneratorConfig(trend_slope=0.05)
+    with pytest.raises(ValueError, match="trend_slope"):
+        generator.GeneratorConfig(trend_slope=-0.01)

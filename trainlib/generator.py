@@ -12,7 +12,8 @@ limit, 0-8 of them, 0.5-8 km long, never overlapping.  The result is an ordinary
 :class:`trainlib.route.Route` on the thesis's 50 m grid, so every function of the library takes it.
 These are the defaults (and the ranges of the benchmark's generated test routes); a
 :class:`GeneratorConfig` can widen them: a line limit drawn per route (``line_limits_kmh``), zones
-that touch each other (``zone_gap_km = 0``), steeper and shorter routes.  configs/general.toml
+that touch each other (``zone_gap_km = 0``), a grade trend over the whole line (``trend_slope``),
+steeper and shorter routes.  configs/general.toml
 trains on a mixture (:class:`InstanceDistribution` ``wide`` / ``p_wide``).
 
 An :class:`Instance` is (route, train mass, time target).  The time target is a *slack* over the
@@ -59,6 +60,11 @@ class GeneratorConfig:
     """Largest |slope| anywhere (1.7 %, the steepest TTOBench track in data/)."""
     smooth_sigma_m: float = 400.0
     """Gaussian smoothing of the slope profile, m."""
+    trend_slope: float = 0.0
+    """If > 0, each route draws a grade trend uniformly in [-trend_slope, trend_slope] that is added to
+    every stretch's slope (the sum bounded by ``max_slope``): a line that descends or climbs steadily
+    over its whole length, as lines between a valley and a plateau do, with its climbs, dips and
+    level stretches relative to that trend.  0 (the default): no trend, and no draw for it."""
     zones: tuple[int, int] = (0, 8)
     """Number of speed-limit zones, uniform over the integers in the range (both ends included)."""
     zone_km: tuple[float, float] = (0.5, 8.0)
@@ -87,6 +93,8 @@ class GeneratorConfig:
             raise ValueError("GeneratorConfig: lengths must be positive")
         if not 0 < self.max_slope < 0.1:
             raise ValueError(f"GeneratorConfig.max_slope must lie in (0, 0.1), got {self.max_slope}")
+        if not (math.isfinite(self.trend_slope) and 0.0 <= self.trend_slope <= self.max_slope):
+            raise ValueError(f"GeneratorConfig.trend_slope must lie in [0, max_slope], got {self.trend_slope!r}")
         if any(not 0 < v < self.line_limit_kmh for v in self.zone_limits_kmh) and not self.line_limits_kmh:
             raise ValueError("GeneratorConfig.zone_limits_kmh must lie below the line limit")
         if self.line_limits_kmh and not (min(self.zone_limits_kmh) > 0
@@ -109,8 +117,10 @@ def _gaussian_smooth(values: np.ndarray, sigma_samples: float) -> np.ndarray:
 
 
 def slope_profile(rng: np.random.Generator, n_steps: int, config: GeneratorConfig) -> np.ndarray:
-    """Per-step slopes (n_steps,) of level, climb and dip stretches, smoothed and bounded."""
+    """Per-step slopes (n_steps,) of level, climb and dip stretches around the route's trend (0 unless
+    ``config.trend_slope``), smoothed and bounded."""
     ds = config.ds_m
+    trend = rng.uniform(-config.trend_slope, config.trend_slope) if config.trend_slope > 0 else 0.0
     raw = np.empty(n_steps)
     i = 0
     while i < n_steps:
@@ -120,7 +130,7 @@ def slope_profile(rng: np.random.Generator, n_steps: int, config: GeneratorConfi
         else:
             # climbs and dips of either sign; steeper ones rarer (|s| = max U^2.5, mean max / 3.5)
             s = math.copysign(config.max_slope * rng.random() ** 2.5, rng.random() - 0.5)
-        raw[i:i + n] = s
+        raw[i:i + n] = min(max(s + trend, -config.max_slope), config.max_slope)
         i += n
     sm = _gaussian_smooth(raw, config.smooth_sigma_m / ds)
     peak = float(np.abs(sm).max())
