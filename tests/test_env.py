@@ -376,6 +376,12 @@ def test_shield_keeps_every_schedule_on_time_and_drives_the_lowest_safe_level():
             if d == a:
                 continue
             assert d > a and arrival(d) <= t_max + 1e-6 and arrival(d - 1) > t_max
+        # with the action preview the shield's shortcut reads the preview's outcomes (one simulation of the
+        # segment's levels a step): the same levels are driven
+        both = make_env(route, EnvConfig(t_max_s=t_max, shield=True, action_preview=True, mass_sigma=0.05),
+                        boundaries_m=b)
+        both.reset(seed=ep)
+        assert [both.step(int(a))[4]["action_driven"] for a in actions] == driven
     assert n_shielded > 0
     # the unshielded env, same seeds and actions, is late at least once
     late = 0

@@ -218,6 +218,8 @@ class Episode:
     v_mps: float = 0.0
     t_s: float = 0.0
     energy_j: float = 0.0
+    outcomes: tuple | None = None
+    """(segment, speed, time) and :meth:`TrainPowerEnv.level_outcomes` there, once computed."""
 
 
 class TrainPowerEnv(gym.Env):
@@ -322,6 +324,22 @@ class TrainPowerEnv(gym.Env):
         ep = self.episode
         return simulate(v0_mps, power_w, ep.steps.ds_m[sl], ep.steps.dh_m[sl], ep.vmax_mps[sl], self.params,
                         mass_kg=ep.mass_kg, final=True)
+
+    def level_outcomes(self) -> FinalState:
+        """End states of driving the upcoming segment at each of the L levels from the train's state (B = L).
+
+        Computed once per state: the action preview shows it and the time-target shield's shortcut
+        reads the chosen level's row, so a step simulates the segment's levels once, not twice.
+        """
+        ep = self.episode
+        key = (ep.segment, ep.v_mps, ep.t_s)
+        if ep.outcomes is None or ep.outcomes[0] != key:
+            levels = self.power_levels_w
+            sl = ep.steps.segment(ep.segment)
+            f = self.final_states(np.full(levels.size, ep.v_mps), np.repeat(levels[:, None], sl.stop - sl.start, axis=1),
+                                  sl)
+            ep.outcomes = (key, f)
+        return ep.outcomes[1]
 
     def position_m(self) -> float:
         """Start S of the segment to be driven next (the route end once the trip is over)."""

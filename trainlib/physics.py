@@ -618,42 +618,58 @@ def _c_writable(a: np.ndarray, shape) -> np.ndarray:
 
 def _prepare(v0_mps, power_w, ds_m, dh_m, vmax_mps, mass_kg, mu, cd, area_m2):
     """Validate and shape the inputs: v0 and train parameters (B,); power (B, K) (callers read B and
-    K from it); ds, dh and vmax (1, K) when shared by all trips (not copied B times) or (B, K)."""
+    K from it); ds, dh and vmax (1, K) when shared by all trips (not copied B times) or (B, K).
+
+    Called for every kernel run (the environments make several a step), so it does the checks of
+    :func:`numpy.broadcast_shapes` and ``min`` by hand on the few arrays it is given.
+    """
     power = np.asarray(power_w, float)
     ds = np.asarray(ds_m, float)
     dh = np.asarray(dh_m, float)
     vmax = np.asarray(vmax_mps, float)
-    v0 = np.atleast_1d(np.asarray(v0_mps, float))
-    n_steps = max(a.shape[-1] if a.ndim else 1 for a in (power, ds, dh, vmax))
-    shapes = [a.shape[:-1] for a in (power, ds, dh, vmax) if a.ndim >= 1]
-    per = [np.atleast_1d(np.asarray(x, float)) for x in (mass_kg, mu, cd, area_m2)]
-    batch_shape = np.broadcast_shapes(v0.shape, *shapes, *(p.shape for p in per))
-    if len(batch_shape) != 1:
-        raise ValueError(f"batch arrays must be 1-D (B,), got shape {batch_shape}")
-    (n_batch,) = batch_shape
+    v0 = np.asarray(v0_mps, float)
+    per = [np.asarray(x, float) for x in (mass_kg, mu, cd, area_m2)]
+    steps_in = (power, ds, dh, vmax)
+    n_steps = max(a.shape[-1] if a.ndim else 1 for a in steps_in)
+    # the batch size B: every per-trip input (B,) or scalar, every (B, K) input's rows, 1 or B
+    sizes = set()
+    for a in (v0, *per):
+        if a.ndim > 1:
+            raise ValueError(f"batch arrays must be 1-D (B,), got shape {a.shape}")
+        if a.ndim == 1 and a.shape[0] != 1:
+            sizes.add(a.shape[0])
+    for a in steps_in:
+        if a.ndim > 2:
+            raise ValueError(f"batch arrays must be 1-D (B,), got shape {a.shape[:-1]}")
+        if a.ndim == 2 and a.shape[0] != 1:
+            sizes.add(a.shape[0])
+    if len(sizes) > 1:
+        raise ValueError(f"batch sizes {sorted(sizes)} do not broadcast to one batch (B,)")
+    n_batch = sizes.pop() if sizes else 1
     full = (n_batch, n_steps)
 
+    def vec(a):
+        if a.shape == (n_batch,):
+            return a if a.flags.c_contiguous and a.flags.writeable else a.copy()
+        return np.full(n_batch, a.reshape(-1)[0] if a.size else np.nan)
+
     def mat(a, name, shared_ok=True):
-        a = np.atleast_1d(a)
-        if a.ndim == 1:
-            a = a[None, :]
-        rows = 1 if shared_ok and a.ndim == 2 and a.shape[0] == 1 else n_batch
+        if a.ndim < 2:
+            a = a.reshape(1, -1)
+        rows = 1 if shared_ok and a.shape[0] == 1 else n_batch
         try:
             return _c_writable(a, (rows, n_steps))
         except ValueError as exc:
             raise ValueError(f"{name} of shape {a.shape} does not broadcast to (B, K) = {full}") from exc
 
-    out = (
-        _c_writable(v0, (n_batch,)),
-        mat(power, "power_w", shared_ok=False), mat(ds, "ds_m"), mat(dh, "dh_m"), mat(vmax, "vmax_mps"),
-        *(_c_writable(p, (n_batch,)) for p in per),
-    )
-    if np.any(out[0] <= 0) or not np.all(np.isfinite(out[0])):
+    out = (vec(v0), mat(power, "power_w", shared_ok=False), mat(ds, "ds_m"), mat(dh, "dh_m"), mat(vmax, "vmax_mps"),
+           *(vec(p) for p in per))
+    if out[0].size and not (out[0].min() > 0 and np.isfinite(out[0].max())):
         raise ValueError("start speed v0_mps must be positive and finite")
     lows = {}
     for name, arr in zip(("power_w", "ds_m", "dh_m", "vmax_mps", "mass_kg", "mu", "cd", "area_m2"), out[1:]):
         lows[name] = arr.min() if arr.size else 0.0                      # one pass; NaN propagates
-        if np.isnan(lows[name]):
+        if lows[name] != lows[name]:
             raise ValueError(f"{name} contains NaN")
     if lows["power_w"] < 0 or lows["ds_m"] < 0 or (out[4].size and lows["vmax_mps"] <= 0):
         raise ValueError("power_w and ds_m must be >= 0 and vmax_mps > 0")

@@ -69,8 +69,7 @@ class TimeTargetShield(gym.ActionWrapper):
         i, steps = ep.segment, ep.steps
         sl = steps.segment(i)
         # shortcut: the chosen level, then full power from the floor speed, is already in time
-        f = env.final_states(ep.v_mps, np.full((1, sl.stop - sl.start), levels[action]), sl)
-        if ep.t_s + float(f.t_s[0]) + self._t_fast_floor_s[i + 1] <= t_max - 1.0:
+        if ep.t_s + float(env.level_outcomes().t_s[action]) + self._t_fast_floor_s[i + 1] <= t_max - 1.0:
             return action
         # exact: every level on this segment followed by full power to the end, one batch
         pw = np.full((levels.size, steps.ds_m.size - sl.start), env.p_max_w)
@@ -129,8 +128,7 @@ class ActionPreview(_AppendFeatures):
         i, n_levels = ep.segment, levels.size
         if i >= env.n_segments:
             return np.zeros(4 * n_levels)
-        sl = ep.steps.segment(i)
-        f = env.final_states(np.full(n_levels, ep.v_mps), np.repeat(levels[:, None], sl.stop - sl.start, axis=1), sl)
+        f = env.level_outcomes()
         c_frac = float(ep.lengths_m[i]) / env.length_m
         return np.concatenate([f.v_mps / env.v_cap_mps, (ep.t_s + f.t_s) / env.config.t_max_s,
                                f.energy_j / (env.e_max_j * c_frac), f.v_min_mps / env.v_cap_mps])
