@@ -28,7 +28,7 @@
 # the full 3000 episodes.
 
 # %% tags=["parameters"]
-fast = True          # True: 12 episodes; False: the config's 3000
+fast = True          # True: 6 episodes; False: the config's 3000
 figures_dir = None   # None: notebooks/_executed/figures/ (ignored); make notebooks writes figures/
 runs_dir = None      # None: runs/notebooks[_fast]/ (ignored by git)
 episodes = None      # override the number of episodes

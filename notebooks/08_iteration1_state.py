@@ -29,7 +29,7 @@
 # lookahead; `iter2_combined`, Figs. 26-27, best 1.374), the baseline of notebook 09.
 
 # %% tags=["parameters"]
-fast = True          # True: 12 episodes per experiment; False: the configs' budgets (3000)
+fast = True          # True: 6 episodes per experiment; False: the configs' budgets (3000)
 figures_dir = None   # None: notebooks/_executed/figures/ (ignored); make notebooks writes figures/
 runs_dir = None      # None: runs/notebooks[_fast]/ (ignored by git)
 episodes = None      # override the number of episodes of every experiment

@@ -22,7 +22,7 @@
 # a best reward of **1.451**; rewards of the two formulations are not comparable to each other.
 
 # %% tags=["parameters"]
-fast = True          # True: 12 episodes per experiment; False: the configs' budgets (3000)
+fast = True          # True: 6 episodes per experiment; False: the configs' budgets (3000)
 figures_dir = None   # None: notebooks/_executed/figures/ (ignored); make notebooks writes figures/
 runs_dir = None      # None: runs/notebooks[_fast]/ (ignored by git)
 episodes = None      # override the number of episodes of every experiment

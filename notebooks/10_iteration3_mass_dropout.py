@@ -26,7 +26,7 @@
 # | soft target updates tau = 0.0016 | `iter3_soft_update` | Fig. 34 | smoother loss, rejected |
 
 # %% tags=["parameters"]
-fast = True          # True: 12 episodes per experiment; False: the configs' budgets (3000)
+fast = True          # True: 6 episodes per experiment; False: the configs' budgets (3000)
 figures_dir = None   # None: notebooks/_executed/figures/ (ignored); make notebooks writes figures/
 runs_dir = None      # None: runs/notebooks[_fast]/ (ignored by git)
 episodes = None      # override the number of episodes of every experiment

@@ -29,7 +29,7 @@
 # then trace the least-energy / arrival-time curve and try the model on other train masses.
 
 # %% tags=["parameters"]
-fast = True          # True: 20 training episodes, 2 curve points, optimum at the nominal mass only
+fast = True          # True: 10 training episodes, 2 curve points, optimum at the nominal mass only
 figures_dir = None   # None: notebooks/_executed/figures/ (ignored); make notebooks writes figures/
 runs_dir = None      # None: runs/notebooks[_fast]/ (ignored by git)
 episodes = None      # override the final model's episodes (config: 5000)

@@ -26,7 +26,7 @@
 # ``t_max = T(800 kW) / 1.036``.
 
 # %% tags=["parameters"]
-fast = True          # True: one track, 20 training episodes; False: three tracks, the config's 5000
+fast = True          # True: one track, 10 training episodes; False: three tracks, the config's 5000
 figures_dir = None   # None: notebooks/_executed/figures/ (ignored); make notebooks writes figures/
 runs_dir = None      # None: runs/notebooks[_fast]/ (ignored by git)
 tracks = None        # None: CH_StGallen_Wil (fast) or CH_StGallen_Wil, CH_Fribourg_Bern, 00_reference

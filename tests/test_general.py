@@ -5,7 +5,6 @@ independently, Gymnasium's ``check_env``, and observations of two routes that sh
 """
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 import subprocess
@@ -227,66 +226,6 @@ def test_same_seed_same_policy(tmp_path_factory, tiny_policy):
     assert first["sha256_policy_pt"] == second["sha256_policy_pt"]
 
 
-def test_dagger_labels_more_states_of_a_trip_that_went_astray(tiny_policy):
-    """A trip whose continuation from a replanned state costs more than astray_gap_pct above the expert's
-    gets extra_states more replanned states; every label is the exact optimum's level from its state."""
-    small = generator.InstanceDistribution(generator=generator.GeneratorConfig(length_km=(20.0, 40.0)))
-    base = gt.GeneralTrainConfig(name="t", states_per_trip=2, policy=general.PolicyConfig(hidden=32), distribution=small)
-    sd = tiny_policy[1]["policy"].net.state_dict()
-    seed = 11
-    plain = gt.collect((seed, base.to_dict(), sd, 2))
-    always = gt.collect((seed, dataclasses.replace(base, extra_states=3, astray_gap_pct=0.0).to_dict(), sd, 2))
-    never = gt.collect((seed, dataclasses.replace(base, extra_states=3, astray_gap_pct=1e9).to_dict(), sd, 2))
-    inst, rng = gt._instance(seed, small, P, generator.TRAIN_SEEDS)
-    course = general.Course.from_instance(inst, P)
-    assert plain["expert_calls"] == never["expert_calls"] == 2
-    np.testing.assert_array_equal(plain["X"], never["X"])                  # no extra draw unless astray
-    assert always["expert_calls"] == min(5, course.n) and always["y"].size > plain["y"].size
-    # the labels of the first replanned state's continuation are the expert's plan from that state
-    i0 = int(np.unique(rng.choice(course.n, size=min(2, course.n), replace=False))[0])   # collect's draw
-    trip = general.drive(tiny_policy[1]["policy"], course)
-    r = trip["segments"][i0 - 1] if i0 else None
-    st = general.DriveState(i0, r["speed_mps"], r["time_s"], r["energy_j"]) if r else \
-        general.DriveState(0, P.v_floor_mps, 0.0, 0.0)
-    plan = gt.Expert(course).plan(st)
-    np.testing.assert_array_equal(always["y"][:plan.size], plan)
-    with pytest.raises(ValueError, match="extra_states"):
-        gt.GeneralTrainConfig.from_dict({"extra_states": -1})
-    with pytest.raises(ValueError, match="astray_gap_pct"):
-        gt.GeneralTrainConfig.from_dict({"astray_gap_pct": math.nan})
-    with pytest.raises(ValueError, match="lr_schedule"):
-        gt.GeneralTrainConfig.from_dict({"lr_schedule": "cosine"})
-
-
-def test_linear_schedule_falls_from_lr_to_zero_over_the_fit(monkeypatch):
-    """lr_schedule "linear": minibatch k of N steps at lr (1 - k / N); "constant" at lr throughout; both
-    fit a separable problem."""
-    import torch
-
-    rates = []
-
-    class Recording(torch.optim.Adam):
-        def step(self, closure=None):
-            rates.append(self.param_groups[0]["lr"])
-            return super().step(closure)
-
-    monkeypatch.setattr(gt.torch.optim, "Adam", Recording)
-    rng = np.random.default_rng(0)
-    X = rng.normal(size=(500, 6)).astype(np.float32)
-    y = (X[:, 0] + 0.5 * X[:, 1] > 0).astype(np.int64)
-    for schedule in ("constant", "linear"):
-        rates.clear()
-        torch.manual_seed(0)
-        net = torch.nn.Sequential(torch.nn.Linear(6, 16), torch.nn.ReLU(), torch.nn.Linear(16, 2))
-        loss = gt.fit(net, X, y, 20, 64, 0.01, torch.Generator().manual_seed(0), schedule)
-        n = 20 * 8                                                   # 8 minibatches of <= 64 per epoch
-        expected = np.full(n, 0.01) if schedule == "constant" else 0.01 * (1.0 - np.arange(n) / n)
-        np.testing.assert_allclose(rates, expected, rtol=1e-12)
-        with torch.no_grad():
-            acc = float((net(torch.as_tensor(X)).argmax(1).numpy() == y).mean())
-        assert acc > 0.95 and loss < 0.2, (schedule, acc, loss)
-
-
 class _Done:
     def __init__(self, returncode, stdout, stderr):
         self.returncode, self.stdout, self.stderr = returncode, stdout, stderr
@@ -428,7 +367,6 @@ def test_the_shipped_training_config_loads_and_bad_distribution_keys_name_file_a
 
     cfg = gt.load_config(gt.REPO_DIR / "configs" / "general.toml")
     assert cfg.distribution.p_wide == 0.5 and cfg.distribution.wide.line_limits_kmh == (90.0, 100.0, 120.0, 140.0)
-    assert cfg.distribution.wide.trend_slope == 0.01 and cfg.lr_schedule == "linear" and cfg.extra_states == 4
     assert cfg.distribution.generator == generator.GeneratorConfig()       # the other half: the defaults
     assert gt.GeneralTrainConfig.from_dict(cfg.to_dict()) == cfg            # training.json round-trips
     cases = {"[distribution.wide]\nzone_gaps_km = 0.0\n": "distribution.wide: unknown key",

@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from trainlib.optimal import (Problem, SolverConfig, _pareto_keep, brute_force, monotone_speed_mps, solve,
+from trainlib.optimal import (Problem, SolverConfig, _pareto_keep, brute_force, schedule_outcomes, monotone_speed_mps, solve,
                               tradeoff_curve)
 from trainlib.physics import TrainParams, exit_speed, simulate_trip
 from trainlib.route import RawRoute, SpeedZone, build_route
@@ -33,8 +33,9 @@ def test_matches_brute_force_9_levels(hill):
     params = TrainParams()
     b = np.linspace(0, hill.length_m, 6)                     # 5 segments x 9 levels = 59049 schedules
     problem = Problem(hill, b, params, config=EXACT)
+    table = schedule_outcomes(hill, b, params)                 # every schedule simulated once
     for t_max in _targets(hill, b, params):
-        levels, e_bf, t_bf = brute_force(hill, b, params, t_max)
+        levels, e_bf, t_bf = brute_force(hill, b, params, t_max, outcomes=table)
         res = solve(hill, b, params, t_max, problem=problem, progress=False)
         assert res.arrival_s <= t_max
         assert res.energy_kwh == pytest.approx(e_bf, rel=1e-9, abs=1e-9)
@@ -58,12 +59,13 @@ def test_matches_brute_force_moving_start_and_window():
     b = np.array([0, 1500, 4000, 6000, 8500, 11000, 13000, 15000.0])     # 7 segments x 5 levels
     v0 = 12.0
     problem = Problem(r, b, params, v0_mps=v0, config=EXACT)
+    table = schedule_outcomes(r, b, params, v0_mps=v0)
     for t_max in _targets(r, b, params, 4, v0):
-        _, e_bf, _ = brute_force(r, b, params, t_max, v0_mps=v0)
+        _, e_bf, _ = brute_force(r, b, params, t_max, v0_mps=v0, outcomes=table)
         res = solve(r, b, params, t_max, v0_mps=v0, problem=problem, progress=False)
         assert res.energy_kwh == pytest.approx(e_bf, rel=1e-9)
         # the goal window [0.9 t_max, t_max] of the thesis
-        _, e_w, t_w = brute_force(r, b, params, t_max, v0_mps=v0, t_min_s=0.97 * t_max)
+        _, e_w, t_w = brute_force(r, b, params, t_max, v0_mps=v0, t_min_s=0.97 * t_max, outcomes=table)
         rw = solve(r, b, params, t_max, v0_mps=v0, t_min_s=0.97 * t_max, config=EXACT, progress=False)
         assert 0.97 * t_max <= rw.arrival_s <= t_max
         assert rw.energy_kwh == pytest.approx(e_w, rel=1e-9)
@@ -77,8 +79,9 @@ def test_tradeoff_curve_exact_on_small_instance(hill):
     e = np.array(curve["energy_kwh"])
     assert np.all(np.diff(e) <= 1e-9 * e[1:])               # later targets never cost more
     assert curve["target_s"][-1] == pytest.approx(1.2 * 2500.0)
+    table = schedule_outcomes(hill, b, params)
     for T, E, A in zip(curve["target_s"], e, curve["arrival_s"]):
-        _, e_bf, _ = brute_force(hill, b, params, T)
+        _, e_bf, _ = brute_force(hill, b, params, T, outcomes=table)
         assert E == pytest.approx(e_bf, rel=1e-9) and A <= T
 
 
@@ -219,3 +222,21 @@ def test_energy_ratio_figure_has_one_bar_per_track_and_strategy():
     assert [t.get_text() for t in ax.get_xticklabels()] == ["constant", "agent", "optimum"]
     assert [t.get_text() for t in ax.get_legend().get_texts()] == ["A", "B"]
     plt.close(fig)
+
+
+def test_schedule_outcomes_are_each_schedules_own_trip(hill):
+    """The brute-force table: schedule k's energy and arrival equal a plain simulation of its levels;
+    brute_force from the table is brute_force enumerating again."""
+    params = TrainParams(power_levels_kw=(0.0, 800.0, 1600.0))
+    b = np.linspace(0, hill.length_m, 5)                     # 4 segments x 3 levels = 81 schedules
+    e_j, t_s = schedule_outcomes(hill, b, params)
+    assert e_j.shape == t_s.shape == (81,)
+    for k in (0, 7, 40, 80):
+        levels = [(k // 3 ** (3 - j)) % 3 for j in range(4)]
+        trip = simulate_trip(hill, np.asarray(params.power_levels_w)[levels], params, boundaries_m=b)
+        assert e_j[k] / 3.6e6 == pytest.approx(trip.energy_kwh, rel=1e-12)
+        assert t_s[k] == pytest.approx(trip.arrival_s, rel=1e-12)
+    t_max = float(np.median(t_s))
+    a, b_ = brute_force(hill, b, params, t_max), brute_force(hill, b, params, t_max, outcomes=(e_j, t_s))
+    assert a[1:] == b_[1:] and np.array_equal(a[0], b_[0])
+    assert brute_force(hill, b, params, float(t_s.min()) - 1.0, outcomes=(e_j, t_s))[0] is None

@@ -55,10 +55,6 @@ EXPERT_SOLVER = optimal.SolverConfig(n_speed=241, bucket_speed_mps=0.1, bucket_t
 """Solver settings of the expert's labels (coarser than the benchmark's exact optimum, ~2x faster)."""
 
 
-LR_SCHEDULES = ("constant", "linear")
-"""Learning-rate schedules of one round's fit (:attr:`GeneralTrainConfig.lr_schedule`)."""
-
-
 @dataclass(frozen=True)
 class GeneralTrainConfig:
     """One training of the route-general policy (saved beside it)."""
@@ -75,22 +71,12 @@ class GeneralTrainConfig:
     """Instances the policy drives in each DAgger round."""
     states_per_trip: int = 3
     """States of each policy trip at which the expert replans (labels its continuation)."""
-    extra_states: int = 0
-    """More states of a trip on which the policy went astray: when the policy's own continuation from
-    a replanned state used more than ``astray_gap_pct`` above the expert's from there, the expert
-    also replans from this many further states of that trip (0: never)."""
-    astray_gap_pct: float = 5.0
-    """Gap of the policy's continuation over the expert's, in % of the expert's (at least 1 kWh), above
-    which a trip gets ``extra_states``."""
     epochs: int = 30
     """Passes over all labels after each round."""
     batch_size: int = 256
     """Minibatch size of the fit."""
     lr: float = 1e-3
     """Adam learning rate."""
-    lr_schedule: str = "constant"
-    """"constant", or "linear": the rate falls linearly to 0 over each round's fit, so that the weights a
-    round ends with are not those of its last few noisy minibatches."""
     validation_instances: int = 24
     """Generated validation instances (VALIDATION_SEEDS) on which the rounds are compared."""
     workers: int = 2
@@ -132,13 +118,6 @@ class GeneralTrainConfig:
                 raise ValueError(f"{source}: {name} must be a positive integer, got {v!r}")
         if not (isinstance(cfg.lr, (int, float)) and math.isfinite(cfg.lr) and cfg.lr > 0):
             raise ValueError(f"{source}: lr must be a positive number, got {cfg.lr!r}")
-        if cfg.lr_schedule not in LR_SCHEDULES:
-            raise ValueError(f"{source}: lr_schedule must be one of {list(LR_SCHEDULES)}, got {cfg.lr_schedule!r}")
-        if not (isinstance(cfg.extra_states, int) and cfg.extra_states >= 0):
-            raise ValueError(f"{source}: extra_states must be an integer >= 0, got {cfg.extra_states!r}")
-        if not (isinstance(cfg.astray_gap_pct, (int, float)) and math.isfinite(cfg.astray_gap_pct)
-                and cfg.astray_gap_pct >= 0):
-            raise ValueError(f"{source}: astray_gap_pct must be a number >= 0, got {cfg.astray_gap_pct!r}")
         return cfg
 
 
@@ -194,15 +173,15 @@ class Expert:
 
 
 def _label_continuation(course: Course, state: DriveState, levels: np.ndarray, obs_cfg: ObsConfig):
-    """Observations and expert levels along the expert's continuation from ``state``, and its energy (J)."""
+    """Observations and expert levels along the expert's continuation from ``state``."""
     X, y = [], []
-    i, v, t, e = state.i, state.v_mps, state.t_s, 0.0
+    i, v, t = state.i, state.v_mps, state.t_s
     for a in levels:
         obs, pv = observe(course, i, v, t, obs_cfg)
         X.append(obs)
         y.append(int(a))
-        v, t, i, e = float(pv["v_mps"][a]), t + float(pv["t_s"][a]), i + 1, e + float(pv["energy_j"][a])
-    return X, y, e
+        v, t, i = float(pv["v_mps"][a]), t + float(pv["t_s"][a]), i + 1
+    return X, y
 
 
 def _instance(seed: int, dist: generator.InstanceDistribution, params: TrainParams, seeds: range):
@@ -225,35 +204,23 @@ def collect(task: tuple) -> dict:
         plan = expert.plan(start)
         n_expert += 1
         if plan is not None:
-            X, y, _ = _label_continuation(course, start, plan, cfg.policy.obs)
+            X, y = _label_continuation(course, start, plan, cfg.policy.obs)
     else:
         pol = Policy(cfg.policy)
         pol.net.load_state_dict(state_dict)
         trip = drive(pol, course)
         n_env_steps += course.n
         rows = trip["segments"]
-        picks = list(np.unique(rng.choice(course.n, size=min(states_per_trip, course.n), replace=False)))
-        astray = False
-        k = 0
-        while k < len(picks):
-            i = int(picks[k])
-            k += 1
+        picks = np.unique(rng.choice(course.n, size=min(states_per_trip, course.n), replace=False))
+        for i in picks:
             prev = rows[i - 1] if i > 0 else None
-            st = start if prev is None else DriveState(i, prev["speed_mps"], prev["time_s"], prev["energy_j"])
+            st = start if prev is None else DriveState(int(i), prev["speed_mps"], prev["time_s"], prev["energy_j"])
             plan = expert.plan(st)
             n_expert += 1
-            if plan is None:
-                continue
-            xi, yi, exp_j = _label_continuation(course, st, plan, cfg.policy.obs)
-            X += xi
-            y += yi
-            if cfg.extra_states and not astray:
-                # the policy's own energy from this state on against the expert's (same simulation)
-                own_j = trip["energy_kwh"] * 3.6e6 - st.energy_j
-                if 100.0 * (own_j - exp_j) / max(exp_j, GAP_FLOOR_KWH * 3.6e6) > cfg.astray_gap_pct:
-                    astray = True                            # further states, drawn among those not yet picked
-                    rest = np.setdiff1d(np.arange(course.n), picks)
-                    picks += list(np.sort(rng.choice(rest, size=min(cfg.extra_states, rest.size), replace=False)))
+            if plan is not None:
+                xi, yi = _label_continuation(course, st, plan, cfg.policy.obs)
+                X += xi
+                y += yi
     return {"X": np.asarray(X, np.float32).reshape(-1, _obs_len(cfg)), "y": np.asarray(y, np.int64),
             "env_steps": n_env_steps + len(y), "expert_calls": n_expert}
 
@@ -311,25 +278,17 @@ def gap_summary(gaps) -> dict:
 # --- training ----------------------------------------------------------------------------------------
 
 def fit(net: nn.Module, X: np.ndarray, y: np.ndarray, epochs: int, batch_size: int, lr: float,
-        gen: torch.Generator, schedule: str = "constant") -> float:
-    """Cross-entropy fit of the level scores to the expert's levels; returns the last epoch's mean loss.
-
-    ``schedule`` "linear" lowers the rate linearly from ``lr`` to 0 over the fit's minibatches."""
+        gen: torch.Generator) -> float:
+    """Cross-entropy fit of the level scores to the expert's levels; returns the last epoch's mean loss."""
     net.train()
     opt = torch.optim.Adam(net.parameters(), lr=lr)
     Xt, yt = torch.as_tensor(X), torch.as_tensor(y)
     loss_fn = nn.CrossEntropyLoss()
     last = math.nan
-    n_batches = epochs * -(-Xt.shape[0] // batch_size)
-    b = 0
     for _ in range(epochs):
         perm = torch.randperm(Xt.shape[0], generator=gen)
         tot, cnt = 0.0, 0
         for s in range(0, perm.numel(), batch_size):
-            if schedule == "linear":
-                for group in opt.param_groups:
-                    group["lr"] = lr * (1.0 - b / n_batches)
-            b += 1
             idx = perm[s:s + batch_size]
             loss = loss_fn(net(Xt[idx]), yt[idx])
             opt.zero_grad()
@@ -386,7 +345,7 @@ def train_general(cfg: GeneralTrainConfig, out_dir=None, progress: bool = True) 
                 y = np.concatenate([y, res["y"]])
                 env_steps += res["env_steps"]
                 expert_calls += res["expert_calls"]
-            loss = fit(policy.net, X, y, cfg.epochs, cfg.batch_size, cfg.lr, gen, cfg.lr_schedule)
+            loss = fit(policy.net, X, y, cfg.epochs, cfg.batch_size, cfg.lr, gen)
             g = gaps_pct(policy, val_courses, val_opt)
             val = gap_summary(g)
             mean_gap = val["mean_gap_pct"]

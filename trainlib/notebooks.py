@@ -262,8 +262,8 @@ def levels_to_actions(params, levels_kw) -> list[int]:
 
 
 def rl_budget(fast: bool, episodes: int | None = None, eval_every: int | None = None) -> dict:
-    """Overrides of an experiment config: tiny in fast mode (12 episodes, evaluation every 4), else the config's."""
-    out = {"episodes": 12, "eval_every": 4} if fast else {}
+    """Overrides of an experiment config: tiny in fast mode (6 episodes, evaluation every 3), else the config's."""
+    out = {"episodes": 6, "eval_every": 3} if fast else {}
     if episodes is not None:
         out["episodes"] = int(episodes)
     if eval_every is not None:

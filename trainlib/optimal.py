@@ -557,13 +557,10 @@ def solve(route, boundaries_m, params: TrainParams | None = None, t_max_s: float
                          lower_bound_kwh=lag["lower_j"] / 3.6e6, meta=meta)
 
 
-def brute_force(route, boundaries_m, params: TrainParams | None = None, t_max_s: float = 15000.0,
-                v0_mps: float | None = None, t_min_s: float | None = None, mass_kg: float | None = None,
-                chunk: int = 20000):
-    """Enumerate every schedule (L^n) with the batch kernel; return (levels_kw, E_kWh, T_s) of the best.
-
-    For small instances only (the reference for the tests).
-    """
+def schedule_outcomes(route, boundaries_m, params: TrainParams | None = None, v0_mps: float | None = None,
+                      mass_kg: float | None = None, chunk: int = 20000) -> tuple[np.ndarray, np.ndarray]:
+    """Every schedule (L^n; schedule k has level ``(k // L^(n-1-j)) % L`` on segment j) simulated with the
+    batch kernel: its energy (J) and arrival time (s), arrays (L^n,).  For small instances only."""
     params = params or TrainParams()
     steps = route.steps(boundaries_m)
     n, L = steps.n_segments, params.n_levels
@@ -573,20 +570,40 @@ def brute_force(route, boundaries_m, params: TrainParams | None = None, t_max_s:
     vmax = np.minimum(steps.vmax_mps, params.max_speed_mps)
     v0 = params.v_floor_mps if v0_mps is None else v0_mps
     m = params.mass_kg if mass_kg is None else mass_kg
-    best = (None, np.inf, np.nan)
+    energy_j, t_s = np.empty(total), np.empty(total)
     for s in range(0, total, chunk):
         codes = np.arange(s, min(total, s + chunk))
-        idx = (codes[:, None] // (L ** np.arange(n)[::-1])[None, :]) % L     # (B, n) level indices
-        pw = params.power_levels_w[idx][:, steps.segment_index]
+        pw = params.power_levels_w[_schedule_levels(codes, n, L)][:, steps.segment_index]
         f = simulate(v0, pw, steps.ds_m, steps.dh_m, vmax, params, mass_kg=m, final=True)
-        ok = f.t_s <= t_max_s
-        if t_min_s is not None:
-            ok &= f.t_s >= t_min_s
-        if ok.any():
-            j = np.flatnonzero(ok)[np.argmin(f.energy_j[ok])]
-            if f.energy_j[j] < best[1]:
-                best = (np.asarray(params.power_levels_kw)[idx[j]], float(f.energy_j[j]), float(f.t_s[j]))
-    return best[0], best[1] / 3.6e6, best[2]
+        energy_j[codes], t_s[codes] = f.energy_j, f.t_s
+    return energy_j, t_s
+
+
+def _schedule_levels(codes: np.ndarray, n: int, L: int) -> np.ndarray:
+    """(B, n) level indices of the schedules numbered ``codes`` (:func:`schedule_outcomes`)."""
+    return (codes[:, None] // (L ** np.arange(n)[::-1])[None, :]) % L
+
+
+def brute_force(route, boundaries_m, params: TrainParams | None = None, t_max_s: float = 15000.0,
+                v0_mps: float | None = None, t_min_s: float | None = None, mass_kg: float | None = None,
+                chunk: int = 20000, outcomes: tuple[np.ndarray, np.ndarray] | None = None):
+    """Enumerate every schedule (L^n) with the batch kernel; return (levels_kw, E_kWh, T_s) of the best.
+
+    For small instances only (the reference for the tests).  ``outcomes``: the instance's
+    :func:`schedule_outcomes`, computed once for several targets.
+    """
+    params = params or TrainParams()
+    energy_j, t_s = outcomes if outcomes is not None else schedule_outcomes(route, boundaries_m, params, v0_mps,
+                                                                            mass_kg, chunk)
+    ok = t_s <= t_max_s
+    if t_min_s is not None:
+        ok &= t_s >= t_min_s
+    if not ok.any():
+        return None, np.inf, np.nan
+    j = int(np.flatnonzero(ok)[np.argmin(energy_j[ok])])
+    n = route.steps(boundaries_m).n_segments
+    idx = _schedule_levels(np.array([j]), n, params.n_levels)[0]
+    return np.asarray(params.power_levels_kw)[idx], float(energy_j[j]) / 3.6e6, float(t_s[j])
 
 
 def tradeoff_curve(route, boundaries_m, params: TrainParams | None = None, t_max_s: float = 15000.0,

@@ -19,7 +19,7 @@ import gymnasium as gym
 import numpy as np
 
 from .env import EnvConfig, TrainPowerEnv, box, energy_base_reward, total_reward
-from .physics import TrainParams
+from .physics import TrainParams, simulate
 from .route import Route
 
 
@@ -54,12 +54,15 @@ class TimeTargetShield(gym.ActionWrapper):
         trip); used only as a shortcut before the exact check in :meth:`action`.
         """
         env = self.unwrapped
-        steps, n = env.episode.steps, env.n_segments
+        ep = env.episode
+        steps, n = ep.steps, env.n_segments
+        # one batch of n trips over the whole route, trip j with zero-length (no-op) steps before boundary j
+        before = np.arange(steps.ds_m.size)[None, :] < steps.segment_edges[:n, None]
+        f = simulate(np.full(n, env.params.v_floor_mps), np.full(before.shape, env.p_max_w),
+                     np.where(before, 0.0, steps.ds_m), np.where(before, 0.0, steps.dh_m), ep.vmax_mps, env.params,
+                     mass_kg=ep.mass_kg, final=True)
         out = np.zeros(n + 1)
-        for j in range(n):
-            start = steps.segment(j).start
-            out[j] = float(env.final_states(env.params.v_floor_mps, np.full((1, steps.ds_m.size - start), env.p_max_w),
-                                            slice(start, None)).t_s[0])
+        out[:n] = f.t_s
         return out
 
     def action(self, action: int) -> int:
