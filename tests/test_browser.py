@@ -152,9 +152,13 @@ def _accept_dialogs(page):
 
 
 def _open_and_run_all(page, url, token, name):
-    page.goto(f"{url}/lab/tree/{name}.ipynb?token={token}")
+    # ?reset: a fresh workspace, so the notebooks closed before are not restored beside this one (the
+    # page may reload before JupyterLab has saved their closing; the checks below read the one panel)
+    page.goto(f"{url}/lab/tree/{name}.ipynb?reset&token={token}")
     panel = page.locator(".jp-NotebookPanel:visible").last
     panel.locator(".jp-CodeCell").first.wait_for()
+    titles = page.locator(".lm-DockPanel .lm-TabBar-tab").all_inner_texts()
+    assert [t for t in titles if t.strip().endswith(".ipynb")] == [f"{name}.ipynb"], titles
     # the kernel is up when the status bar says "Python 3 (ipykernel) | Idle"
     page.wait_for_function("() => /ipykernel\\)\\s*\\|\\s*Idle/.test(document.querySelector('#jp-main-statusbar')"
                            ".textContent)", timeout=90_000)
