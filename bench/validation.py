@@ -33,19 +33,16 @@ def main(argv=None) -> int:
     ap.add_argument("--instances", type=int, default=None, help="validation instances (default: the config's)")
     ap.add_argument("--workers", type=int, default=2)
     args = ap.parse_args(argv)
-    from tqdm.auto import tqdm
-
     cfg = gt.load_config(args.config)
     n = args.instances or cfg.validation_instances
     policies = {p: gt.load_policy(p) for p in args.policies}
-    tasks = [(cfg.to_dict(), k) for k in range(n)]
     if args.workers > 1:
         import multiprocessing as mp
 
         with mp.get_context("spawn").Pool(args.workers) as pool:
-            optima = list(tqdm(pool.imap(gt.validation_optimum, tasks), total=n, desc="validation optima"))
+            optima = gt.validation_optima(cfg, n, pool)
     else:
-        optima = [gt.validation_optimum(t) for t in tqdm(tasks, desc="validation optima")]
+        optima = gt.validation_optima(cfg, n)
     out = {}
     for name, pol in policies.items():
         courses = [Course.from_instance(gt.validation_instance(cfg, k), pol.config.params) for k in range(n)]

@@ -244,6 +244,12 @@ def validation_optimum(task: tuple) -> float:
     return solve_instance(validation_instance(cfg, k), cfg.policy.params)[1].energy_kwh
 
 
+def validation_optima(cfg: GeneralTrainConfig, n: int, pool=None, progress: bool = True) -> list[float]:
+    """Exact optimum energies (kWh) of validation instances 0 .. n-1, in ``pool``'s workers if given."""
+    cfg_dict = cfg.to_dict()
+    return _map(pool, validation_optimum, [(cfg_dict, k) for k in range(n)], "validation optima", progress)
+
+
 def solve_instance(inst, params: TrainParams | None = None, config: optimal.SolverConfig | None = None):
     """(course, exact optimum) of an instance on its combined segmentation."""
     course = Course.from_instance(inst, params)
@@ -327,7 +333,7 @@ def train_general(cfg: GeneralTrainConfig, out_dir=None, progress: bool = True) 
     try:
         # validation instances and their exact optima (model selection only on these)
         n_val = cfg.validation_instances
-        val_opt = _map(pool, validation_optimum, [(cfg_dict, k) for k in range(n_val)], "validation optima", progress)
+        val_opt = validation_optima(cfg, n_val, pool, progress)
         val_courses = [Course.from_instance(validation_instance(cfg, k), cfg.policy.params) for k in range(n_val)]
 
         X = np.zeros((0, _obs_len(cfg)), np.float32)

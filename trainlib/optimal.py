@@ -601,8 +601,7 @@ def brute_force(route, boundaries_m, params: TrainParams | None = None, t_max_s:
     if not ok.any():
         return None, np.inf, np.nan
     j = int(np.flatnonzero(ok)[np.argmin(energy_j[ok])])
-    n = route.steps(boundaries_m).n_segments
-    idx = _schedule_levels(np.array([j]), n, params.n_levels)[0]
+    idx = _schedule_levels(np.array([j]), np.asarray(boundaries_m).size - 1, params.n_levels)[0]
     return np.asarray(params.power_levels_kw)[idx], float(energy_j[j]) / 3.6e6, float(t_s[j])
 
 

@@ -651,7 +651,7 @@ def _prepare(v0_mps, power_w, ds_m, dh_m, vmax_mps, mass_kg, mu, cd, area_m2):
     def vec(a):
         if a.shape == (n_batch,):
             return a if a.flags.c_contiguous and a.flags.writeable else a.copy()
-        return np.full(n_batch, a.reshape(-1)[0] if a.size else np.nan)
+        return np.full(n_batch, a.reshape(-1)[0])             # a scalar or (1,): one value for every trip
 
     def mat(a, name, shared_ok=True):
         if a.ndim < 2:
