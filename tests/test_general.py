@@ -188,6 +188,53 @@ def test_expert_plan_from_a_mid_route_state_equals_solving_that_rest_alone(cours
     assert ex.plan(general.DriveState(c.n - 1, 0.1, c.t_max_s, 0.0)) is None   # no time left: infeasible
 
 
+def test_expert_regrets_are_the_brute_force_lagrangian_cost_of_each_level():
+    """AggreVaTe labels: a level's regret is min over all completions of E + lambda T with that level
+    first, less the same with the expert's level (every 9^4 schedule enumerated), in % of the trip."""
+    r = generator.generate_route(7, generator.GeneratorConfig(length_km=(20.0, 20.0)))
+    b = np.linspace(0.0, r.length_m, 5)
+    c = general.Course(r, generator.full_power_time_s(r, P) * 1.3, P.mass_kg, P, boundaries_m=b)
+    ex = gt.Expert(c)
+    start = general.DriveState(0, P.v_floor_mps, 0.0, 0.0)
+    for st in (start, general.DriveState(1, 15.0, 0.3 * c.t_max_s, 2.0e8)):
+        plan = ex.solve(st)
+        route, bb = c.rest(st.i)
+        e_j, t_s = optimal.schedule_outcomes(route, bb, P, st.v_mps, c.mass_kg)
+        first = optimal._schedule_levels(np.arange(e_j.size), bb.size - 1, P.n_levels)[:, 0]
+        cost = e_j + plan.lambda_w * t_s
+        q = np.array([cost[first == a].min() for a in range(P.n_levels)])
+        label = int(plan.levels[0])
+        exact = 100.0 * (q - q[label]) / plan.trip_energy_j
+        _, pv = general.observe(c, st.i, st.v_mps, st.t_s, general.ObsConfig())
+        got = plan.regret_pct(0, pv, label)
+        assert plan.lambda_w > 0 and got[label] == 0.0
+        assert np.ptp(exact) > 5.0                                      # the levels differ by several %
+        np.testing.assert_allclose(got, np.maximum(exact, 0.0), atol=0.05)  # speed-grid interpolation of V
+    _, _, R = gt._label_continuation(c, start, plan := ex.solve(start), general.ObsConfig())
+    assert len(R) == c.n and all(row[a] == 0.0 and (row >= 0).all() for row, a in zip(R, plan.levels))
+
+
+def test_regret_term_moves_probability_away_from_the_costly_level():
+    """Two identical states labelled 0 and 8: cross-entropy alone splits the probability; with the
+    regret term (level 8 costs 10 %, level 0 costs 0.1 %) the fit prefers level 0."""
+    import torch
+
+    X = np.zeros((64, 4), np.float32)
+    y = np.array([0, 8] * 32)
+    R = np.zeros((64, 9), np.float32)
+    R[y == 0, 8] = 10.0
+    R[y == 8, 0] = 0.1
+    probs = {}
+    for w in (0.0, 0.5):
+        torch.manual_seed(0)
+        net = torch.nn.Linear(4, 9)
+        gt.fit(net, X, y, 200, 64, 0.05, torch.Generator().manual_seed(0), R, w)
+        with torch.no_grad():
+            probs[w] = torch.softmax(net(torch.as_tensor(X[:1])), 1)[0].numpy()
+    assert abs(probs[0.0][0] - probs[0.0][8]) < 0.05
+    assert probs[0.5][0] > probs[0.5][8] + 0.3
+
+
 def _policy_dir(tmp_path_factory):
     out = tmp_path_factory.mktemp("models") / "tiny"
     cfg = gt.GeneralTrainConfig(name="tiny", rounds=1, first_instances=3, instances_per_round=2,

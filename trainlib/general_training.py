@@ -13,11 +13,21 @@ the rest of the trip.  The policy learns to imitate it by DAgger (Ross, Gordon a
    ``states_per_trip`` of the states *it* visits the expert replans the rest of the trip, and the
    states along that replanned continuation are labelled with its levels (the learner's own state
    distribution, which is what lets imitation recover from its own mistakes);
-4. after every round the network is fitted to all labels so far (cross-entropy, Adam) and
-   evaluated on a fixed validation set of generated instances (seeds from
+4. after every round the network is fitted to all labels so far (cross-entropy, Adam; with
+   ``regret_weight`` > 0 plus the expected extra cost of the levels it scores, below) and evaluated on a fixed validation set of generated instances (seeds from
    :data:`trainlib.generator.VALIDATION_SEEDS`, never trained on, never the test suite); the
    weights with the lowest mean gap to the validation optima are kept (model selection on
    validation data).
+
+*Cost-aware labels* (AggreVaTe, Ross and Bagnell 2014, "Reinforcement and imitation learning via
+interactive no-regret learning").  A plain label says only which level the expert drives; every
+other level counts as the same mistake, whether it costs 0.01 % or 50 % of the trip.  The expert's
+Lagrangian DP (:mod:`trainlib.optimal`, step 2) prices them all: at a labelled state, level a costs
+``Q(a) = dE(a) + lambda dt(a) + V(v'(a))`` (lambda the plan's price of time, V the cost-to-go of
+``E + lambda T`` from the next boundary), and its *regret* is ``Q(a) - Q(expert's level)`` (>= 0
+wherever the expert's level is the DP's choice), in percent of the trip's energy, clipped at
+``regret_clip_pct``.  The fit then adds ``regret_weight x sum_a softmax(scores)_a regret(a)``: the
+network pays for probability on a level in proportion to what that level would cost.
 
 Instances are processed by ``workers`` processes; every instance's draws come from its own seed,
 so the result does not depend on the scheduling.  The policy is saved as a folder: ``policy.pt``
@@ -77,6 +87,10 @@ class GeneralTrainConfig:
     """Minibatch size of the fit."""
     lr: float = 1e-3
     """Adam learning rate."""
+    regret_weight: float = 0.0
+    """Weight of the expected-regret term of the fit (module doc, cost-aware labels); 0: cross-entropy only."""
+    regret_clip_pct: float = 20.0
+    """Regrets (percent of the trip's energy) are clipped to this, so one blunder cannot dominate a batch."""
     validation_instances: int = 24
     """Generated validation instances (VALIDATION_SEEDS) on which the rounds are compared."""
     workers: int = 2
@@ -118,6 +132,10 @@ class GeneralTrainConfig:
                 raise ValueError(f"{source}: {name} must be a positive integer, got {v!r}")
         if not (isinstance(cfg.lr, (int, float)) and math.isfinite(cfg.lr) and cfg.lr > 0):
             raise ValueError(f"{source}: lr must be a positive number, got {cfg.lr!r}")
+        for name in ("regret_weight", "regret_clip_pct"):
+            v = getattr(cfg, name)
+            if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v >= 0):
+                raise ValueError(f"{source}: {name} must be a number >= 0, got {v!r}")
         return cfg
 
 
@@ -156,6 +174,11 @@ class Expert:
     def plan(self, state: DriveState) -> np.ndarray | None:
         """Least-energy level indices for segments state.i .. n-1 from ``state``; None if not even full
         power is on time from there."""
+        found = self.solve(state)
+        return None if found is None else found.levels
+
+    def solve(self, state: DriveState) -> "ExpertPlan | None":
+        """:meth:`plan` with the prices of its Lagrangian DP (for the levels' regrets); None if infeasible."""
         c = self.course
         i = state.i
         if c.is_standing_start(i, state.v_mps, state.t_s):
@@ -169,19 +192,44 @@ class Expert:
         except ValueError:
             return None
         lv = np.asarray(c.params.power_levels_kw)
-        return np.searchsorted(lv, res.levels_kw)
+        lam = float(res.meta["lambda_w"])
+        return ExpertPlan(np.searchsorted(lv, res.levels_kw), lam, prob.backward([lam])[:, 0], prob,
+                          state.energy_j + res.energy_kwh * 3.6e6)
 
 
-def _label_continuation(course: Course, state: DriveState, levels: np.ndarray, obs_cfg: ObsConfig):
-    """Observations and expert levels along the expert's continuation from ``state``."""
-    X, y = [], []
+@dataclass(frozen=True)
+class ExpertPlan:
+    """The expert's levels from a state, and the prices that rank every other level (module doc)."""
+
+    levels: np.ndarray
+    """Level indices for the segments from the state on."""
+    lambda_w: float
+    """The plan's price of time (W = J/s): the Lagrange multiplier of the arrival constraint."""
+    cost_to_go_j: np.ndarray
+    """(segments + 1, G): the DP's cost-to-go of E + lambda T from each boundary on, at the grid speeds."""
+    problem: optimal.Problem
+    """The rest of the trip as the solver saw it (its speed grid interpolates ``cost_to_go_j``)."""
+    trip_energy_j: float
+    """Energy of the whole trip: spent before the state plus the plan's (the regrets' scale)."""
+
+    def regret_pct(self, k: int, pv: dict, level: int) -> np.ndarray:
+        """Per level, the DP's extra cost Q(a) - Q(level) on the plan's k-th segment (entered with the
+        preview ``pv``), in percent of the trip's energy (floor 1 kWh), negative values as 0."""
+        q = pv["energy_j"] + self.lambda_w * pv["t_s"] + self.problem.interp(self.cost_to_go_j[k + 1], pv["v_mps"])
+        return 100.0 * np.maximum(q - q[level], 0.0) / (3.6e6 * max(self.trip_energy_j / 3.6e6, GAP_FLOOR_KWH))
+
+
+def _label_continuation(course: Course, state: DriveState, plan: ExpertPlan, obs_cfg: ObsConfig):
+    """Observations, expert levels and the levels' regrets (%) along the expert's continuation from ``state``."""
+    X, y, R = [], [], []
     i, v, t = state.i, state.v_mps, state.t_s
-    for a in levels:
+    for k, a in enumerate(plan.levels):
         obs, pv = observe(course, i, v, t, obs_cfg)
         X.append(obs)
         y.append(int(a))
+        R.append(plan.regret_pct(k, pv, int(a)))
         v, t, i = float(pv["v_mps"][a]), t + float(pv["t_s"][a]), i + 1
-    return X, y
+    return X, y, R
 
 
 def _instance(seed: int, dist: generator.InstanceDistribution, params: TrainParams, seeds: range):
@@ -199,12 +247,12 @@ def collect(task: tuple) -> dict:
     course = Course.from_instance(inst, params)
     expert = Expert(course)
     start = DriveState(0, params.v_floor_mps, 0.0, 0.0)
-    X, y, n_env_steps, n_expert = [], [], 0, 0
+    X, y, R, n_env_steps, n_expert = [], [], [], 0, 0
     if state_dict is None:                                     # round 0: the expert's own trip
-        plan = expert.plan(start)
+        plan = expert.solve(start)
         n_expert += 1
         if plan is not None:
-            X, y = _label_continuation(course, start, plan, cfg.policy.obs)
+            X, y, R = _label_continuation(course, start, plan, cfg.policy.obs)
     else:
         pol = Policy(cfg.policy)
         pol.net.load_state_dict(state_dict)
@@ -215,13 +263,16 @@ def collect(task: tuple) -> dict:
         for i in picks:
             prev = rows[i - 1] if i > 0 else None
             st = start if prev is None else DriveState(int(i), prev["speed_mps"], prev["time_s"], prev["energy_j"])
-            plan = expert.plan(st)
+            plan = expert.solve(st)
             n_expert += 1
             if plan is not None:
-                xi, yi = _label_continuation(course, st, plan, cfg.policy.obs)
+                xi, yi, ri = _label_continuation(course, st, plan, cfg.policy.obs)
                 X += xi
                 y += yi
+                R += ri
+    L = params.n_levels
     return {"X": np.asarray(X, np.float32).reshape(-1, _obs_len(cfg)), "y": np.asarray(y, np.int64),
+            "regret_pct": np.minimum(np.asarray(R, np.float32).reshape(-1, L), cfg.regret_clip_pct),
             "env_steps": n_env_steps + len(y), "expert_calls": n_expert}
 
 
@@ -284,11 +335,14 @@ def gap_summary(gaps) -> dict:
 # --- training ----------------------------------------------------------------------------------------
 
 def fit(net: nn.Module, X: np.ndarray, y: np.ndarray, epochs: int, batch_size: int, lr: float,
-        gen: torch.Generator) -> float:
-    """Cross-entropy fit of the level scores to the expert's levels; returns the last epoch's mean loss."""
+        gen: torch.Generator, regret_pct: np.ndarray | None = None, regret_weight: float = 0.0) -> float:
+    """Fit of the level scores to the expert's levels: cross-entropy, plus ``regret_weight`` times the
+    expected regret ``sum_a softmax(scores)_a regret_pct[a]`` when given (module doc); returns the
+    last epoch's mean loss."""
     net.train()
     opt = torch.optim.Adam(net.parameters(), lr=lr)
     Xt, yt = torch.as_tensor(X), torch.as_tensor(y)
+    Rt = torch.as_tensor(regret_pct) if regret_pct is not None and regret_weight > 0 else None
     loss_fn = nn.CrossEntropyLoss()
     last = math.nan
     for _ in range(epochs):
@@ -296,7 +350,10 @@ def fit(net: nn.Module, X: np.ndarray, y: np.ndarray, epochs: int, batch_size: i
         tot, cnt = 0.0, 0
         for s in range(0, perm.numel(), batch_size):
             idx = perm[s:s + batch_size]
-            loss = loss_fn(net(Xt[idx]), yt[idx])
+            scores = net(Xt[idx])
+            loss = loss_fn(scores, yt[idx])
+            if Rt is not None:
+                loss = loss + regret_weight * (torch.softmax(scores, dim=1) * Rt[idx]).sum(dim=1).mean()
             opt.zero_grad()
             loss.backward()
             opt.step()
@@ -338,6 +395,7 @@ def train_general(cfg: GeneralTrainConfig, out_dir=None, progress: bool = True) 
 
         X = np.zeros((0, _obs_len(cfg)), np.float32)
         y = np.zeros(0, np.int64)
+        R = np.zeros((0, cfg.policy.params.n_levels), np.float32)
         history, best = [], (math.inf, None, -1)
         env_steps = expert_calls = 0
         rounds = tqdm(range(cfg.rounds + 1), desc=cfg.name, disable=not progress)
@@ -349,9 +407,10 @@ def train_general(cfg: GeneralTrainConfig, out_dir=None, progress: bool = True) 
             for res in _map(pool, collect, tasks, f"round {r}", progress):
                 X = np.concatenate([X, res["X"]])
                 y = np.concatenate([y, res["y"]])
+                R = np.concatenate([R, res["regret_pct"]])
                 env_steps += res["env_steps"]
                 expert_calls += res["expert_calls"]
-            loss = fit(policy.net, X, y, cfg.epochs, cfg.batch_size, cfg.lr, gen)
+            loss = fit(policy.net, X, y, cfg.epochs, cfg.batch_size, cfg.lr, gen, R, cfg.regret_weight)
             g = gaps_pct(policy, val_courses, val_opt)
             val = gap_summary(g)
             mean_gap = val["mean_gap_pct"]
