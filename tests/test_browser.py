@@ -2,7 +2,8 @@
 
 Starts JupyterLab on 127.0.0.1 with a token and throwaway JUPYTER_* folders on a copy of
 notebooks 01, 02, 03 and 05 in a throwaway git repository (with the nbstripout filter of
-``make lab`` and its post-save hook), opens each notebook, runs all cells, saves, and checks:
+``make lab`` and its post-save hook), opens each notebook (the first by its URL, the others by a
+double click in the file browser), runs all cells, saves, closes it, and checks:
 no error output; each slider moved with the keyboard changes its figure's image; the maps
 of 01 show their route layer, stations and legend while every request that does not go to
 127.0.0.1 is aborted (so no script may come from the internet); the saved notebooks leave
@@ -151,10 +152,20 @@ def _accept_dialogs(page):
         page.wait_for_timeout(500)
 
 
-def _open_and_run_all(page, url, token, name):
-    # ?reset: a fresh workspace, so the notebooks closed before are not restored beside this one (the
-    # page may reload before JupyterLab has saved their closing; the checks below read the one panel)
-    page.goto(f"{url}/lab/tree/{name}.ipynb?reset&token={token}")
+def _open_and_run_all(page, url, token, name, first: bool):
+    """Open notebook ``name`` and run all its cells; returns its panel.
+
+    The first is opened by its URL (``?reset``: a fresh workspace); the others as a person opens
+    them, by a double click in JupyterLab's file browser, without reloading the page."""
+    if first:
+        page.goto(f"{url}/lab/tree/{name}.ipynb?reset&token={token}")
+    else:
+        listing = page.locator(".jp-FileBrowser .jp-DirListing-content")
+        if not listing.is_visible():
+            page.locator(".jp-SideBar.jp-mod-left .lm-TabBar-tab[data-id='filebrowser']").first.click()
+        item = listing.locator(".jp-DirListing-item", has=page.locator(".jp-DirListing-itemText",
+                                                                         has_text=re.compile(f"^{re.escape(name)}.ipynb$")))
+        item.first.dblclick()
     panel = page.locator(".jp-NotebookPanel:visible").last
     panel.locator(".jp-CodeCell").first.wait_for()
     titles = page.locator(".lm-DockPanel .lm-TabBar-tab").all_inner_texts()
@@ -197,7 +208,7 @@ def test_notebooks_in_jupyterlab_offline(lab, browser_page):
     for number in NOTEBOOKS:
         info = runner.get_notebook(number)
         t0 = time.perf_counter()
-        panel = _open_and_run_all(page, url, token, info.name)
+        panel = _open_and_run_all(page, url, token, info.name, first=number == NOTEBOOKS[0])
         run_s = time.perf_counter() - t0
         text = panel.inner_text()
         assert "Error displaying widget" not in text and "Traceback" not in text, f"{info.name}: {text[-2000:]}"

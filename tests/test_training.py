@@ -121,7 +121,7 @@ def test_every_config_resolves_to_its_frozen_copy():
     from trainlib.study import load_study_file
 
     frozen = json.loads((REPO / "tests/data/resolved_configs.json").read_text())
-    files = sorted(p.name for p in (REPO / "configs").glob("*.toml") if p.name != "general.toml")
+    files = sorted(p.name for p in (REPO / "configs").glob("*.toml") if not p.name.startswith("general"))
     assert files == sorted(k for k in frozen if not k.startswith("studies/"))
     for name in files:
         got = json.loads(json.dumps(load_config(REPO / "configs" / name).to_dict(), default=float))

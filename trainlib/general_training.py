@@ -17,7 +17,8 @@ the rest of the trip.  The policy learns to imitate it by DAgger (Ross, Gordon a
    ``regret_weight`` > 0 plus the expected extra cost of the levels it scores, below) and evaluated on a fixed validation set of generated instances (seeds from
    :data:`trainlib.generator.VALIDATION_SEEDS`, never trained on, never the test suite); the
    weights with the lowest mean gap to the validation optima are kept (model selection on
-   validation data).
+   validation data); with ``average_rounds`` the mean of the last rounds' weights is one more
+   candidate (stochastic weight averaging, Izmailov et al. 2018).
 
 *Cost-aware labels* (AggreVaTe, Ross and Bagnell 2014, "Reinforcement and imitation learning via
 interactive no-regret learning").  A plain label says only which level the expert drives; every
@@ -91,6 +92,9 @@ class GeneralTrainConfig:
     """Weight of the expected-regret term of the fit (module doc, cost-aware labels); 0: cross-entropy only."""
     regret_clip_pct: float = 20.0
     """Regrets (percent of the trip's energy) are clipped to this, so one blunder cannot dominate a batch."""
+    average_rounds: int = 0
+    """After the last round, the mean of the last ``average_rounds`` rounds' weights (stochastic weight
+    averaging, Izmailov et al. 2018) is one more candidate of the validation choice; 0: none."""
     validation_instances: int = 24
     """Generated validation instances (VALIDATION_SEEDS) on which the rounds are compared."""
     workers: int = 2
@@ -126,9 +130,9 @@ class GeneralTrainConfig:
             dist = _from_table(generator.InstanceDistribution, dist, f"{source}: distribution", generator=gen, wide=wide)
         cfg = cls(**d, policy=policy, **({"distribution": dist} if dist is not None else {}))
         for name in ("rounds", "first_instances", "instances_per_round", "states_per_trip", "epochs",
-                     "batch_size", "validation_instances", "workers"):
+                     "batch_size", "validation_instances", "workers", "average_rounds"):
             v = getattr(cfg, name)
-            if not (isinstance(v, int) and v >= (0 if name == "rounds" else 1)):
+            if not (isinstance(v, int) and not isinstance(v, bool) and v >= (0 if name in ("rounds", "average_rounds") else 1)):
                 raise ValueError(f"{source}: {name} must be a positive integer, got {v!r}")
         if not (isinstance(cfg.lr, (int, float)) and math.isfinite(cfg.lr) and cfg.lr > 0):
             raise ValueError(f"{source}: lr must be a positive number, got {cfg.lr!r}")
@@ -396,7 +400,7 @@ def train_general(cfg: GeneralTrainConfig, out_dir=None, progress: bool = True) 
         X = np.zeros((0, _obs_len(cfg)), np.float32)
         y = np.zeros(0, np.int64)
         R = np.zeros((0, cfg.policy.params.n_levels), np.float32)
-        history, best = [], (math.inf, None, -1)
+        history, best, recent = [], (math.inf, None, -1), []
         env_steps = expert_calls = 0
         rounds = tqdm(range(cfg.rounds + 1), desc=cfg.name, disable=not progress)
         for r in rounds:
@@ -420,6 +424,17 @@ def train_general(cfg: GeneralTrainConfig, out_dir=None, progress: bool = True) 
             rounds.set_postfix(labels=y.size, loss=f"{loss:.3f}", val_gap=f"{mean_gap:.2f}%", refresh=False)
             if mean_gap < best[0]:
                 best = (mean_gap, {k: v.clone() for k, v in policy.net.state_dict().items()}, r)
+            if cfg.average_rounds:
+                recent = (recent + [{k: v.clone() for k, v in policy.net.state_dict().items()}])[-cfg.average_rounds:]
+        if cfg.average_rounds >= 2 and len(recent) == cfg.average_rounds:
+            avg = {k: torch.stack([sd[k] for sd in recent]).mean(dim=0) for k in recent[0]}
+            policy.net.load_state_dict(avg)
+            val = gap_summary(gaps_pct(policy, val_courses, val_opt))
+            first = cfg.rounds + 1 - cfg.average_rounds
+            history.append({"round": f"average {first}-{cfg.rounds}", **{f"val_{k}": v for k, v in val.items()},
+                            "wall_s": round(time.perf_counter() - t_wall, 1)})
+            if val["mean_gap_pct"] < best[0]:
+                best = (val["mean_gap_pct"], avg, f"average {first}-{cfg.rounds}")
     finally:
         if pool is not None:
             pool.close()
