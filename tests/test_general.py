@@ -273,6 +273,19 @@ def test_same_seed_same_policy(tmp_path_factory, tiny_policy):
     assert first["sha256_policy_pt"] == second["sha256_policy_pt"]
 
 
+def test_saved_weights_do_not_depend_on_the_process(tiny_policy, tmp_path, monkeypatch):
+    """The same weights saved by another process (another pid, another temporary file name) are the
+    same bytes, so a retraining with the same seed reproduces the sha256 in training.json."""
+    import os
+
+    _, res = tiny_policy
+    info = {k: v for k, v in res.items() if k != "policy"}
+    gt.save_policy(res["policy"], tmp_path / "a", gt.GeneralTrainConfig(), info)
+    monkeypatch.setattr(os, "getpid", lambda: 4242424)
+    gt.save_policy(res["policy"], tmp_path / "b", gt.GeneralTrainConfig(), info)
+    assert (tmp_path / "a" / "policy.pt").read_bytes() == (tmp_path / "b" / "policy.pt").read_bytes()
+
+
 class _Done:
     def __init__(self, returncode, stdout, stderr):
         self.returncode, self.stdout, self.stderr = returncode, stdout, stderr
@@ -397,6 +410,26 @@ def test_vector_env_steps_like_the_single_envs():
     assert ends > 0                                           # the same-step autoreset was exercised
 
 
+def test_weight_averaging_is_one_more_candidate_beside_unchanged_rounds(tmp_path):
+    """average_rounds: the rounds are the same as without it (same seed), the mean of the last rounds'
+    weights is scored on the validation instances, and the policy kept is the best of all candidates."""
+    kw = dict(name="tiny", rounds=2, first_instances=3, instances_per_round=2, validation_instances=2, epochs=3,
+              workers=1, policy=general.PolicyConfig(hidden=32),
+              distribution=generator.InstanceDistribution(generator=generator.GeneratorConfig(length_km=(20.0, 40.0))))
+    plain = gt.train_general(gt.GeneralTrainConfig(**kw), progress=False)
+    cfg = gt.GeneralTrainConfig(**kw, average_rounds=2)
+    avg = gt.train_general(cfg, progress=False)
+    assert avg["history"][:-1] == [{**h, "wall_s": a["wall_s"]} for h, a in zip(plain["history"], avg["history"])]
+    last = avg["history"][-1]
+    assert last["round"] == "average 1-2"
+    scores = [h["val_mean_gap_pct"] for h in avg["history"]]
+    assert avg["selected_val_mean_gap_pct"] == min(scores)
+    courses = [general.Course.from_instance(gt.validation_instance(cfg, k), P) for k in range(2)]
+    optima = gt.validation_optima(cfg, 2, progress=False)
+    kept = gt.gap_summary(gt.gaps_pct(avg["policy"], courses, optima))["mean_gap_pct"]
+    assert kept == pytest.approx(min(scores), rel=1e-12)
+
+
 def test_frozen_numpy_policy_decides_like_the_torch_network(tiny_policy):
     import torch
 
@@ -416,11 +449,14 @@ def test_the_shipped_training_config_loads_and_bad_distribution_keys_name_file_a
     assert cfg.distribution.p_wide == 0.5 and cfg.distribution.wide.line_limits_kmh == (90.0, 100.0, 120.0, 140.0)
     assert cfg.distribution.generator == generator.GeneratorConfig()       # the other half: the defaults
     assert gt.GeneralTrainConfig.from_dict(cfg.to_dict()) == cfg            # training.json round-trips
+    variant = gt.load_config(gt.REPO_DIR / "configs" / "general_regret.toml")   # the README's cost-aware variant
+    assert variant.regret_weight > 0 and variant.distribution == cfg.distribution and variant.seed == cfg.seed
     cases = {"[distribution.wide]\nzone_gaps_km = 0.0\n": "distribution.wide: unknown key",
              "[distribution]\np_wide = 2.0\n": "p_wide",
              "[distribution]\nq = 1\n": "distribution: unknown key",
              "[distribution.wide]\nzone_gap_km = -1.0\n": "zone_gap_km",
-             "[distribution.wide]\ntrend_slope = 0.5\n": "trend_slope"}
+             "[distribution.wide]\ntrend_slope = 0.5\n": "trend_slope",
+             "regret_weight = -0.1\n": "regret_weight", "average_rounds = 1.5\n": "average_rounds"}
     for text, message in cases.items():
         path = tmp_path / "bad.toml"
         path.write_text(text)

@@ -473,8 +473,12 @@ def save_policy(policy: Policy, out_dir, cfg: GeneralTrainConfig, summary: dict,
     if (out / "policy.pt").exists() and not overwrite:
         raise ValueError(f"{out}: a policy is already there (pass --overwrite to replace it)")
     out.mkdir(parents=True, exist_ok=True)
+    import io
+
+    buf = io.BytesIO()                  # to a buffer: a file name would be stored in the archive (its pid)
+    torch.save(policy.net.state_dict(), buf)
     tmp = out / f".policy.{os.getpid()}.tmp"
-    torch.save(policy.net.state_dict(), tmp)
+    tmp.write_bytes(buf.getvalue())
     tmp.replace(out / "policy.pt")
     (out / "config.json").write_text(json.dumps(policy.config.to_dict(), indent=2) + "\n")
     info = {"command": " ".join(["python", "-m", "trainlib"] + sys.argv[1:]) if sys.argv[0].endswith("trainlib")
