@@ -535,7 +535,8 @@ def _lanes_kernel(v0, power, ds, dh, vmax, mass, mu, cd, area, v_floor, g, rho, 
     """Blocks of ``lanes`` trips, in parallel over the blocks."""
     n_blocks = (v0.shape[0] + lanes - 1) // lanes
     for blk in numba.prange(n_blocks):
-        _lane_block(blk, lanes, v0, power, ds, dh, vmax, mass, mu, cd, area, v_floor, g, rho, full,
+        # prange's index is unsigned: as int64 it is the serial kernel's signature, one compilation
+        _lane_block(np.int64(blk), lanes, v0, power, ds, dh, vmax, mass, mu, cd, area, v_floor, g, rho, full,
                     out_v, out_t, out_e, fin_v, fin_t, fin_e, fin_vmin)
 
 
