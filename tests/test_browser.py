@@ -164,7 +164,7 @@ def _open_and_run_all(page, url, token, name, first: bool):
         if not listing.is_visible():
             page.locator(".jp-SideBar.jp-mod-left .lm-TabBar-tab[data-id='filebrowser']").first.click()
         item = listing.locator(".jp-DirListing-item", has=page.locator(".jp-DirListing-itemText",
-                                                                         has_text=re.compile(f"^{re.escape(name)}.ipynb$")))
+                                                                         has_text=re.compile(f"^{re.escape(name)}\\.ipynb$")))
         item.first.dblclick()
     panel = page.locator(".jp-NotebookPanel:visible").last
     panel.locator(".jp-CodeCell").first.wait_for()

@@ -14,7 +14,8 @@ the rest of the trip.  The policy learns to imitate it by DAgger (Ross, Gordon a
    states along that replanned continuation are labelled with its levels (the learner's own state
    distribution, which is what lets imitation recover from its own mistakes);
 4. after every round the network is fitted to all labels so far (cross-entropy, Adam; with
-   ``regret_weight`` > 0 plus the expected extra cost of the levels it scores, below) and evaluated on a fixed validation set of generated instances (seeds from
+   ``regret_weight`` > 0 plus the expected extra cost of the levels it scores, below) and
+   evaluated on a fixed validation set of generated instances (seeds from
    :data:`trainlib.generator.VALIDATION_SEEDS`, never trained on, never the test suite); the
    weights with the lowest mean gap to the validation optima are kept (model selection on
    validation data); with ``average_rounds`` the mean of the last rounds' weights is one more
@@ -39,6 +40,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import io
 import json
 import math
 import os
@@ -220,7 +222,7 @@ class ExpertPlan:
         """Per level, the DP's extra cost Q(a) - Q(level) on the plan's k-th segment (entered with the
         preview ``pv``), in percent of the trip's energy (floor 1 kWh), negative values as 0."""
         q = pv["energy_j"] + self.lambda_w * pv["t_s"] + self.problem.interp(self.cost_to_go_j[k + 1], pv["v_mps"])
-        return 100.0 * np.maximum(q - q[level], 0.0) / (3.6e6 * max(self.trip_energy_j / 3.6e6, GAP_FLOOR_KWH))
+        return 100.0 * np.maximum(q - q[level], 0.0) / max(self.trip_energy_j, GAP_FLOOR_KWH * 3.6e6)
 
 
 def _label_continuation(course: Course, state: DriveState, plan: ExpertPlan, obs_cfg: ObsConfig):
@@ -473,8 +475,6 @@ def save_policy(policy: Policy, out_dir, cfg: GeneralTrainConfig, summary: dict,
     if (out / "policy.pt").exists() and not overwrite:
         raise ValueError(f"{out}: a policy is already there (pass --overwrite to replace it)")
     out.mkdir(parents=True, exist_ok=True)
-    import io
-
     buf = io.BytesIO()                  # to a buffer: a file name would be stored in the archive (its pid)
     torch.save(policy.net.state_dict(), buf)
     tmp = out / f".policy.{os.getpid()}.tmp"
