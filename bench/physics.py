@@ -85,7 +85,7 @@ def main(argv=None) -> int:
     n_steps = steps.n_steps
     vmax = np.minimum(steps.vmax_mps, params.max_speed_mps)
     print(f"route: {route.name} ({kind}), {route.length_m / 1000:.2f} km, {n_steps} steps of "
-          f"{route.ds_m:g} m; numba threads: {physics.numba.get_num_threads()}, cpus: {os.cpu_count()}, "
+          f"{route.ds_m:g} m; numba threads: {physics._num_threads()}, cpus: {os.cpu_count()}, "
           f"load average: {os.getloadavg()[0]:.1f}")
 
     powers = np.linspace(100e3, 1600e3, args.batch)                      # B different constant powers
@@ -140,7 +140,7 @@ def main(argv=None) -> int:
     print(f"trainlib simulate_batch, same {args.batch} trips (full v, t, energy trajectories): "
           f"{full_s * 1e6:.2f} us per trip ({full_s / n_steps * 1e9:.2f} ns per step); merely allocating and "
           f"writing three ({args.batch}, {n_steps + 1}) float arrays costs {floor_s * 1e6:.2f} us per trip here")
-    print(f"  the same on the threaded lane kernel ({physics.numba.get_num_threads()} threads): "
+    print(f"  the same on the threaded lane kernel ({physics._num_threads()} threads): "
           f"{full_thr_s * 1e6:.2f} us per trip")
 
     np.testing.assert_array_equal(fin.t_s, full.t_s[:, -1])

@@ -8,6 +8,7 @@ the analytic coasting solution of the continuous equation of motion, and invaria
 from __future__ import annotations
 
 import json
+import os
 
 import numpy as np
 import pytest
@@ -300,6 +301,35 @@ def test_determinism_and_order_independence():
                         d["mu"][perm], d["cd"][perm], d["area"][perm])
     np.testing.assert_allclose(rp.v_mps, r1.v_mps[perm], rtol=0, atol=1e-12)
     np.testing.assert_allclose(rp.t_s, r1.t_s[perm], rtol=1e-13)
+
+
+def _threaded_end_times(queue=None):
+    d = _mixed_batch(np.random.default_rng(9), 64, 200)
+    fin = simulate_steps_final(d["v0"], d["power"], d["ds"], d["dh"], d["vmax"], d["mass"], d["mu"], d["cd"],
+                               d["area"])
+    if queue is not None:
+        queue.put(fin.t_s.tolist())
+    return fin.t_s.tolist()
+
+
+@pytest.mark.skipif(not hasattr(os, "fork") or physics._num_threads() < 2, reason="needs fork and 2 threads")
+def test_threaded_path_runs_in_a_forked_child(monkeypatch):
+    """The lane path's thread pool is per process: a child forked after the parent used it (it inherits
+    the pool object but none of its threads) must start its own instead of waiting forever."""
+    import multiprocessing as mp
+    monkeypatch.setattr(physics, "_PARALLEL_MIN_WORK", 0)
+    expected = _threaded_end_times()
+    assert physics._POOL                                                 # the parent's pool is running
+    ctx = mp.get_context("fork")
+    queue = ctx.Queue()
+    child = ctx.Process(target=_threaded_end_times, args=(queue,))
+    child.start()
+    child.join(60)
+    if child.is_alive():
+        child.kill()
+        pytest.fail("the forked child hung in the threaded lane path")
+    assert child.exitcode == 0
+    assert queue.get(timeout=5) == expected
 
 
 def test_zero_length_padding_changes_nothing():

@@ -153,27 +153,41 @@ def _pareto_keep(v, t, e, v_mono, t_bucket):
     """
     key = np.floor(t / t_bucket) if t_bucket > 0 else np.zeros(v.size)
     order = np.lexsort((e, t, -v, key))
-    return _pareto_kernel(v, t, e, float(v_mono), key, order)
+    by_time = np.lexsort((t, key))
+    return _pareto_kernel(v, t, e, float(v_mono), key, order, by_time)
 
 
 @numba.njit(cache=True)
-def _pareto_kernel(v, t, e, v_mono, key, order):
+def _pareto_kernel(v, t, e, v_mono, key, order, by_time):
+    """``order`` sorts the labels by (key, -v, t, e), ``by_time`` by (key, t)."""
     n = v.size
     keep = np.ones(n, dtype=np.bool_)
+    rank = np.empty(n, dtype=np.int64)   # per bucket: how many labels have t <= t[j] (ties share the top)
+    start = 0
+    while start < n:
+        stop = start
+        while stop < n and key[by_time[stop]] == key[by_time[start]]:
+            stop += 1
+        hi = stop
+        for jj in range(stop - 1, start - 1, -1):
+            if jj < stop - 1 and t[by_time[jj]] != t[by_time[jj + 1]]:
+                hi = jj + 1
+            rank[by_time[jj]] = hi - start
+        start = stop
+    tree = np.empty(n + 1)
     start = 0
     while start < n:
         stop = start
         while stop < n and key[order[stop]] == key[order[start]]:
             stop += 1
         m = stop - start
-        idx = order[start:stop]
-        ts = np.sort(t[idx])
-        tree = np.full(m + 1, np.inf)
-        for jj in range(m):
-            j = idx[jj]
+        for i in range(m + 1):
+            tree[i] = np.inf
+        for jj in range(start, stop):
+            j = order[jj]
             if v[j] < v_mono:
                 continue
-            r = np.searchsorted(ts, t[j], side="right")   # ties share the top rank
+            r = rank[j]
             best = np.inf
             i = r
             while i > 0:

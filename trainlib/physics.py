@@ -42,6 +42,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
 from dataclasses import dataclass, field
 
 import numba
@@ -258,16 +259,17 @@ _PARALLEL_MIN_WORK = 1 << 18
 """Trip-steps (B * K) from which the lane kernel runs on several threads (~2 ms of work)."""
 _PARALLEL_FULL_FACTOR = 64
 """Full trajectories use the threads only from this many times _PARALLEL_MIN_WORK (~17 M trip-steps).
-Writing the (B, K+1) rows out is ~40 % of a full run's CPU time and gains nothing from threads: on the
-shared 2-core machine (load ~4) the threaded full run of 256 default-route trips took 1.5x the wall time
-of the single-threaded one (94 vs 61 us per trip; 93 vs 81 at 1024 trips), the end state 1.15x (49 vs
-42).  Much of the loss is libgomp spin-waiting (OMP_WAIT_POLICY=passive: 66 vs 57 us full)."""
+Writing the (B, K+1) rows out is ~40 % of a full run's CPU time and gains little from threads: on the
+shared 2-core machine (load ~4) numba's threaded kernel (``parallel=True``, replaced since by Python
+threads, see :func:`_run_threaded`) took 1.5x the wall time of the single-threaded one for the full
+run of 256 default-route trips (94 vs 61 us per trip), the end state 1.15x (49 vs 42).
+``bench/physics.py`` times both paths on every run (``batch_full_threaded_trip_s``)."""
 _FASTMATH = {"contract"}
 """Only FMA contraction (about 10 % faster; results within ~1e-13 m/s of the plain path).  No
 reassociation or no-NaN assumptions: the lane kernel relies on NaN comparisons being false."""
 
 
-@numba.njit(cache=True, error_model="numpy", fastmath=_FASTMATH, inline="always")
+@numba.njit(cache=True, error_model="numpy", fastmath=_FASTMATH)
 def _solve_u(v0, a, c, q, v_floor, vmax, u_start):
     """Root u = v0 + v1 of F (see above) by Newton from ``u_start`` (at least v0 + v_floor);
     -1.0 if the step stalls; v0 + vmax if v1 >= vmax."""
@@ -295,21 +297,6 @@ def _solve_u(v0, a, c, q, v_floor, vmax, u_start):
             break
         f1 = (3.0 * a * u - 2.0 * v0) * u + c
     return u
-
-
-@numba.njit(cache=True, error_model="numpy", fastmath=_FASTMATH, inline="always")
-def _exit_speed_scalar(v0, p, ds, dh, vmax, m, mu, cd, area, v_floor, g, rho):
-    """Exit speed and step time of one step (scalars): the compiled counterpart of :func:`exit_speed`."""
-    ds_diag = math.sqrt(ds * ds + dh * dh)
-    if ds_diag <= 0.0:
-        return v0, 0.0
-    inv_m = 1.0 / m
-    u = _solve_u(v0, 0.5 + 0.125 * rho * cd * area * ds_diag * inv_m, g * (dh + mu * ds_diag),
-                 2.0 * p * ds_diag * inv_m, v_floor, vmax, 2.0 * v0)
-    v = v_floor if u < 0.0 else u - v0
-    if v > vmax:
-        v = vmax
-    return v, 2.0 * ds_diag / (v0 + v)
 
 
 @numba.njit(cache=True, error_model="numpy", fastmath=_FASTMATH)
@@ -529,25 +516,39 @@ def _lane_block(blk, lanes, v0, power, ds, dh, vmax, mass, mu, cd, area, v_floor
         fin_vmin[b] = vmin[l]
 
 
-@numba.njit(cache=True, error_model="numpy", fastmath=_FASTMATH, parallel=True)
-def _lanes_kernel(v0, power, ds, dh, vmax, mass, mu, cd, area, v_floor, g, rho, lanes, full,
+@numba.njit(cache=True, error_model="numpy", fastmath=_FASTMATH, nogil=True)
+def _lanes_kernel(v0, power, ds, dh, vmax, mass, mu, cd, area, v_floor, g, rho, lanes, full, blk_start, blk_stop,
                   out_v, out_t, out_e, fin_v, fin_t, fin_e, fin_vmin):
-    """Blocks of ``lanes`` trips, in parallel over the blocks."""
-    n_blocks = (v0.shape[0] + lanes - 1) // lanes
-    for blk in numba.prange(n_blocks):
-        # prange's index is unsigned: as int64 it is the serial kernel's signature, one compilation
-        _lane_block(np.int64(blk), lanes, v0, power, ds, dh, vmax, mass, mu, cd, area, v_floor, g, rho, full,
-                    out_v, out_t, out_e, fin_v, fin_t, fin_e, fin_vmin)
-
-
-@numba.njit(cache=True, error_model="numpy", fastmath=_FASTMATH)
-def _lanes_kernel_serial(v0, power, ds, dh, vmax, mass, mu, cd, area, v_floor, g, rho, lanes, full,
-                         out_v, out_t, out_e, fin_v, fin_t, fin_e, fin_vmin):
-    """Blocks of ``lanes`` trips, one after the other in the calling thread."""
-    n_blocks = (v0.shape[0] + lanes - 1) // lanes
-    for blk in range(n_blocks):
+    """Blocks ``blk_start <= blk < blk_stop`` of ``lanes`` trips, one after the other, without the GIL
+    (so that Python threads can run disjoint block ranges at once)."""
+    for blk in range(blk_start, blk_stop):
         _lane_block(blk, lanes, v0, power, ds, dh, vmax, mass, mu, cd, area, v_floor, g, rho, full,
                     out_v, out_t, out_e, fin_v, fin_t, fin_e, fin_vmin)
+
+
+_POOL: list = []
+"""The lazily started thread pool of the threaded lane path (one per process; a forked child,
+which inherits the pool but not its threads, starts its own)."""
+os.register_at_fork(after_in_child=_POOL.clear)
+
+
+def _num_threads() -> int:
+    """Threads of the lane path: numba's setting (``NUMBA_NUM_THREADS``, default: the CPU count)."""
+    return int(numba.config.NUMBA_NUM_THREADS)
+
+
+def _run_threaded(n_blocks: int, threads: int, call) -> None:
+    """``call(start, stop)`` on ``threads`` contiguous block ranges at once (the kernel drops the GIL).
+
+    Python threads instead of numba's ``parallel=True``: the same machine code runs on every
+    thread, so there is no second, parallel compilation of the kernel per process (~12 s cold)."""
+    if not _POOL:
+        from concurrent.futures import ThreadPoolExecutor
+        _POOL.append(ThreadPoolExecutor(max_workers=threads, thread_name_prefix="trainlib-lanes"))
+    edges = np.linspace(0, n_blocks, threads + 1).round().astype(np.int64)
+    jobs = [_POOL[0].submit(call, int(a), int(b)) for a, b in zip(edges[:-1], edges[1:]) if b > a]
+    for job in jobs:
+        job.result()
 
 
 def _lane_width(n_batch: int, threads: int) -> int:
@@ -558,20 +559,28 @@ def _lane_width(n_batch: int, threads: int) -> int:
 def _call_kernel(args, v_floor, g, rho, full, out, fin):
     """Dispatch: scalar kernel for tiny batches; lane kernel, threaded only for big batches.
 
-    A parallel region costs little on an idle machine but up to a scheduler time slice
+    Handing work to threads costs little on an idle machine but up to a scheduler time slice
     (~10 ms) when the cores are busy with other processes, so only work of at least
     _PARALLEL_MIN_WORK trip-steps (times _PARALLEL_FULL_FACTOR for full trajectories) uses
-    the threads.
+    the threads.  Blocks are independent, so every path gives the same bits.
     """
     n_batch, n_steps = args[0].shape[0], args[1].shape[1]
-    threads = numba.get_num_threads()
+    threads = _num_threads()
     min_work = _PARALLEL_MIN_WORK * (_PARALLEL_FULL_FACTOR if full else 1)
     if n_batch <= _SERIAL_MAX_BATCH:
         _serial_kernel(*args, v_floor, g, rho, full, *out, *fin)
-    elif threads > 1 and n_batch * n_steps >= min_work and n_batch >= 2 * threads:
-        _lanes_kernel(*args, v_floor, g, rho, _lane_width(n_batch, threads), full, *out, *fin)
+        return
+    threaded = threads > 1 and n_batch * n_steps >= min_work and n_batch >= 2 * threads
+    lanes = _lane_width(n_batch, threads if threaded else 1)
+    n_blocks = -(-n_batch // lanes)
+
+    def call(start, stop):
+        _lanes_kernel(*args, v_floor, g, rho, lanes, full, start, stop, *out, *fin)
+
+    if threaded:
+        _run_threaded(n_blocks, threads, call)
     else:
-        _lanes_kernel_serial(*args, v_floor, g, rho, _lane_width(n_batch, 1), full, *out, *fin)
+        call(0, n_blocks)
 
 
 def _simulate_kernel(v0, power, ds, dh, vmax, mass, mu, cd, area, v_floor, g, rho, out_v, out_t, out_e):
