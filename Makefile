@@ -21,7 +21,11 @@ run: $(STAMP)
 
 # Every core: the notebooks, the browser test and the study workers are long single tests, so
 # work-stealing keeps both workers busy to the end. Plain `pytest` (one process) runs the same tests.
+# trainlib is installed editable, so pip byte-compiled everything but it: compileall does that once
+# (otherwise every process a test run starts, workers, notebook kernels and command-line runs, compiles
+# it again where PYTHONDONTWRITEBYTECODE is set, as on this machine).
 test: $(STAMP)
+	$(PY) -m compileall -q trainlib tools
 	$(PY) -m pytest -n auto --dist worksteal
 
 bench: $(STAMP)

@@ -116,7 +116,8 @@ def main_job(episodes: int | None = None, out_dir=None, figures_dir=None, seed: 
         go_on = resume and (out / "checkpoint.pt").exists()
         print(f"main: {'resuming' if go_on else 'training'} {cfg.episodes} episodes of {config_path.name} "
               f"into {out}", file=sys.stderr)
-        summary = train(cfg, out, resume=go_on, overwrite=overwrite)
+        # the run's figures are drawn once, below, from the recommendation (the same greedy trip)
+        summary = train(cfg, out, resume=go_on, overwrite=overwrite, figures=False)
         run = load_run(out)
     print("main: exact optimum and baselines ...", file=sys.stderr)
     rec = recommend_with_optimum(run)
