@@ -85,7 +85,7 @@ def main(argv=None) -> int:
     n_steps = steps.n_steps
     vmax = np.minimum(steps.vmax_mps, params.max_speed_mps)
     print(f"route: {route.name} ({kind}), {route.length_m / 1000:.2f} km, {n_steps} steps of "
-          f"{route.ds_m:g} m; numba threads: {physics._num_threads()}, cpus: {os.cpu_count()}, "
+          f"{route.ds_m:g} m; lane-kernel threads: {physics._num_threads()}, cpus: {os.cpu_count()}, "
           f"load average: {os.getloadavg()[0]:.1f}")
 
     powers = np.linspace(100e3, 1600e3, args.batch)                      # B different constant powers

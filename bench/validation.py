@@ -1,6 +1,6 @@
 """Route-general policies side by side on the *validation* instances of a training config (issue 12).
 
-    python bench/validation.py POLICY_DIR [POLICY_DIR ...] [--config configs/general.toml] [--workers 2]
+    python bench/validation.py POLICY_DIR [POLICY_DIR ...] [--config configs/general.toml] [--workers 2] [--ensemble]
 
 How a policy is chosen without looking at the test suite: every candidate drives the same
 validation instances (route seeds from :data:`trainlib.generator.VALIDATION_SEEDS`, drawn from the
@@ -8,6 +8,8 @@ config's training distribution by :func:`trainlib.general_training.validation_in
 trained on and never part of ``bench/generalisation.py``'s suite), each against its exact optimum
 (``trainlib.optimal``, default settings, as in the suite).  Prints a table per policy; the last line
 is JSON: {policy: {"mean_gap_pct", "median_gap_pct", "p95_gap_pct", "max_gap_pct", "on_time_share"}}.
+``--ensemble`` adds one more row, ``ensemble(A+B+...)``: the given policies driving together, each
+decision the level of highest mean softmax of their networks (:class:`Ensemble`).
 """
 from __future__ import annotations
 
@@ -26,16 +28,39 @@ from trainlib import general_training as gt  # noqa: E402
 from trainlib.general import Course  # noqa: E402
 
 
+class Ensemble:
+    """Policies that see the same observation, voting by the mean of their softmax over the levels;
+    drives like a :class:`trainlib.general.Policy` (``act`` and ``config``)."""
+
+    def __init__(self, policies):
+        seen = {json.dumps(p.config.obs.to_dict(), sort_keys=True) for p in policies}
+        if len(seen) != 1:
+            raise ValueError("--ensemble: the policies see different observations")
+        self.members = [p.frozen() if hasattr(p, "frozen") else p for p in policies]
+        self.config = policies[0].config
+
+    def act(self, obs) -> int:
+        probs = 0.0
+        for member in self.members:
+            s = np.asarray(member.scores(obs), float)
+            e = np.exp(s - s.max())
+            probs = probs + e / e.sum()
+        return int(np.argmax(probs))
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("policies", nargs="+", help="policy folders (as models/general)")
     ap.add_argument("--config", default=str(REPO / "configs" / "general.toml"))
     ap.add_argument("--instances", type=int, default=None, help="validation instances (default: the config's)")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--ensemble", action="store_true", help="also the policies driving together (mean softmax)")
     args = ap.parse_args(argv)
     cfg = gt.load_config(args.config)
     n = args.instances or cfg.validation_instances
     policies = {p: gt.load_policy(p) for p in args.policies}
+    if args.ensemble:
+        policies["ensemble(" + "+".join(args.policies) + ")"] = Ensemble(list(policies.values()))
     if args.workers > 1:
         import multiprocessing as mp
 

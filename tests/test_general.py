@@ -473,8 +473,10 @@ def test_validation_bench_scores_policies_on_the_configs_validation_instances(go
 
     cfg_path = tmp_path / "val.toml"
     cfg_path.write_text("validation_instances = 2\n[distribution.generator]\nlength_km = [20.0, 25.0]\n")
-    assert validation.main([str(good_policy), "--config", str(cfg_path), "--workers", "1"]) == 0
-    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])[str(good_policy)]
+    assert validation.main([str(good_policy), "--config", str(cfg_path), "--workers", "1", "--ensemble"]) == 0
+    rows = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    out = rows[str(good_policy)]
+    assert rows[f"ensemble({good_policy})"] == out                  # an ensemble of one drives as its member
     cfg = gt.load_config(cfg_path)
     pol = gt.load_policy(good_policy)
     gaps = []
@@ -486,3 +488,29 @@ def test_validation_bench_scores_policies_on_the_configs_validation_instances(go
         gaps.append(100.0 * (trip["energy_kwh"] - opt.energy_kwh) / max(opt.energy_kwh, 1.0))
     assert out["median_gap_pct"] == pytest.approx(float(np.median(gaps)), rel=1e-9)
     assert out["max_gap_pct"] == pytest.approx(max(gaps), rel=1e-9) and out["on_time_share"] == 1.0
+
+
+def test_ensemble_votes_by_mean_softmax_not_by_summed_scores():
+    """bench/validation.py's Ensemble: member A gives probabilities (0.5, 0.5, ~0), B (~0, 0.2, 0.8).
+    Their mean (0.25, 0.35, 0.4) picks level 2; summed log-scores would pick level 1, each member
+    alone 0 (or 1) and 2."""
+    sys.path.insert(0, str(gt.REPO_DIR / "bench"))
+    import validation
+
+    class Member:
+        config = general.PolicyConfig()
+
+        def __init__(self, probs):
+            self.log_p = np.log(np.asarray(probs) + 1e-12)
+
+        def scores(self, obs):
+            return self.log_p + obs[0]                                   # a shift changes no softmax
+
+    ens = validation.Ensemble([Member([0.5, 0.5, 0.0]), Member([0.0, 0.2, 0.8])])
+    assert ens.act(np.array([3.0])) == 2
+    assert int(np.argmax(ens.members[0].scores(np.zeros(1)) + ens.members[1].scores(np.zeros(1)))) == 1
+    other = general.PolicyConfig(obs=general.ObsConfig(horizon=2))
+    odd = Member([1.0, 0.0, 0.0])
+    odd.config = other
+    with pytest.raises(ValueError, match="different observations"):
+        validation.Ensemble([Member([0.5, 0.5, 0.0]), odd])

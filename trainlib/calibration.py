@@ -570,7 +570,7 @@ def warm_up_kernels() -> float:
     t0 = time.perf_counter()
     if not _WARM:
         params = TrainParams()
-        for b in (1, 8):      # the serial and the parallel kernels, full and final
+        for b in (1, 8):      # the scalar and the lane kernels, full and final
             args = (np.full(b, 10.0), np.full((b, 2), 4e5), np.full(2, 50.0), np.zeros(2), np.full(2, 25.0), params)
             simulate(*args, mu=np.full(b, 0.003), cd=np.full(b, 0.8))
             simulate(*args, mu=np.full(b, 0.003), cd=np.full(b, 0.8), final=True)
