@@ -12,6 +12,7 @@ one-process ``pytest`` compiles lazily, as before.
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -26,26 +27,21 @@ DONE_ENV = "TRAINLIB_TEST_NUMBA_WARM"
 """Environment variable (set by the controller, inherited by the workers): the file that exists
 once the compiling processes have finished."""
 
-_SIMULATE = """
-import numpy as np
-from trainlib import physics
-p = physics.TrainParams()
-def run(batch, steps=50):
-    for final in (True, False):
-        physics.simulate(np.full(batch, 5.0), np.full((batch, steps), 8e5), np.full(steps, 50.0), np.zeros(steps),
-                         np.full(steps, 25.0), p, final=final)
-"""
-WARM = (_SIMULATE + "run(64)\n",
-        _SIMULATE + "run(1)\nfrom trainlib import optimal\nx = np.linspace(0.0, 1.0, 50)\n"
-                    "optimal._pareto_keep(x, x[::-1].copy(), x.copy(), 0.0, 0.25)\n")
+WARM = ("from trainlib.calibration import warm_up_kernels\nwarm_up_kernels(batches=(8,))\n",
+        "from trainlib.calibration import warm_up_kernels\nwarm_up_kernels(batches=(1,))\n"
+        "import numpy as np\nfrom trainlib import optimal\nx = np.linspace(0.0, 1.0, 50)\n"
+        "optimal._pareto_keep(x, x[::-1].copy(), x.copy(), 0.0, 0.25)\n")
 """The two compiling scripts: the lane kernel (every batch of two or more trips, threaded or not);
 the scalar kernel (single trips) and the exact solver's Pareto filter."""
+_DONE_DIR: list[Path] = []
+"""The controller's temporary folder of the done file, removed at the end of the session."""
 
 
 def pytest_configure(config):
     if hasattr(config, "workerinput") or not getattr(config.option, "numprocesses", None):
         return
-    done = Path(tempfile.mkdtemp(prefix="trainlib-numba-")) / "done"
+    _DONE_DIR.append(Path(tempfile.mkdtemp(prefix="trainlib-numba-")))
+    done = _DONE_DIR[0] / "done"
     os.environ[DONE_ENV] = str(done)
     procs = [subprocess.Popen([sys.executable, "-c", code], cwd=REPO) for code in WARM]
 
@@ -55,6 +51,11 @@ def pytest_configure(config):
         done.touch()
 
     threading.Thread(target=wait, daemon=True).start()
+
+
+def pytest_unconfigure(config):
+    for folder in _DONE_DIR:
+        shutil.rmtree(folder, ignore_errors=True)
 
 
 @pytest.fixture(scope="session", autouse=True)

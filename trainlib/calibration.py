@@ -557,24 +557,25 @@ class CalibrationResult:
         return path
 
 
-_WARM = False
+_WARM: set[int] = set()
+"""Batch sizes whose kernels this process has compiled or loaded."""
 
 
-def warm_up_kernels() -> float:
+def warm_up_kernels(batches=(1, 8)) -> float:
     """Compile (or load from numba's cache) the batch kernels once per process; returns the seconds.
 
+    A batch of one runs the scalar kernel, of 8 the lane kernel (full and final each).
     :func:`grid_search` calls it before starting its clock, so ``grid_seconds`` times the
     grid, not the one-off compilation.
     """
-    global _WARM
     t0 = time.perf_counter()
-    if not _WARM:
-        params = TrainParams()
-        for b in (1, 8):      # the scalar and the lane kernels, full and final
+    params = TrainParams()
+    for b in batches:
+        if b not in _WARM:
             args = (np.full(b, 10.0), np.full((b, 2), 4e5), np.full(2, 50.0), np.zeros(2), np.full(2, 25.0), params)
             simulate(*args, mu=np.full(b, 0.003), cd=np.full(b, 0.8))
             simulate(*args, mu=np.full(b, 0.003), cd=np.full(b, 0.8), final=True)
-        _WARM = True
+            _WARM.add(b)
     return time.perf_counter() - t0
 
 
