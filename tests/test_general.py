@@ -91,7 +91,8 @@ def test_observation_never_reveals_the_route():
     b = np.array([0, 4000, 12_000, 20_000, 26_000, 30_000, 34_000, 40_000, 46_000, 52_000, 60_000.0])
     ca = general.Course(ra, 5000.0, P.mass_kg, P, boundaries_m=b)
     cb = general.Course(rb, 5000.0, P.mass_kg, P, boundaries_m=b)
-    for cfg in (general.ObsConfig(), general.ObsConfig(windows_km=WINDOWS_KM)):
+    for cfg in (general.ObsConfig(), general.ObsConfig(windows_km=WINDOWS_KM),
+                general.ObsConfig(windows_km=WINDOWS_KM, constant_levels=True)):
         oa, _ = general.observe(ca, 3, 15.0, 1200.0, cfg)
         ob, _ = general.observe(cb, 3, 15.0, 1200.0, cfg)
         assert oa.shape == (general.obs_dim(9, cfg),)
@@ -129,6 +130,45 @@ def test_distance_windows_hold_share_mean_slope_and_lowest_limit_of_the_route_ah
     cfg = general.PolicyConfig(obs=general.ObsConfig(windows_km=WINDOWS_KM))
     assert general.PolicyConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
     assert "windows_km" not in general.PolicyConfig().to_dict()["obs"]  # older policy configs are unchanged
+
+
+def test_constant_level_tables_hold_each_level_to_the_end(course):
+    """Against exact simulation of every level held from a boundary to the end of the route: equal on
+    the last segment at a grid speed (no interpolation there), within the table's interpolation error elsewhere; full
+    power is the shield's own table, bit for bit."""
+    grid, T, E = course.constant_level_tables
+    assert T.shape == E.shape == (9, course.n + 1, general.FULL_POWER_GRID)
+    np.testing.assert_array_equal(T[-1], course.full_power_table[1])
+    assert np.all(T[:, -1] == 0.0) and np.all(E[:, -1] == 0.0)
+    st = course.steps
+    for j in (0, course.n // 2, course.n - 1):
+        start = int(course.edges[j])
+        for v in (grid[5], 13.3, 21.0):
+            t_k, e_k = course.constant_level_after(j, v)
+            for k in range(9):
+                w = course.levels_w[k]
+                f = simulate_steps_final(np.array([v]), np.full((1, st.n_steps - start), w), st.ds_m[start:], st.dh_m[start:],
+                                         course.vmax[start:], course.mass_kg, P.mu, P.cd, P.area_m2, P.v_floor_mps,
+                                         P.g_mps2, P.rho_kgm3)
+                if j == course.n - 1 and v == grid[5]:                  # (the one-lane kernel rounds apart by an ulp)
+                    assert t_k[k] == pytest.approx(f.t_s[0], rel=1e-12) and e_k[k] == pytest.approx(f.energy_j[0], rel=1e-12)
+                elif f.v_min_mps[0] > 5.0:                              # a level that keeps the train moving
+                    assert t_k[k] == pytest.approx(f.t_s[0], rel=2e-3)
+                    assert e_k[k] == pytest.approx(f.energy_j[0], rel=2e-3, abs=1e3)
+    # the observation block: per level the slack of the remaining time over that level's trip, and its energy
+    cfg = general.ObsConfig(constant_levels=True)
+    i, v, t = 2, 15.0, 900.0
+    obs, pv = general.observe(course, i, v, t, cfg)
+    assert obs.shape == (general.obs_dim(9, cfg),) == (general.obs_dim(9, general.ObsConfig()) + 18,)
+    np.testing.assert_array_equal(obs[:-18], general.observe(course, i, v, t, general.ObsConfig())[0])
+    t_k, e_k = course.constant_level_after(i, v)
+    t_full = pv["t_s"][-1] + pv["t_full_after_s"][-1]
+    np.testing.assert_allclose(obs[-18:-9], np.clip((course.t_max_s - t) / t_k - 1.0, -1.0, cfg.slack_clip), rtol=1e-6)
+    np.testing.assert_allclose(obs[-9:], np.minimum(e_k / (course.p_max_w * t_full), general.CONSTANT_ENERGY_CLIP),
+                               rtol=1e-6)
+    assert "constant_levels" not in general.ObsConfig().to_dict()     # older policy configs are unchanged
+    pc = general.PolicyConfig(obs=cfg)
+    assert general.PolicyConfig.from_dict(json.loads(json.dumps(pc.to_dict()))) == pc
 
 
 def test_preview_fast_path_matches_the_plain_kernel_call(course):
