@@ -7,7 +7,9 @@ double click in the file browser), runs all cells, saves, closes it, and checks:
 no error output; each slider moved with the keyboard changes its figure's image; the maps
 of 01 show their route layer, stations and legend while every request that does not go to
 127.0.0.1 is aborted (so no script may come from the internet); the saved notebooks leave
-``git status`` clean.  Screenshots go to the ignored ``notebooks/_executed/browser/``.
+``git status`` clean; and for 01, 02 and 05 the fast-mode checks of tests/test_notebooks.py on the
+numbers and figures this run wrote (papermill then does not run those three again).  Screenshots go
+to the ignored ``notebooks/_executed/browser/``.
 
 Needs Debian's ``chromium`` (``apt-get install chromium``; ``.ci/run`` installs it when
 missing) and the ``playwright`` Python package (in the ``test`` extra); no browser download.
@@ -27,16 +29,21 @@ import urllib.request
 from pathlib import Path
 from urllib.parse import urlparse
 
+import nbformat
 import pytest
 
 from trainlib import notebooks as nbs
 from tools import notebooks as runner
+from test_notebooks import BROWSER_RUNS, check_executed
 
 CHROMIUM = shutil.which("chromium") or ("/usr/bin/chromium" if Path("/usr/bin/chromium").exists() else None)
 try:
     from playwright.sync_api import sync_playwright
 except ImportError:  # pragma: no cover - the test extra installs it
     sync_playwright = None
+
+AVAILABLE = CHROMIUM is not None and sync_playwright is not None
+"""Whether this test can run here (tests/test_notebooks.py leaves the notebooks it checks to it then)."""
 
 pytestmark = [
     pytest.mark.skipif(CHROMIUM is None, reason="needs Debian's chromium at /usr/bin/chromium: run "
@@ -207,6 +214,9 @@ def test_notebooks_in_jupyterlab_offline(lab, browser_page):
     timings = {}
     for number in NOTEBOOKS:
         info = runner.get_notebook(number)
+        if number in BROWSER_RUNS:           # its files below must be this run's: none left from an earlier one
+            for old in nbs.DEFAULT_OUT_DIR.glob(f"{number}_*"):
+                old.unlink()
         t0 = time.perf_counter()
         panel = _open_and_run_all(page, url, token, info.name, first=number == NOTEBOOKS[0])
         run_s = time.perf_counter() - t0
@@ -272,6 +282,9 @@ def test_notebooks_in_jupyterlab_offline(lab, browser_page):
         errors = [o for c in saved["cells"] for o in c.get("outputs", []) if o.get("output_type") == "error"]
         assert not errors, f"{info.name}: {errors}"
         assert any(c.get("outputs") for c in saved["cells"]), "JupyterLab saved the outputs in the working file"
+        if number in BROWSER_RUNS:           # the fast-mode checks, which papermill then leaves to this run
+            numbers = json.loads((nbs.DEFAULT_OUT_DIR / f"{info.name}.json").read_text())
+            check_executed(info, nbformat.reads(json.dumps(saved), as_version=4), numbers, nbs.DEFAULT_OUT_DIR)
         page.screenshot(path=str(SHOTS_DIR / f"{info.name}_lab.png"))
         timings[f"{number}_run_all_s"] = round(run_s, 1)
         timings[f"{number}_total_s"] = round(time.perf_counter() - t0, 1)

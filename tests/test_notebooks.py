@@ -646,28 +646,52 @@ def shared_runs(tmp_path_factory):
     return path
 
 
+def check_executed(info, executed, numbers: dict, fig_dir) -> None:
+    """What every executed notebook must show: no error output, an image in each cell that draws a
+    figure, a headline number, and the notebook's own checks of its numbers and figure files."""
+    errors = [o for c in executed.cells if c.cell_type == "code" for o in c.get("outputs", [])
+              if o.get("output_type") == "error"]
+    assert not errors, f"{info.name}: {errors}"
+    # the notebook shows each figure it draws (the Figure itself): a cell that writes or shows one has an image
+    for c in executed.cells:
+        if c.cell_type == "code" and any(k in c.source for k in ("save_figure(", '["plots"]')):
+            assert any("image/png" in o.get("data", {}) for o in c.get("outputs", [])), \
+                f"{info.name}: no figure shown by the cell {c.source.strip().splitlines()[0]!r}"
+    assert numbers.get("headline"), "every notebook reports a headline number"
+    check = CHECKS.get(info.number)          # notebooks added later bring their checks here, or in their own tests
+    if check is not None:
+        check(numbers, fig_dir)
+
+
+BROWSER_RUNS = ("01", "02", "05")
+"""Notebooks that tests/test_browser.py executes in JupyterLab with these same fast-mode defaults and
+checks with :func:`check_executed`; papermill runs them only when that test cannot run in this session
+(03 keeps its plain papermill run, which checks where a papermill run writes)."""
+
+
+@pytest.fixture(scope="session")
+def browser_runs_here(request) -> bool:
+    """True when this session also runs the real-browser notebook test (collected, and not skipped)."""
+    import test_browser
+
+    if not test_browser.AVAILABLE:
+        return False
+    return any(item.nodeid.endswith("test_browser.py::test_notebooks_in_jupyterlab_offline")
+               for item in request.session.items)
+
+
 @pytest.mark.notebooks
 @pytest.mark.parametrize("info", runner.NOTEBOOKS, ids=[n.name for n in runner.NOTEBOOKS])
-def test_notebook_executes_in_fast_mode(info, tmp_path, shared_runs):
+def test_notebook_executes_in_fast_mode(info, tmp_path, shared_runs, browser_runs_here):
+    if info.number in BROWSER_RUNS and browser_runs_here:
+        pytest.skip(f"{info.name} runs in JupyterLab in tests/test_browser.py, with the same checks")
     fig_dir = tmp_path / "figures"
     params = {"runs_dir": str(shared_runs)} if int(info.number) >= 7 else {}
     if info.number == "03":                  # run once, as a plain papermill run (its own checks too)
         run, fig_dir = _plain_papermill_run_of_03(tmp_path)
     else:
         run = runner.run_notebook(info.name, tmp_path, params, figures_dir=fig_dir, fast=True)
-    executed = nbformat.read(run.output_path, as_version=4)
-    errors = [o for c in executed.cells if c.cell_type == "code" for o in c.get("outputs", [])
-              if o.get("output_type") == "error"]
-    assert not errors
-    # the notebook shows each figure it draws (the Figure itself): a cell that writes or shows one has an image
-    for c in executed.cells:
-        if c.cell_type == "code" and any(k in c.source for k in ("save_figure(", '["plots"]')):
-            assert any("image/png" in o.get("data", {}) for o in c.get("outputs", [])), \
-                f"{info.name}: no figure shown by the cell {c.source.strip().splitlines()[0]!r}"
-    assert run.numbers.get("headline"), "every notebook reports a headline number"
-    check = CHECKS.get(info.number)          # notebooks added later bring their checks here, or in their own tests
-    if check is not None:
-        check(run.numbers, fig_dir)
+    check_executed(info, nbformat.read(run.output_path, as_version=4), run.numbers, fig_dir)
 
 
 def _plain_papermill_run_of_03(tmp_path):
