@@ -5,6 +5,7 @@ independently, Gymnasium's ``check_env``, and observations of two routes that sh
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import subprocess
@@ -491,6 +492,10 @@ def test_the_shipped_training_config_loads_and_bad_distribution_keys_name_file_a
     assert gt.GeneralTrainConfig.from_dict(cfg.to_dict()) == cfg            # training.json round-trips
     variant = gt.load_config(gt.REPO_DIR / "configs" / "general_regret.toml")   # the README's cost-aware variant
     assert variant.regret_weight > 0 and variant.distribution == cfg.distribution and variant.seed == cfg.seed
+    constant = gt.load_config(gt.REPO_DIR / "configs" / "general_constant.toml")   # the look-to-the-end variant
+    assert constant.policy.obs.constant_levels                                        # differs in that block only
+    assert dataclasses.replace(constant.policy.obs, constant_levels=False) == cfg.policy.obs
+    assert dataclasses.replace(constant, name=cfg.name, policy=cfg.policy) == cfg
     cases = {"[distribution.wide]\nzone_gaps_km = 0.0\n": "distribution.wide: unknown key",
              "[distribution]\np_wide = 2.0\n": "p_wide",
              "[distribution]\nq = 1\n": "distribution: unknown key",
