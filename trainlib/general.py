@@ -8,7 +8,9 @@ agent sees only what a driver could know at a segment boundary, so one network d
 * the route ahead: the next ``horizon`` segments' lengths, mean and third slopes (thesis Fig. 8)
   and speed limits, and a summary of the rest (its share of the distance, mean slope, climb per km);
 * the preview of each power level (as ``EnvConfig.action_preview`` of the single-route model):
-  exit speed, segment energy, lowest speed, and the time slack that would remain after it.
+  exit speed, segment energy, lowest speed, and the time slack that would remain after it;
+* optionally (:attr:`ObsConfig.constant_levels`), per level the time slack and energy of holding it
+  to the end of the route.
 
 No route index, name or absolute position is in it: two routes that agree from the train's
 position on give the same observation (tested).  The shield of the per-route model is kept: a
