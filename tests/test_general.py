@@ -471,6 +471,35 @@ def test_weight_averaging_is_one_more_candidate_beside_unchanged_rounds(tmp_path
     assert kept == pytest.approx(min(scores), rel=1e-12)
 
 
+@pytest.mark.parametrize("schedule", ["constant", "cosine"])
+def test_fit_steps_at_the_scheduled_learning_rates(monkeypatch, schedule):
+    """lr_schedule: every Adam step of a fit runs at lr (constant) or on SGDR's half cosine
+    lr/2 (1 + cos(pi k / N)) over the fit's N = epochs x ceil(labels / batch) steps, restarting at lr."""
+    import torch
+
+    seen = []
+
+    class Recording(torch.optim.Adam):
+        def step(self, closure=None):
+            seen.append(self.param_groups[0]["lr"])
+            return super().step(closure)
+
+    monkeypatch.setattr(torch.optim, "Adam", Recording)
+    rng = np.random.default_rng(0)
+    X, y = rng.normal(size=(70, 5)).astype(np.float32), rng.integers(3, size=70)
+    net = torch.nn.Linear(5, 3)
+    for _ in range(2):                                        # two rounds: the second restarts at lr
+        seen.clear()
+        gt.fit(net, X, y, epochs=3, batch_size=16, lr=0.01, gen=torch.Generator().manual_seed(0),
+               lr_schedule=schedule)
+        n = 3 * 5                                             # ceil(70 / 16) = 5 minibatches per epoch
+        assert len(seen) == n
+        want = [0.01] * n if schedule == "constant" else [0.005 * (1 + math.cos(math.pi * k / n)) for k in range(n)]
+        np.testing.assert_allclose(seen, want, rtol=1e-12)
+    if schedule == "cosine":
+        assert seen[0] == 0.01 and seen[-1] < 0.01 * 0.02 and np.all(np.diff(seen) < 0)
+
+
 def test_frozen_numpy_policy_decides_like_the_torch_network(tiny_policy):
     import torch
 
@@ -496,12 +525,16 @@ def test_the_shipped_training_config_loads_and_bad_distribution_keys_name_file_a
     assert constant.policy.obs.constant_levels                                        # differs in that block only
     assert dataclasses.replace(constant.policy.obs, constant_levels=False) == cfg.policy.obs
     assert dataclasses.replace(constant, name=cfg.name, policy=cfg.policy) == cfg
+    cosine = gt.load_config(gt.REPO_DIR / "configs" / "general_cosine.toml")      # the warm-restart variant
+    assert cosine.lr_schedule == "cosine" and cfg.lr_schedule == "constant"
+    assert dataclasses.replace(cosine, name=cfg.name, lr_schedule=cfg.lr_schedule) == cfg
     cases = {"[distribution.wide]\nzone_gaps_km = 0.0\n": "distribution.wide: unknown key",
              "[distribution]\np_wide = 2.0\n": "p_wide",
              "[distribution]\nq = 1\n": "distribution: unknown key",
              "[distribution.wide]\nzone_gap_km = -1.0\n": "zone_gap_km",
              "[distribution.wide]\ntrend_slope = 0.5\n": "trend_slope",
-             "regret_weight = -0.1\n": "regret_weight", "average_rounds = 1.5\n": "average_rounds"}
+             "regret_weight = -0.1\n": "regret_weight", "average_rounds = 1.5\n": "average_rounds",
+             "lr_schedule = \"step\"\n": "lr_schedule"}
     for text, message in cases.items():
         path = tmp_path / "bad.toml"
         path.write_text(text)

@@ -13,9 +13,10 @@ the rest of the trip.  The policy learns to imitate it by DAgger (Ross, Gordon a
    ``states_per_trip`` of the states *it* visits the expert replans the rest of the trip, and the
    states along that replanned continuation are labelled with its levels (the learner's own state
    distribution, which is what lets imitation recover from its own mistakes);
-4. after every round the network is fitted to all labels so far (cross-entropy, Adam; with
-   ``regret_weight`` > 0 plus the expected extra cost of the levels it scores, below) and
-   evaluated on a fixed validation set of generated instances (seeds from
+4. after every round the network is fitted to all labels so far (cross-entropy, Adam at a constant
+   rate or, with ``lr_schedule = "cosine"``, one falling to 0 within each fit: SGDR's warm restarts,
+   one per round; with ``regret_weight`` > 0 plus the expected extra cost of the levels it scores,
+   below) and evaluated on a fixed validation set of generated instances (seeds from
    :data:`trainlib.generator.VALIDATION_SEEDS`, never trained on, never the test suite); the
    weights with the lowest mean gap to the validation optima are kept (model selection on
    validation data); with ``average_rounds`` the mean of the last rounds' weights is one more
@@ -89,7 +90,11 @@ class GeneralTrainConfig:
     batch_size: int = 256
     """Minibatch size of the fit."""
     lr: float = 1e-3
-    """Adam learning rate."""
+    """Adam learning rate (the first step's, under ``lr_schedule = "cosine"``)."""
+    lr_schedule: str = "constant"
+    """"constant", or "cosine": in every round's fit the rate falls from ``lr`` to 0 along a half cosine
+    over the fit's steps (SGDR, Loshchilov and Hutter 2017, with a warm restart at each DAgger round),
+    so the weights each round ends with have settled instead of carrying the last minibatches' noise."""
     regret_weight: float = 0.0
     """Weight of the expected-regret term of the fit (module doc, cost-aware labels); 0: cross-entropy only."""
     regret_clip_pct: float = 20.0
@@ -138,11 +143,23 @@ class GeneralTrainConfig:
                 raise ValueError(f"{source}: {name} must be a positive integer, got {v!r}")
         if not (isinstance(cfg.lr, (int, float)) and math.isfinite(cfg.lr) and cfg.lr > 0):
             raise ValueError(f"{source}: lr must be a positive number, got {cfg.lr!r}")
+        if cfg.lr_schedule not in LR_SCHEDULES:
+            raise ValueError(f"{source}: lr_schedule must be one of {list(LR_SCHEDULES)}, got {cfg.lr_schedule!r}")
         for name in ("regret_weight", "regret_clip_pct"):
             v = getattr(cfg, name)
             if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"{source}: {name} must be a number >= 0, got {v!r}")
         return cfg
+
+
+LR_SCHEDULES = ("constant", "cosine")
+"""Values of :attr:`GeneralTrainConfig.lr_schedule`."""
+
+
+def cosine_lr(lr: float, step: int, n_steps: int) -> float:
+    """Learning rate of minibatch ``step`` (0 .. n_steps-1) on a half cosine from ``lr`` down towards 0
+    (SGDR, Loshchilov and Hutter 2017, Eq. (5) with one cycle of ``n_steps``)."""
+    return 0.5 * lr * (1.0 + math.cos(math.pi * step / n_steps))
 
 
 def _from_table(cls, d: dict, where: str, **given):
@@ -341,9 +358,11 @@ def gap_summary(gaps) -> dict:
 # --- training ----------------------------------------------------------------------------------------
 
 def fit(net: nn.Module, X: np.ndarray, y: np.ndarray, epochs: int, batch_size: int, lr: float,
-        gen: torch.Generator, regret_pct: np.ndarray | None = None, regret_weight: float = 0.0) -> float:
+        gen: torch.Generator, regret_pct: np.ndarray | None = None, regret_weight: float = 0.0,
+        lr_schedule: str = "constant") -> float:
     """Fit of the level scores to the expert's levels: cross-entropy, plus ``regret_weight`` times the
-    expected regret ``sum_a softmax(scores)_a regret_pct[a]`` when given (module doc); returns the
+    expected regret ``sum_a softmax(scores)_a regret_pct[a]`` when given (module doc), at the rate
+    ``lr`` or, with ``lr_schedule = "cosine"``, :func:`cosine_lr` over the fit's steps; returns the
     last epoch's mean loss."""
     net.train()
     opt = torch.optim.Adam(net.parameters(), lr=lr)
@@ -351,11 +370,16 @@ def fit(net: nn.Module, X: np.ndarray, y: np.ndarray, epochs: int, batch_size: i
     Rt = torch.as_tensor(regret_pct) if regret_pct is not None and regret_weight > 0 else None
     loss_fn = nn.CrossEntropyLoss()
     last = math.nan
+    n_steps, step = epochs * -(-Xt.shape[0] // batch_size), 0
     for _ in range(epochs):
         perm = torch.randperm(Xt.shape[0], generator=gen)
         tot, cnt = 0.0, 0
         for s in range(0, perm.numel(), batch_size):
             idx = perm[s:s + batch_size]
+            if lr_schedule == "cosine":
+                for group in opt.param_groups:
+                    group["lr"] = cosine_lr(lr, step, n_steps)
+                step += 1
             scores = net(Xt[idx])
             loss = loss_fn(scores, yt[idx])
             if Rt is not None:
@@ -416,7 +440,7 @@ def train_general(cfg: GeneralTrainConfig, out_dir=None, progress: bool = True) 
                 R = np.concatenate([R, res["regret_pct"]])
                 env_steps += res["env_steps"]
                 expert_calls += res["expert_calls"]
-            loss = fit(policy.net, X, y, cfg.epochs, cfg.batch_size, cfg.lr, gen, R, cfg.regret_weight)
+            loss = fit(policy.net, X, y, cfg.epochs, cfg.batch_size, cfg.lr, gen, R, cfg.regret_weight, cfg.lr_schedule)
             g = gaps_pct(policy, val_courses, val_opt)
             val = gap_summary(g)
             mean_gap = val["mean_gap_pct"]
