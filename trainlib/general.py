@@ -381,23 +381,58 @@ class PolicyConfig:
     """Observation contents."""
     params: TrainParams = field(default_factory=TrainParams)
     """Train parameters the policy drives (power levels)."""
+    members: int = 1
+    """Networks of the policy: 1, or an ensemble of that many independently initialised networks
+    fitted to the same labels and deciding together (:class:`EnsembleNet`)."""
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.members, int) and not isinstance(self.members, bool) and self.members >= 1):
+            raise ValueError(f"members must be a positive integer, got {self.members!r}")
 
     def to_dict(self) -> dict:
-        return {"hidden": self.hidden, "obs": self.obs.to_dict(), "params": self.params.to_dict()}
+        d = {"hidden": self.hidden, "obs": self.obs.to_dict(), "params": self.params.to_dict()}
+        return d if self.members == 1 else {**d, "members": self.members}    # one network: as before
 
     @classmethod
     def from_dict(cls, d: dict) -> "PolicyConfig":
-        return cls(hidden=int(d["hidden"]), obs=ObsConfig(**d["obs"]), params=TrainParams.from_dict(d["params"]))
+        return cls(hidden=int(d["hidden"]), obs=ObsConfig(**d["obs"]), params=TrainParams.from_dict(d["params"]),
+                   members=d.get("members", 1))
+
+
+class EnsembleNet(torch.nn.Module):
+    """Networks that score the same observation and decide together (deep ensembles, Lakshminarayanan,
+    Pritzel and Blundell 2017): the output is the log of the mean of the members' softmax, so its
+    largest entry is the level of highest mean probability.  Its ``state_dict`` holds the members' as
+    ``members.K.*``."""
+
+    dueling = False
+
+    def __init__(self, n_obs: int, n_actions: int, hidden: int, n_members: int):
+        super().__init__()
+        self.members = torch.nn.ModuleList(QNetwork(n_obs, n_actions, hidden) for _ in range(n_members))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        logp = torch.stack([torch.log_softmax(m(x), dim=1) for m in self.members])
+        return torch.logsumexp(logp, dim=0) - math.log(len(self.members))
 
 
 class Policy:
-    """A network that scores the power levels from the route-general observation, plus its config."""
+    """A network (or an :class:`EnsembleNet`) that scores the power levels from the route-general
+    observation, plus its config."""
 
-    def __init__(self, config: PolicyConfig, net: QNetwork | None = None):
+    def __init__(self, config: PolicyConfig, net: torch.nn.Module | None = None):
         self.config = config
-        n_obs = obs_dim(config.params.n_levels, config.obs)
-        self.net = net or QNetwork(n_obs, config.params.n_levels, config.hidden)
+        n_obs, n_levels = obs_dim(config.params.n_levels, config.obs), config.params.n_levels
+        if net is None:
+            net = (QNetwork(n_obs, n_levels, config.hidden) if config.members == 1
+                   else EnsembleNet(n_obs, n_levels, config.hidden, config.members))
+        self.net = net
         self.net.eval()
+
+    @property
+    def networks(self) -> list[torch.nn.Module]:
+        """The networks a fit trains one by one: the members of an ensemble, else the network itself."""
+        return list(self.net.members) if isinstance(self.net, EnsembleNet) else [self.net]
 
     def act(self, obs: np.ndarray) -> int:
         with torch.no_grad():
@@ -417,22 +452,36 @@ class FrozenPolicy:
 
     A torch call costs far more than the ~90 000 multiply-adds of one decision; this fast path is
     checked against the torch network (tests).  The weights are a snapshot: retrain, then freeze anew.
+    An ensemble is frozen member by member, and its scores are, as :class:`EnsembleNet`'s, the log
+    of the members' mean softmax.
     """
 
     def __init__(self, policy: Policy):
-        if policy.net.dueling:
-            raise ValueError("FrozenPolicy: dueling heads are not supported")
-        sd = {k: v.detach().numpy().astype(np.float32) for k, v in policy.net.state_dict().items()}
-        self.layers = [(sd["net.0.weight"].T.copy(), sd["net.0.bias"]), (sd["net.3.weight"].T.copy(), sd["net.3.bias"]),
-                       (sd["net.5.weight"].T.copy(), sd["net.5.bias"])]
+        self.members = []
+        for net in policy.networks:
+            if net.dueling:
+                raise ValueError("FrozenPolicy: dueling heads are not supported")
+            sd = {k: v.detach().numpy().astype(np.float32) for k, v in net.state_dict().items()}
+            self.members.append([(sd[f"net.{j}.weight"].T.copy(), sd[f"net.{j}.bias"]) for j in (0, 3, 5)])
+        self.layers = self.members[0]
         self.config = policy.config
 
-    def scores(self, obs: np.ndarray) -> np.ndarray:
-        h = np.asarray(obs, np.float32)
-        (w0, b0), (w1, b1), (w2, b2) = self.layers
+    @staticmethod
+    def _logits(layers, h: np.ndarray) -> np.ndarray:
+        (w0, b0), (w1, b1), (w2, b2) = layers
         h = np.maximum(h @ w0 + b0, 0.0)
         h = np.maximum(h @ w1 + b1, 0.0)
         return h @ w2 + b2
+
+    def scores(self, obs: np.ndarray) -> np.ndarray:
+        h = np.asarray(obs, np.float32)
+        if len(self.members) == 1:
+            return self._logits(self.layers, h)
+        s = np.stack([self._logits(layers, h) for layers in self.members]).astype(np.float64)
+        logp = s - s.max(axis=-1, keepdims=True)
+        logp -= np.log(np.exp(logp).sum(axis=-1, keepdims=True))          # log softmax per member
+        top = logp.max(axis=0)
+        return top + np.log(np.exp(logp - top).mean(axis=0))              # log of the mean softmax
 
     def act(self, obs: np.ndarray) -> int:
         return int(np.argmax(self.scores(obs)))

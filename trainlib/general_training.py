@@ -16,7 +16,9 @@ the rest of the trip.  The policy learns to imitate it by DAgger (Ross, Gordon a
 4. after every round the network is fitted to all labels so far (cross-entropy, Adam at a constant
    rate or, with ``lr_schedule = "cosine"``, one falling to 0 within each fit: SGDR's warm restarts,
    one per round; with ``regret_weight`` > 0 plus the expected extra cost of the levels it scores,
-   below) and evaluated on a fixed validation set of generated instances (seeds from
+   below; an ensemble, ``policy.members`` > 1, has each member fitted in turn to the same labels
+   with its own minibatch order, and drives the DAgger trips together) and evaluated on a fixed
+   validation set of generated instances (seeds from
    :data:`trainlib.generator.VALIDATION_SEEDS`, never trained on, never the test suite); the
    weights with the lowest mean gap to the validation optima are kept (model selection on
    validation data); with ``average_rounds`` the mean of the last rounds' weights is one more
@@ -126,7 +128,11 @@ class GeneralTrainConfig:
         pol = d.pop("policy", {})
         obs = ObsConfig(**pol.pop("obs", {})) if isinstance(pol, dict) else ObsConfig()
         params = TrainParams.from_dict(pol.pop("params")) if isinstance(pol, dict) and "params" in pol else TrainParams()
-        policy = PolicyConfig(hidden=int(pol.get("hidden", 256)), obs=obs, params=params)
+        try:
+            policy = PolicyConfig(hidden=int(pol.get("hidden", 256)), obs=obs, params=params,
+                                  members=pol.get("members", 1))
+        except ValueError as exc:
+            raise ValueError(f"{source}: policy: {exc}") from None
         dist = d.pop("distribution", None)
         if isinstance(dist, dict):
             dist = dict(dist)
@@ -440,7 +446,8 @@ def train_general(cfg: GeneralTrainConfig, out_dir=None, progress: bool = True) 
                 R = np.concatenate([R, res["regret_pct"]])
                 env_steps += res["env_steps"]
                 expert_calls += res["expert_calls"]
-            loss = fit(policy.net, X, y, cfg.epochs, cfg.batch_size, cfg.lr, gen, R, cfg.regret_weight, cfg.lr_schedule)
+            loss = float(np.mean([fit(net, X, y, cfg.epochs, cfg.batch_size, cfg.lr, gen, R, cfg.regret_weight,
+                                      cfg.lr_schedule) for net in policy.networks]))      # members one by one
             g = gaps_pct(policy, val_courses, val_opt)
             val = gap_summary(g)
             mean_gap = val["mean_gap_pct"]
