@@ -528,13 +528,16 @@ def test_the_shipped_training_config_loads_and_bad_distribution_keys_name_file_a
     cosine = gt.load_config(gt.REPO_DIR / "configs" / "general_cosine.toml")      # the warm-restart variant
     assert cosine.lr_schedule == "cosine" and cfg.lr_schedule == "constant"
     assert dataclasses.replace(cosine, name=cfg.name, lr_schedule=cfg.lr_schedule) == cfg
+    ensemble = gt.load_config(gt.REPO_DIR / "configs" / "general_ensemble.toml")  # 4 networks, cosine rate
+    assert ensemble.policy.members == 4 and ensemble.policy.hidden == 160
+    assert dataclasses.replace(ensemble, name=cosine.name, policy=cfg.policy) == cosine
     cases = {"[distribution.wide]\nzone_gaps_km = 0.0\n": "distribution.wide: unknown key",
              "[distribution]\np_wide = 2.0\n": "p_wide",
              "[distribution]\nq = 1\n": "distribution: unknown key",
              "[distribution.wide]\nzone_gap_km = -1.0\n": "zone_gap_km",
              "[distribution.wide]\ntrend_slope = 0.5\n": "trend_slope",
              "regret_weight = -0.1\n": "regret_weight", "average_rounds = 1.5\n": "average_rounds",
-             "lr_schedule = \"step\"\n": "lr_schedule"}
+             "lr_schedule = \"step\"\n": "lr_schedule", "[policy]\nmembers = 0\n": "members"}
     for text, message in cases.items():
         path = tmp_path / "bad.toml"
         path.write_text(text)
@@ -592,3 +595,50 @@ def test_ensemble_votes_by_mean_softmax_not_by_summed_scores():
     odd.config = other
     with pytest.raises(ValueError, match="different observations"):
         validation.Ensemble([Member([0.5, 0.5, 0.0]), odd])
+
+
+def test_ensemble_net_decides_by_the_mean_of_its_members_softmax():
+    """PolicyConfig.members > 1: the network's scores are the log of the members' mean softmax, each
+    member computed alone here; the numpy fast path gives the same; one network keeps the old config."""
+    import torch
+
+    cfg = general.PolicyConfig(hidden=16, members=3)
+    torch.manual_seed(0)
+    pol = general.Policy(cfg)
+    assert isinstance(pol.net, general.EnsembleNet) and len(pol.networks) == 3
+    X = torch.as_tensor(np.random.default_rng(1).normal(0, 3, (400, general.obs_dim(9, cfg.obs))).astype(np.float32))
+    with torch.no_grad():
+        mean_p = sum(torch.softmax(m(X), dim=1) for m in pol.networks).numpy() / 3
+        out = pol.net(X).numpy()
+    np.testing.assert_allclose(np.exp(out), mean_p, rtol=1e-5, atol=1e-7)
+    assert list(pol.act_batch(X.numpy())) == list(mean_p.argmax(axis=1))
+    fast = pol.frozen()
+    np.testing.assert_allclose(np.stack([fast.scores(x) for x in X.numpy()]), out, rtol=1e-4, atol=1e-5)
+    assert sorted(general.Policy(general.PolicyConfig(hidden=16)).net.state_dict()) == sorted(
+        k.split(".", 2)[2] for k in pol.net.state_dict() if k.startswith("members.0."))
+    assert "members" not in general.PolicyConfig().to_dict() and cfg.to_dict()["members"] == 3
+    assert general.PolicyConfig.from_dict(cfg.to_dict()) == cfg
+    with pytest.raises(ValueError, match="members"):
+        general.PolicyConfig(members=0)
+
+
+def test_tiny_ensemble_training_fits_every_member_and_drives_after_loading(tmp_path):
+    import torch
+
+    cfg = gt.GeneralTrainConfig(name="tiny", rounds=1, first_instances=3, instances_per_round=2,
+                                validation_instances=2, epochs=3, workers=1,
+                                policy=general.PolicyConfig(hidden=16, members=2),
+                                distribution=generator.InstanceDistribution(
+                                    generator=generator.GeneratorConfig(length_km=(20.0, 40.0))))
+    gt.train_general(cfg, tmp_path / "ens", progress=False)
+    pol = gt.load_policy(tmp_path / "ens")
+    assert isinstance(pol.net, general.EnsembleNet) and pol.config.members == 2
+    torch.manual_seed(cfg.seed)                                  # the training's initial weights
+    init = general.Policy(cfg.policy).net.state_dict()
+    sd = pol.net.state_dict()
+    for k in (0, 1):                                             # every member was fitted
+        assert not torch.equal(sd[f"members.{k}.net.0.weight"], init[f"members.{k}.net.0.weight"])
+    assert not torch.equal(sd["members.0.net.0.weight"], sd["members.1.net.0.weight"])
+    course = general.Course.from_instance(gt.validation_instance(cfg, 0), P)
+    a, b = general.drive(pol, course), general.drive(pol.frozen(), course)
+    assert a["on_time"] and list(a["levels"]) == list(b["levels"])
