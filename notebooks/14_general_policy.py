@@ -84,9 +84,9 @@ pd.DataFrame(ref_stats).round(4)
 
 # %% [markdown]
 # ## The policy
-# Full mode loads the shipped policy (`models/general`, trained by
-# `python -m trainlib train-general configs/general.toml --out models/general`); fast mode trains
-# a tiny one here on a few short routes, so that the notebook runs in seconds.
+# Full mode loads the shipped policy (`models/general`, an ensemble of 4 networks trained by
+# `python -m trainlib train-general configs/general_ensemble.toml --out models/general`); fast mode
+# trains a tiny one here on a few short routes, so that the notebook runs in seconds.
 
 # %%
 if policy_dir is None and fast:
