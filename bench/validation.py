@@ -25,7 +25,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from trainlib import general_training as gt  # noqa: E402
-from trainlib.general import Course  # noqa: E402
+from trainlib.general import Course, log_mean_softmax  # noqa: E402
 
 
 class Ensemble:
@@ -40,12 +40,7 @@ class Ensemble:
         self.config = policies[0].config
 
     def act(self, obs) -> int:
-        probs = 0.0
-        for member in self.members:
-            s = np.asarray(member.scores(obs), float)
-            e = np.exp(s - s.max())
-            probs = probs + e / e.sum()
-        return int(np.argmax(probs))
+        return int(np.argmax(log_mean_softmax(np.stack([member.scores(obs) for member in self.members]))))
 
 
 def main(argv=None) -> int:

@@ -447,6 +447,17 @@ class Policy:
         return FrozenPolicy(self)
 
 
+def log_mean_softmax(scores: np.ndarray) -> np.ndarray:
+    """Log of the mean over the first axis of the softmax over the last, of stacked members' scores
+    (M, ..., L): how an ensemble decides (:class:`EnsembleNet`; its argmax is the level of highest
+    mean probability)."""
+    s = np.asarray(scores, np.float64)
+    logp = s - s.max(axis=-1, keepdims=True)
+    logp -= np.log(np.exp(logp).sum(axis=-1, keepdims=True))          # log softmax per member
+    top = logp.max(axis=0)
+    return top + np.log(np.exp(logp - top).mean(axis=0))
+
+
 class FrozenPolicy:
     """The same network evaluated with numpy (three matrix products), for one decision at a time.
 
@@ -463,8 +474,12 @@ class FrozenPolicy:
                 raise ValueError("FrozenPolicy: dueling heads are not supported")
             sd = {k: v.detach().numpy().astype(np.float32) for k, v in net.state_dict().items()}
             self.members.append([(sd[f"net.{j}.weight"].T.copy(), sd[f"net.{j}.bias"]) for j in (0, 3, 5)])
-        self.layers = self.members[0]
         self.config = policy.config
+
+    @property
+    def layers(self) -> list:
+        """The first (for one network: the only) member's (weight, bias) pairs."""
+        return self.members[0]
 
     @staticmethod
     def _logits(layers, h: np.ndarray) -> np.ndarray:
@@ -477,11 +492,7 @@ class FrozenPolicy:
         h = np.asarray(obs, np.float32)
         if len(self.members) == 1:
             return self._logits(self.layers, h)
-        s = np.stack([self._logits(layers, h) for layers in self.members]).astype(np.float64)
-        logp = s - s.max(axis=-1, keepdims=True)
-        logp -= np.log(np.exp(logp).sum(axis=-1, keepdims=True))          # log softmax per member
-        top = logp.max(axis=0)
-        return top + np.log(np.exp(logp - top).mean(axis=0))              # log of the mean softmax
+        return log_mean_softmax(np.stack([self._logits(layers, h) for layers in self.members]))
 
     def act(self, obs: np.ndarray) -> int:
         return int(np.argmax(self.scores(obs)))
