@@ -137,10 +137,13 @@ class GeneralTrainConfig:
         if isinstance(dist, dict):
             dist = dict(dist)
             gen = _from_table(generator.GeneratorConfig, dist.pop("generator", {}), f"{source}: distribution.generator")
-            wide = dist.pop("wide", None)
-            if wide is not None:
-                wide = _from_table(generator.GeneratorConfig, wide, f"{source}: distribution.wide")
-            dist = _from_table(generator.InstanceDistribution, dist, f"{source}: distribution", generator=gen, wide=wide)
+            families = {}
+            for name in ("wide", "hilly"):
+                table = dist.pop(name, None)
+                families[name] = None if table is None else _from_table(generator.GeneratorConfig, table,
+                                                                        f"{source}: distribution.{name}")
+            dist = _from_table(generator.InstanceDistribution, dist, f"{source}: distribution", generator=gen,
+                               **families)
         cfg = cls(**d, policy=policy, **({"distribution": dist} if dist is not None else {}))
         for name in ("rounds", "first_instances", "instances_per_round", "states_per_trip", "epochs",
                      "batch_size", "validation_instances", "workers", "average_rounds"):

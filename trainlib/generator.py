@@ -14,7 +14,8 @@ These are the defaults (and the ranges of the benchmark's generated test routes)
 :class:`GeneratorConfig` can widen them: a line limit drawn per route (``line_limits_kmh``), zones
 that touch each other (``zone_gap_km = 0``), a grade trend over the whole line (``trend_slope``),
 steeper and shorter routes.  configs/general.toml
-trains on a mixture (:class:`InstanceDistribution` ``wide`` / ``p_wide``).
+trains on a mixture (:class:`InstanceDistribution` ``wide`` / ``p_wide``); configs/general_hilly.toml
+adds a third family (``hilly`` / ``p_hilly``).
 
 An :class:`Instance` is (route, train mass, time target).  The time target is a *slack* over the
 fastest possible trip (full power throughout from the standing start):
@@ -237,10 +238,19 @@ class InstanceDistribution:
     """A second set of route ranges (e.g. faster lines, steeper and shorter routes), or None."""
     p_wide: float = 0.0
     """Share of the routes drawn from ``wide`` (0: every route from ``generator``)."""
+    hilly: GeneratorConfig | None = None
+    """A third set of route ranges (e.g. short hilly lines whose grade and limit change every few hundred
+    metres), or None."""
+    p_hilly: float = 0.0
+    """Share of the routes drawn from ``hilly`` (0: none, and the draws are those without it); the
+    routes left after ``p_wide`` and ``p_hilly`` come from ``generator``."""
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.p_wide <= 1.0 or (self.p_wide > 0 and self.wide is None):
             raise ValueError(f"InstanceDistribution.p_wide must lie in [0, 1] and needs ``wide``, got {self.p_wide!r}")
+        if not 0.0 <= self.p_hilly <= 1.0 - self.p_wide or (self.p_hilly > 0 and self.hilly is None):
+            raise ValueError(f"InstanceDistribution.p_hilly must lie in [0, 1 - p_wide] and needs ``hilly``, "
+                             f"got {self.p_hilly!r}")
 
 
 def draw_instance(rng: np.random.Generator, seeds: range, dist: InstanceDistribution | None = None,
@@ -249,8 +259,9 @@ def draw_instance(rng: np.random.Generator, seeds: range, dist: InstanceDistribu
     dist = dist or InstanceDistribution()
     seed = int(rng.integers(seeds.start, seeds.stop))
     gen = dist.generator
-    if dist.p_wide > 0 and rng.random() < dist.p_wide:
-        gen = dist.wide
+    if dist.p_wide > 0 or dist.p_hilly > 0:           # one uniform draw picks the family
+        u = rng.random()
+        gen = dist.wide if u < dist.p_wide else dist.hilly if u < dist.p_wide + dist.p_hilly else gen
     route = generate_route(seed, gen)
     return make_instance(route, float(rng.uniform(*dist.slack)), float(rng.uniform(*dist.mass_factor)), params)
 
