@@ -536,8 +536,15 @@ def test_the_shipped_training_config_loads_and_bad_distribution_keys_name_file_a
     ensemble = gt.load_config(gt.REPO_DIR / "configs" / "general_ensemble.toml")  # 4 networks, cosine rate
     assert ensemble.policy.members == 4 and ensemble.policy.hidden == 160
     assert dataclasses.replace(ensemble, name=cosine.name, policy=cfg.policy) == cosine
+    hilly = gt.load_config(gt.REPO_DIR / "configs" / "general_hilly.toml")        # + short hilly lines
+    assert hilly.distribution.p_hilly == 0.3 and hilly.distribution.hilly.max_slope == 0.04
+    assert hilly.distribution.wide == cfg.distribution.wide and hilly.distribution.generator == cfg.distribution.generator
+    assert dataclasses.replace(hilly, name=ensemble.name, distribution=ensemble.distribution) == ensemble
+    assert gt.GeneralTrainConfig.from_dict(hilly.to_dict()) == hilly
     cases = {"[distribution.wide]\nzone_gaps_km = 0.0\n": "distribution.wide: unknown key",
              "[distribution]\np_wide = 2.0\n": "p_wide",
+             "[distribution.hilly]\nmax_slopes = 0.04\n": "distribution.hilly: unknown key",
+             "[distribution]\np_hilly = 0.3\n": "p_hilly",
              "[distribution]\nq = 1\n": "distribution: unknown key",
              "[distribution.wide]\nzone_gap_km = -1.0\n": "zone_gap_km",
              "[distribution.wide]\ntrend_slope = 0.5\n": "trend_slope",

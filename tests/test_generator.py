@@ -158,6 +158,42 @@ def test_a_mixture_draws_its_share_of_routes_from_the_wide_ranges():
         generator.InstanceDistribution(wide=WIDE, p_wide=1.5)
     with pytest.raises(ValueError, match="zone_gap_km"):
         generator.GeneratorConfig(zone_gap_km=-1.0)
+
+
+HILLY = generator.GeneratorConfig(length_km=(8.0, 40.0), stretch_km=(0.3, 3.0), p_level=0.15, max_slope=0.04,
+                                  smooth_sigma_m=200.0, zones=(0, 20), zone_km=(0.1, 3.0), zone_gap_km=0.0,
+                                  line_limits_kmh=(100.0, 120.0, 140.0),
+                                  zone_limits_kmh=(40.0, 50.0, 60.0, 70.0, 80.0, 90.0, 100.0, 110.0, 120.0))
+
+
+def test_a_third_family_draws_its_share_and_leaves_the_two_family_draws_alone():
+    """configs/general_hilly.toml's mixture: one uniform draw picks defaults / wide / hilly in their
+    shares; with p_hilly = 0 every draw is that of the two-family mixture (older configs' training and
+    validation instances are unchanged)."""
+    three = generator.InstanceDistribution(wide=WIDE, p_wide=0.35, hilly=HILLY, p_hilly=0.3)
+    rng = np.random.default_rng(6)
+    fams = [generator.draw_instance(rng, generator.TRAIN_SEEDS, three).route.raw.meta["generator"]["max_slope"]
+            for _ in range(200)]
+    shares = {m: fams.count(m) / len(fams) for m in (0.017, 0.035, 0.04)}
+    assert set(fams) == set(shares) and all(abs(shares[m] - p) < 0.1 for m, p in
+                                              zip((0.017, 0.035, 0.04), (0.35, 0.35, 0.3))), shares
+    hilly_routes = [generator.draw_instance(np.random.default_rng(k), generator.TRAIN_SEEDS,
+                                            generator.InstanceDistribution(hilly=HILLY, p_hilly=1.0)).route
+                    for k in range(12)]
+    for r in hilly_routes:                                   # the family's documented ranges
+        assert 8000 - 50 <= r.length_m <= 40000 + 50 and np.abs(r.slope).max() <= 0.04 + 1e-12
+        assert r.default_limit_kmh in HILLY.line_limits_kmh and len(r.zones) <= 20
+    two = generator.InstanceDistribution(wide=WIDE, p_wide=0.5)
+    for k in range(8):
+        a = generator.draw_instance(np.random.default_rng(k), generator.TRAIN_SEEDS, two)
+        b = generator.draw_instance(np.random.default_rng(k), generator.TRAIN_SEEDS,
+                                    generator.InstanceDistribution(wide=WIDE, p_wide=0.5, hilly=HILLY, p_hilly=0.0))
+        assert (a.route.name, a.t_max_s, a.mass_kg) == (b.route.name, b.t_max_s, b.mass_kg)
+        assert a.route.raw.meta["generator"] == b.route.raw.meta["generator"]
+    with pytest.raises(ValueError, match="p_hilly"):
+        generator.InstanceDistribution(p_hilly=0.3)
+    with pytest.raises(ValueError, match="p_hilly"):
+        generator.InstanceDistribution(wide=WIDE, p_wide=0.8, hilly=HILLY, p_hilly=0.3)
     with pytest.raises(ValueError, match="line_limits_kmh"):
         generator.GeneratorConfig(line_limits_kmh=(40.0,))
 
