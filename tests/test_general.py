@@ -541,6 +541,12 @@ def test_the_shipped_training_config_loads_and_bad_distribution_keys_name_file_a
     assert hilly.distribution.wide == cfg.distribution.wide and hilly.distribution.generator == cfg.distribution.generator
     assert dataclasses.replace(hilly, name=ensemble.name, distribution=ensemble.distribution) == ensemble
     assert gt.GeneralTrainConfig.from_dict(hilly.to_dict()) == hilly
+    more = gt.load_config(gt.REPO_DIR / "configs" / "general_hilly_more.toml")    # hilly lines on top
+    assert (more.first_instances, more.instances_per_round) == (600, 300)
+    assert (1 - more.distribution.p_hilly) * (more.first_instances + more.rounds * more.instances_per_round) == \
+        ensemble.first_instances + ensemble.rounds * ensemble.instances_per_round    # as many default + wide
+    assert dataclasses.replace(more, name=hilly.name, first_instances=480, instances_per_round=240, distribution=dataclasses
+                               .replace(more.distribution, p_wide=0.35, p_hilly=0.3)) == hilly
     cases = {"[distribution.wide]\nzone_gaps_km = 0.0\n": "distribution.wide: unknown key",
              "[distribution]\np_wide = 2.0\n": "p_wide",
              "[distribution.hilly]\nmax_slopes = 0.04\n": "distribution.hilly: unknown key",
