@@ -541,6 +541,10 @@ def test_the_shipped_training_config_loads_and_bad_distribution_keys_name_file_a
     assert hilly.distribution.wide == cfg.distribution.wide and hilly.distribution.generator == cfg.distribution.generator
     assert dataclasses.replace(hilly, name=ensemble.name, distribution=ensemble.distribution) == ensemble
     assert gt.GeneralTrainConfig.from_dict(hilly.to_dict()) == hilly
+    lines = gt.load_config(gt.REPO_DIR / "configs" / "general_hilly_lines.toml")  # the hilly family alone
+    assert dataclasses.replace(lines, name=hilly.name, validation_instances=60, distribution=dataclasses
+                               .replace(lines.distribution, p_wide=0.35, p_hilly=0.3)) == hilly
+    assert {gt.validation_instance(lines, k).route.raw.meta["generator"]["max_slope"] for k in range(10)} == {0.04}
     more = gt.load_config(gt.REPO_DIR / "configs" / "general_hilly_more.toml")    # hilly lines on top
     assert (more.first_instances, more.instances_per_round) == (600, 300)
     assert (1 - more.distribution.p_hilly) * (more.first_instances + more.rounds * more.instances_per_round) == \
