@@ -664,3 +664,36 @@ def test_tiny_ensemble_training_fits_every_member_and_drives_after_loading(tmp_p
     course = general.Course.from_instance(gt.validation_instance(cfg, 0), P)
     a, b = general.drive(pol, course), general.drive(pol.frozen(), course)
     assert a["on_time"] and list(a["levels"]) == list(b["levels"])
+
+
+def test_rollout_bench_never_costs_more_than_the_policy_and_ends_with_the_cheapest_on_time_level(good_policy, capsys):
+    """bench/rollout.py's fortified one-step rollout: the policy's own continuation is always a
+    candidate, so every trip is on time and no dearer than the policy's (the cost-improvement property
+    of rollout) and no cheaper than the exact optimum; on a one-segment course it is brute force over
+    the levels, checked here with the plain trip simulation."""
+    sys.path.insert(0, str(gt.REPO_DIR / "bench"))
+    import rollout
+
+    pol = gt.load_policy(good_policy).frozen()
+    params = pol.config.params
+    for seed in (2_000_003, 2_000_011):
+        inst = generator.make_instance(generator.generate_route(seed, generator.GeneratorConfig(length_km=(20.0, 30.0))),
+                                       0.3, 1.0, params)
+        course, opt = gt.solve_instance(inst, params)
+        alone, ro = general.drive(pol, course), rollout.rollout_drive(pol, course)
+        assert ro["on_time"] and ro["energy_kwh"] <= alone["energy_kwh"] + 1e-9
+        assert ro["energy_kwh"] >= opt.energy_kwh * (1 - 1e-3)
+        trip = simulate_trip(inst.route, course.levels_w[ro["levels"]], params, t_max_s=inst.t_max_s,
+                             boundaries_m=course.boundaries_m, mass_kg=inst.mass_kg)
+        assert trip.energy_kwh == pytest.approx(ro["energy_kwh"], rel=1e-9)
+    route = generator.generate_route(2_000_005, generator.GeneratorConfig(length_km=(3.0, 3.0)))
+    one = general.Course(route, 1.3 * generator.full_power_time_s(route, params), params.mass_kg, params,
+                         boundaries_m=[0.0, route.length_m])
+    trips = [simulate_trip(route, w, params, t_max_s=one.t_max_s) for w in one.levels_w]
+    cheapest = min((t.energy_kwh, k) for k, t in enumerate(trips) if t.arrival_s <= one.t_max_s)
+    ro = rollout.rollout_drive(pol, one)
+    assert list(ro["levels"]) == [cheapest[1]] and ro["energy_kwh"] == pytest.approx(cheapest[0], rel=1e-9)
+    assert rollout.main(["--policy", str(good_policy), "--workers", "1", "--generated", "1", "--groups", "generated"]) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert out["n_instances"] == 1 and out["rollout_on_time_share"] == 1.0
+    assert out["rollout"]["max_gap_pct"] <= out["policy"]["max_gap_pct"] + 1e-9

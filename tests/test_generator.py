@@ -227,3 +227,15 @@ def test_a_grade_trend_makes_lines_that_descend_or_climb_throughout():
         generator.GeneratorConfig(trend_slope=0.05)
     with pytest.raises(ValueError, match="trend_slope"):
         generator.GeneratorConfig(trend_slope=-0.01)
+
+
+@pytest.mark.parametrize("length_km", [0.5, 3.0, 3.25, 5.0])
+def test_routes_shorter_than_the_smoothing_kernel_build_and_keep_a_constant_slope(length_km):
+    """The 400 m Gaussian spans 4 sigma either side (3.25 km): shorter routes once came out with more
+    heights than grid points.  Now every length builds, and a constant slope stays exactly constant
+    (the kernel is renormalised at the ends)."""
+    r = generator.generate_route(7, generator.GeneratorConfig(length_km=(length_km, length_km)))
+    assert r.length_m == pytest.approx(1000.0 * length_km) and r.elevation_m.size == r.raw.distance_m.size
+    assert np.abs(r.slope).max() <= 0.017 + 1e-12
+    flat = generator._gaussian_smooth(np.full(int(length_km * 20), 0.012), 8.0)
+    np.testing.assert_allclose(flat, 0.012, rtol=1e-12)

@@ -112,8 +112,9 @@ def _gaussian_smooth(values: np.ndarray, sigma_samples: float) -> np.ndarray:
         return values.copy()
     half = int(math.ceil(4 * sigma_samples))
     k = np.exp(-0.5 * (np.arange(-half, half + 1) / sigma_samples) ** 2)
-    num = np.convolve(values, k, mode="same")
-    den = np.convolve(np.ones_like(values), k, mode="same")
+    n = values.size                    # the centred part of the full convolution ("same" when the kernel is
+    num = np.convolve(values, k, mode="full")[half:half + n]          # shorter; correct on short routes too)
+    den = np.convolve(np.ones_like(values), k, mode="full")[half:half + n]
     return num / den
 
 
