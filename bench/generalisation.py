@@ -42,6 +42,18 @@ def per_route_model(run_dir: Path) -> dict | None:
     return {"run": str(run_dir), "energy_kwh": ev["energy_kwh"], "arrival_s": ev["arrival_s"]}
 
 
+def run_suite(fn, tasks, workers: int) -> list:
+    """``fn`` over the suite's tasks in ``workers`` processes (spawned), with a progress bar."""
+    from tqdm.auto import tqdm
+
+    if workers <= 1:
+        return [fn(t) for t in tqdm(tasks, desc="suite")]
+    import multiprocessing as mp
+
+    with mp.get_context("spawn").Pool(workers) as pool:
+        return list(tqdm(pool.imap(fn, tasks), total=len(tasks), desc="suite"))
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--policy", default=None, help="policy folder (default: models/general)")
@@ -50,18 +62,10 @@ def main(argv=None) -> int:
     ap.add_argument("--per-route-run", default=str(REPO / "runs" / "final_shielded"))
     ap.add_argument("--csv", default=None, help="write the per-instance table here")
     args = ap.parse_args(argv)
-    from tqdm.auto import tqdm
-
     t_all = time.perf_counter()
     load_policy(args.policy)                     # refuse a damaged policy before the suite starts
     tasks = [(g, spec, args.policy) for g, spec in benchmark_suite(args.generated)]
-    if args.workers > 1:
-        import multiprocessing as mp
-
-        with mp.get_context("spawn").Pool(args.workers) as pool:
-            rows = list(tqdm(pool.imap(evaluate_instance, tasks), total=len(tasks), desc="suite"))
-    else:
-        rows = [evaluate_instance(t) for t in tqdm(tasks, desc="suite")]
+    rows = run_suite(evaluate_instance, tasks, args.workers)
     import pandas as pd
 
     df = pd.DataFrame(rows)

@@ -30,6 +30,9 @@ from trainlib import optimal  # noqa: E402
 from trainlib.general import Course, DriveState, drive, observe  # noqa: E402
 from trainlib.general_training import benchmark_suite, build_instance, load_policy  # noqa: E402
 
+sys.path.insert(0, str(REPO / "bench"))
+from generalisation import run_suite  # noqa: E402
+
 
 def rollout_drive(policy, course: Course) -> dict:
     """The fortified one-step rollout of ``policy`` (module doc) from the standing start: energy (kWh),
@@ -90,7 +93,6 @@ def summary(df, column: str) -> dict:
 
 def main(argv=None) -> int:
     import pandas as pd
-    from tqdm.auto import tqdm
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--policy", default=None, help="policy folder (default: models/general)")
@@ -105,13 +107,7 @@ def main(argv=None) -> int:
         return 2
     tasks = [(g, s, args.policy) for g, s in benchmark_suite(args.generated) if g in args.groups]
     t0 = time.perf_counter()
-    if args.workers > 1:
-        import multiprocessing as mp
-
-        with mp.get_context("spawn").Pool(args.workers) as pool:
-            rows = list(tqdm(pool.imap(evaluate, tasks), total=len(tasks), desc="suite"))
-    else:
-        rows = [evaluate(t) for t in tqdm(tasks, desc="suite")]
+    rows = run_suite(evaluate, tasks, args.workers)
     df = pd.DataFrame(rows)
     if args.csv:
         df.to_csv(args.csv, index=False)
