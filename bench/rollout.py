@@ -26,9 +26,9 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from trainlib import optimal  # noqa: E402
 from trainlib.general import Course, DriveState, drive, observe  # noqa: E402
-from trainlib.general_training import benchmark_suite, build_instance, load_policy  # noqa: E402
+from trainlib.general_training import (benchmark_suite, build_instance, gap_summary, load_policy,  # noqa: E402
+                                       solve_instance)
 
 sys.path.insert(0, str(REPO / "bench"))
 from generalisation import run_suite  # noqa: E402
@@ -48,8 +48,7 @@ def rollout_drive(policy, course: Course) -> dict:
             if course.shield(a, t, pv) != a:                                 # could not be on time
                 continue
             st = DriveState(i + 1, float(pv["v_mps"][a]), t + float(pv["t_s"][a]), e + float(pv["energy_j"][a]))
-            trip = drive(policy, course, st) if i + 1 < course.n else \
-                {"energy_kwh": st.energy_j / 3.6e6, "on_time": st.t_s <= course.t_max_s + 1e-9}
+            trip = drive(policy, course, st)                                 # (at the end: st's own totals)
             if trip["on_time"] and trip["energy_kwh"] < best[0]:
                 best = (trip["energy_kwh"], a)
         a = best[1]
@@ -74,21 +73,14 @@ def evaluate(task) -> dict:
     policy = _POLICY[policy_dir]
     params = policy.config.params
     inst = build_instance(spec, params)
-    course = Course.from_instance(inst, params)
+    course, opt = solve_instance(inst, params)
     alone = drive(policy, course)
     ro = rollout_drive(policy, course)
-    opt = optimal.solve(inst.route, course.boundaries_m, params, inst.t_max_s, mass_kg=inst.mass_kg, progress=False)
     return {"group": group, "instance": inst.label, "slack": inst.slack, "mass_t": inst.mass_kg / 1000.0,
             "n_segments": course.n, "optimum_kwh": opt.energy_kwh, "policy_kwh": alone["energy_kwh"],
             "policy_gap_pct": 100.0 * (alone["energy_kwh"] / opt.energy_kwh - 1.0), "rollout_kwh": ro["energy_kwh"],
             "rollout_gap_pct": 100.0 * (ro["energy_kwh"] / opt.energy_kwh - 1.0), "rollout_on_time": ro["on_time"],
             "policy_decision_ms": alone["observe_ms"] + alone["network_ms"], "rollout_decision_ms": ro["decision_ms"]}
-
-
-def summary(df, column: str) -> dict:
-    g = df[column].to_numpy()
-    return {"median_gap_pct": float(np.median(g)), "p95_gap_pct": float(np.quantile(g, 0.95)),
-            "max_gap_pct": float(g.max())}
 
 
 def main(argv=None) -> int:
@@ -113,7 +105,7 @@ def main(argv=None) -> int:
         df.to_csv(args.csv, index=False)
     print(df.groupby("group")[["policy_gap_pct", "rollout_gap_pct"]].median().to_string())
     out = {"n_instances": len(df), "rollout_on_time_share": float(df["rollout_on_time"].mean()),
-           "policy": summary(df, "policy_gap_pct"), "rollout": summary(df, "rollout_gap_pct"),
+           "policy": gap_summary(df["policy_gap_pct"]), "rollout": gap_summary(df["rollout_gap_pct"]),
            "policy_decision_ms": float(df["policy_decision_ms"].median()),
            "rollout_decision_ms": float(df["rollout_decision_ms"].median()),
            "suite_seconds": round(time.perf_counter() - t0, 1)}
