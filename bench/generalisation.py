@@ -11,7 +11,9 @@ The test suite is fixed (no retraining, nothing chosen on it):
 * the default route (Kybartai-Paneriai stand-in) at t_max = 15 000 s, nominal mass;
 * every TTOBench track in data/ttobench/tracks at s = 0.1, 0.3, 0.6 and masses 0.9 / 1.0 / 1.1.
 
-Per instance: the policy's (shielded) energy and arrival, the exact optimum (``trainlib.optimal``,
+Per instance: the policy's (shielded) energy and arrival, driven as ``python -m trainlib drive`` drives
+(what it is told of slack and mass searched before departure, ``trainlib.general.drive_searched``; the policy as
+trained beside it, ``policy_*`` and the JSON's ``policy_alone``), the exact optimum (``trainlib.optimal``,
 default settings), the best on-time constant power and the punctual heuristic; on the default
 route also the per-route ``final_shielded`` model if a trained run is found (``make run`` writes
 runs/final_shielded).  Last line JSON.
@@ -49,9 +51,22 @@ def run_suite(fn, tasks, workers: int) -> list:
     if workers <= 1:
         return [fn(t) for t in tqdm(tasks, desc="suite")]
     import multiprocessing as mp
+    import os
 
-    with mp.get_context("spawn").Pool(workers) as pool:
-        return list(tqdm(pool.imap(fn, tasks), total=len(tasks), desc="suite"))
+    # one thread per worker for the lane kernel and the matrix products: the workers already fill the
+    # cores, and threads of their own would wait for each other's time slices (the same bits either way)
+    single = {k: "1" for k in ("NUMBA_NUM_THREADS", "OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")}
+    before = {k: os.environ.get(k) for k in single}
+    os.environ.update(single)
+    try:
+        with mp.get_context("spawn").Pool(workers) as pool:
+            return list(tqdm(pool.imap(fn, tasks), total=len(tasks), desc="suite"))
+    finally:
+        for k, v in before.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
 
 
 def main(argv=None) -> int:
@@ -74,7 +89,8 @@ def main(argv=None) -> int:
     pd.set_option("display.width", 200)
     print(df[["group", "instance", "length_km", "slack", "mass_t", "energy_kwh", "optimum_kwh", "gap_pct",
               "best_constant_kwh", "heuristic_kwh", "on_time"]].to_string(index=False, float_format=lambda x: f"{x:.2f}"))
-    print(df.groupby("group")[["gap_pct", "gap_vs_best_constant_pct", "best_constant_gap_pct", "heuristic_gap_pct"]]
+    print(df.groupby("group")[["gap_pct", "policy_gap_pct", "gap_vs_best_constant_pct", "best_constant_gap_pct",
+                               "heuristic_gap_pct"]]
           .describe(percentiles=[0.5, 0.95]).T.to_string(float_format=lambda x: f"{x:.2f}"))
     info_path = Path(args.policy or REPO / "models" / "general") / "training.json"
     train_s = json.loads(info_path.read_text()).get("wall_s")
@@ -97,6 +113,11 @@ def main(argv=None) -> int:
            "median_gap_vs_best_constant_pct": float(df["gap_vs_best_constant_pct"].median()),
            "share_below_best_constant": float((df["gap_vs_best_constant_pct"] < 0).mean()),
            "decision_ms": float(df["decision_ms"].median()), "network_ms": float(df["network_ms"].median()),
+           "search_ms": float(df["search_ms"].median()), "search_ms_max": float(df["search_ms"].max()),
+           "policy_alone": {"on_time_share": float(df["policy_on_time"].mean()),
+                            "median_gap_pct": float(df["policy_gap_pct"].median()),
+                            "p95_gap_pct": float(df["policy_gap_pct"].quantile(0.95)),
+                            "max_gap_pct": float(df["policy_gap_pct"].max())},
            "train_seconds": train_s, "suite_seconds": round(time.perf_counter() - t_all, 1),
            "default_route_gap_pct": float(d["gap_pct"]),
            "per_route_default_kwh": None if prm is None else prm["energy_kwh"]}

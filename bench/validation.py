@@ -1,6 +1,7 @@
 """Route-general policies side by side on the *validation* instances of a training config (issue 12).
 
     python bench/validation.py POLICY_DIR [POLICY_DIR ...] [--config configs/general.toml] [--workers 2] [--ensemble]
+                               [--search]
 
 How a policy is chosen without looking at the test suite: every candidate drives the same
 validation instances (route seeds from :data:`trainlib.generator.VALIDATION_SEEDS`, drawn from the
@@ -9,7 +10,9 @@ trained on and never part of ``bench/generalisation.py``'s suite), each against 
 (``trainlib.optimal``, default settings, as in the suite).  Prints a table per policy; the last line
 is JSON: {policy: {"mean_gap_pct", "median_gap_pct", "p95_gap_pct", "max_gap_pct", "on_time_share"}}.
 ``--ensemble`` adds one more row, ``ensemble(A+B+...)``: the given policies driving together, each
-decision the level of highest mean softmax of their networks (:class:`Ensemble`).
+decision the level of highest mean softmax of their networks (:class:`Ensemble`).  ``--search``
+adds, per policy, ``NAME +search``: the policy driven as ``python -m trainlib drive`` drives it,
+with what it is told of slack and mass searched before departure (:func:`trainlib.general.drive_searched`).
 """
 from __future__ import annotations
 
@@ -25,7 +28,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from trainlib import general_training as gt  # noqa: E402
-from trainlib.general import Course, log_mean_softmax  # noqa: E402
+from trainlib.general import Course, drive, drive_searched, log_mean_softmax  # noqa: E402
 
 
 class Ensemble:
@@ -50,6 +53,8 @@ def main(argv=None) -> int:
     ap.add_argument("--instances", type=int, default=None, help="validation instances (default: the config's)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--ensemble", action="store_true", help="also the policies driving together (mean softmax)")
+    ap.add_argument("--search", action="store_true",
+                    help="also each policy with what it is told searched before departure (as drive does)")
     args = ap.parse_args(argv)
     cfg = gt.load_config(args.config)
     n = args.instances or cfg.validation_instances
@@ -66,9 +71,10 @@ def main(argv=None) -> int:
     out = {}
     for name, pol in policies.items():
         courses = [Course.from_instance(gt.validation_instance(cfg, k), pol.config.params) for k in range(n)]
-        g = gt.gaps_pct(pol, courses, optima)
-        out[name] = {**gt.gap_summary(g), "on_time_share": float(np.isfinite(g).mean())}
-        print(f"{name}: " + ", ".join(f"{k} {v:.3f}" for k, v in out[name].items()))
+        for label, driver in [(name, drive)] + [(f"{name} +search", drive_searched)] * args.search:
+            g = gt.gaps_pct(pol, courses, optima, driver)
+            out[label] = {**gt.gap_summary(g), "on_time_share": float(np.isfinite(g).mean())}
+            print(f"{label}: " + ", ".join(f"{k} {v:.3f}" for k, v in out[label].items()))
     print(json.dumps({k: {m: (v if math.isfinite(v) else None) for m, v in d.items()} for k, d in out.items()},
                      allow_nan=False))
     return 0

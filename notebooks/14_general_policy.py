@@ -26,6 +26,11 @@
 #
 # It is trained on generated freight lines (`trainlib.generator`) by imitating the exact optimum
 # (`trainlib.optimal`) with DAgger, and measured on routes it never saw against that optimum.
+# Before departure it drives the line once for each of 119 *views*: the observation is told 0.25-4
+# times the real slack and 0.7-1.4 times the real mass (the physics and the shield keep the real
+# ones), and the cheapest on-time trip is driven (`trainlib.general.drive_searched`, as
+# `python -m trainlib drive` does); each decision is still one observation and one network pass.
+# `policy_gap_pct` below is the policy as trained (both scales 1).
 
 # %% tags=["parameters"]
 fast = True           # True: train a tiny policy on a few short routes; False: the shipped models/general
@@ -48,7 +53,7 @@ import trainlib
 from trainlib import generator
 from trainlib import general_training as gt
 from trainlib import notebooks as nb
-from trainlib.general import Course, drive
+from trainlib.general import Course, drive, drive_searched
 from trainlib.plots import general as gplots
 from trainlib.readers import default_route
 from trainlib.route import DATA_DIR
@@ -117,15 +122,18 @@ if fast:
                                                                 and s[2] == 0.3)]
 rows = [gt.evaluate_instance((g, spec, policy)) for g, spec in tqdm(suite, desc="suite")]
 table = pd.DataFrame(rows)
-table[["group", "instance", "length_km", "slack", "mass_t", "energy_kwh", "optimum_kwh", "gap_pct",
-       "best_constant_kwh", "heuristic_kwh", "on_time"]].round(2)
+table[["group", "instance", "length_km", "slack", "mass_t", "energy_kwh", "optimum_kwh", "gap_pct", "slack_scale",
+       "policy_gap_pct", "best_constant_kwh", "heuristic_kwh", "on_time"]].round(2)
 
 # %%
 summary = {"instances": len(table), "on_time_share": float(table["on_time"].mean()),
            "median_gap_pct": float(table["gap_pct"].median()),
            "p95_gap_pct": float(table["gap_pct"].quantile(0.95)), "max_gap_pct": float(table["gap_pct"].max()),
            "median_gap_vs_best_constant_pct": float(table["gap_vs_best_constant_pct"].median()),
-           "share_below_best_constant": float((table["gap_vs_best_constant_pct"] < 0).mean())}
+           "share_below_best_constant": float((table["gap_vs_best_constant_pct"] < 0).mean()),
+           "policy_as_trained_median_gap_pct": float(table["policy_gap_pct"].median()),
+           "policy_as_trained_p95_gap_pct": float(table["policy_gap_pct"].quantile(0.95)),
+           "slack_search_median_ms": float(table["search_ms"].median())}
 pd.Series(summary)
 
 # %%
@@ -139,7 +147,7 @@ fig
 # %%
 def both_trips(inst):
     course = Course.from_instance(inst, policy.config.params)
-    mine = drive(policy, course)
+    mine = drive_searched(policy, course)
     plan = gt.optimum_from(course, gt.DriveState(0, course.params.v_floor_mps, 0.0, 0.0))
     idx = np.searchsorted(np.asarray(course.params.power_levels_kw), plan.levels_kw)
     opt = drive(lambda obs, it=iter(idx): int(next(it)), course, shield=False)

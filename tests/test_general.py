@@ -697,3 +697,121 @@ def test_rollout_bench_never_costs_more_than_the_policy_and_ends_with_the_cheape
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert out["n_instances"] == 1 and out["rollout_on_time_share"] == 1.0
     assert out["rollout"]["max_gap_pct"] <= out["policy"]["max_gap_pct"] + 1e-9
+
+
+def test_slack_scale_tells_the_policy_m_times_the_slack_and_the_shield_keeps_the_real_target(course):
+    """drive(slack_scale=m): the observation's slack at the start is m times the real one (s = t_max /
+    T_full - 1 over the exact full-power trip, the observation's own estimate within table error), scale
+    1 is the plain trip, and a policy told it has four times the slack is still on time (the shield
+    keeps the real t_max); drive(mass_scale=k) reports k times the mass and keeps the real physics."""
+    t_full = course.full_power_time_s(0, P.v_floor_mps)
+    s = course.t_max_s / t_full - 1.0
+    def greedy(obs, seen):
+        seen.append(float(obs[2]))
+        return 0 if obs[2] > 0.5 else 8                           # coasts when it believes it is early
+
+    for m in (0.5, 1.0, 2.0, 4.0):
+        seen = []
+        trip = general.drive(lambda obs: greedy(obs, seen), course, slack_scale=m)
+        assert seen[0] == pytest.approx(min(m * s, 4.0), abs=2e-3)
+        assert trip["on_time"] and trip["arrival_s"] <= course.t_max_s and trip["slack_scale"] == m
+    assert general.scaled_t_max_s(course, general.DriveState(0, P.v_floor_mps, 0.0, 0.0), 2.0) == \
+        pytest.approx(t_full * (1 + 2 * s), rel=1e-12)
+    plain = general.drive(lambda obs: greedy(obs, []), course)
+    assert list(general.drive(lambda obs: greedy(obs, []), course, slack_scale=1.0)["levels"]) == list(plain["levels"])
+    told = []
+    general.drive(lambda obs: told.append(float(obs[4])) or 8, course, mass_scale=1.25)
+    assert told[0] == pytest.approx(1.25 * course.mass_kg / P.mass_kg, rel=1e-6)
+    assert general.drive(lambda obs: 8, course, mass_scale=1.25)["energy_kwh"] == \
+        general.drive(lambda obs: 8, course)["energy_kwh"]          # the physics keeps the real mass
+    late = general.DriveState(3, 5.0, course.t_max_s, 0.0)        # no slack left: the target is not moved
+    assert general.scaled_t_max_s(course, late, 3.0) == course.t_max_s
+
+
+def test_lock_step_preview_and_observation_equal_the_per_trip_ones(good_policy, course):
+    """Course.preview_lanes and observation_lanes (drive_views' fast path) against preview and
+    observation called trip by trip, at several speeds, times, reported targets and masses."""
+    cfg = gt.load_policy(good_policy).config.obs
+    for i in (0, 5, course.n - 1):
+        v = np.array([0.1, 8.0, 14.5, 22.0])
+        t = np.array([0.0, 300.0, 900.0, 1500.0])
+        t_obs = course.t_max_s * np.array([1.0, 1.3, 0.8, 2.0])
+        m_obs = course.mass_kg * np.array([1.0, 0.7, 1.25, 1.4])
+        pv = course.preview_lanes(i, v)
+        rows = general.observation_lanes(course, i, v, t, pv, cfg, t_obs, m_obs)
+        for k in range(v.size):
+            one = course.preview(i, float(v[k]))
+            for key in ("v_mps", "t_s", "energy_j", "v_min_mps", "t_full_after_s"):
+                np.testing.assert_allclose(pv[key][k], one[key], rtol=1e-12, atol=1e-12)
+            ref = general.observation(course, i, float(v[k]), float(t[k]), one, cfg, float(t_obs[k]), float(m_obs[k]))
+            np.testing.assert_allclose(rows[k], ref, rtol=1e-6, atol=1e-6)
+
+
+def test_lock_step_views_drive_as_drive_does(good_policy):
+    """drive_views against drive, view by view: the same levels and energies (the frozen network
+    scores a batch; a near-tie could round the other way, which is why drive_searched re-drives its
+    pick, so at most one view in twenty may differ here)."""
+    pol = gt.load_policy(good_policy).frozen()
+    params = pol.config.params
+    inst = generator.make_instance(generator.generate_route(2_000_007, generator.GeneratorConfig(length_km=(30.0, 40.0))),
+                                   0.4, 1.1, params)
+    c = general.Course.from_instance(inst, params)
+    views = [(m, k) for k in (0.8, 1.0, 1.25) for m in (0.5, 1.0, 2.0, 4.0)]
+    lanes = general.drive_views(pol, c, views)
+    same = 0
+    for j, (m, k) in enumerate(views):
+        r = general.drive(pol, c, slack_scale=m, mass_scale=k)
+        assert lanes["on_time"][j] and r["on_time"]
+        if list(r["levels"]) == list(lanes["levels"][j]):
+            same += 1
+            assert lanes["energy_kwh"][j] == pytest.approx(r["energy_kwh"], rel=1e-12)
+            assert lanes["arrival_s"][j] == pytest.approx(r["arrival_s"], rel=1e-12)
+    assert same >= 0.95 * len(views)
+    assert len({tuple(x) for x in lanes["levels"]}) > 1              # the views do drive differently
+    mid = general.DriveState(4, 12.0, 600.0, 1.0e8)                  # from a replanning state
+    part = general.drive_views(pol, c, [(1.0, 1.0)], mid)
+    ref = general.drive(pol, c, mid)
+    assert list(part["levels"][0]) == list(ref["levels"])
+    assert part["energy_kwh"][0] == pytest.approx(ref["energy_kwh"], rel=1e-12)
+
+
+def test_search_is_the_cheapest_on_time_view_never_dearer_than_the_policy(good_policy, course):
+    """drive_searched against brute force over its views with drive: the cheapest on-time trip, no
+    dearer than the policy as trained (the view (1, 1) is a candidate), no cheaper than the exact
+    optimum, and its levels re-simulated by the plain trip simulation give its energy and arrival."""
+    pol = gt.load_policy(good_policy).frozen()
+    params = pol.config.params
+    slack_scales, mass_scales = (0.5, 1.0, 2.0, 4.0), (0.8, 1.0, 1.25)
+    for seed, slack in ((2_000_003, 0.3), (2_000_011, 0.6)):
+        inst = generator.make_instance(generator.generate_route(seed, generator.GeneratorConfig(length_km=(20.0, 30.0))),
+                                       slack, 1.0, params)
+        c, opt = gt.solve_instance(inst, params)
+        best = general.drive_searched(pol, c, slack_scales=slack_scales, mass_scales=mass_scales)
+        each = {(m, k): general.drive(pol, c, slack_scale=m, mass_scale=k) for m in slack_scales for k in mass_scales}
+        cheapest = min(r["energy_kwh"] for r in each.values() if r["on_time"])
+        assert best["energy_kwh"] == pytest.approx(cheapest, rel=1e-12) and best["on_time"]
+        assert best["energy_kwh"] == pytest.approx(each[best["slack_scale"], best["mass_scale"]]["energy_kwh"], rel=1e-12)
+        assert best["policy_energy_kwh"] == pytest.approx(each[1.0, 1.0]["energy_kwh"], rel=1e-12)
+        assert best["energy_kwh"] <= best["policy_energy_kwh"] + 1e-12
+        assert best["energy_kwh"] >= opt.energy_kwh * (1 - 1e-3)
+        trip = simulate_trip(inst.route, c.levels_w[best["levels"]], params, t_max_s=inst.t_max_s,
+                             boundaries_m=c.boundaries_m, mass_kg=inst.mass_kg)
+        assert trip.energy_kwh == pytest.approx(best["energy_kwh"], rel=1e-9)
+        assert trip.arrival_s == pytest.approx(best["arrival_s"], abs=1e-6)
+    with pytest.raises(ValueError, match="include 1"):
+        general.drive_searched(pol, course, slack_scales=(0.5, 2.0))
+
+
+def test_drive_searches_what_the_policy_is_told_unless_told_not_to(good_policy):
+    p = _drive(["--route", str(TRACK), "--t-max", "1700"], good_policy)
+    searched = json.loads(p.stdout.strip().splitlines()[-1])
+    p = _drive(["--route", str(TRACK), "--t-max", "1700", "--no-search"], good_policy)
+    plain = json.loads(p.stdout.strip().splitlines()[-1])
+    assert plain["slack_scale"] == 1.0 and plain["mass_scale"] == 1.0 and plain["search_ms"] == 0.0
+    assert plain["energy_kwh"] == pytest.approx(plain["policy_energy_kwh"], rel=1e-12)
+    assert searched["policy_energy_kwh"] == pytest.approx(plain["energy_kwh"], rel=1e-12)
+    assert searched["slack_scale"] in general.SLACK_SCALES and searched["mass_scale"] in general.MASS_SCALES
+    assert searched["search_ms"] > 0
+    assert searched["on_time"] and searched["energy_kwh"] <= plain["energy_kwh"] + 1e-12
+    assert searched["gap_pct"] == pytest.approx(
+        100 * (searched["energy_kwh"] / searched["optimum_energy_kwh"] - 1), abs=1e-9)

@@ -213,24 +213,43 @@ class Course:
         grid, T = self.full_power_table
         return np.interp(np.asarray(v_mps, float), grid, T[j])
 
+    def _kernel_args(self, i: int, lanes: int = 1) -> tuple:
+        """The kernel's inputs of segment i at every level, ``lanes`` times over, prepared once."""
+        key = i if lanes == 1 else ("lanes", i, lanes)
+        args = self._segment_args.get(key)
+        if args is None:
+            sl = slice(int(self.edges[i]), int(self.edges[i + 1]))
+            p, L = self.params, self.n_levels
+            power = np.tile(np.repeat(self.levels_w[:, None], sl.stop - sl.start, 1), (lanes, 1))
+            args = physics._prepare(np.full(lanes * L, p.v_floor_mps), power, self.steps.ds_m[sl], self.steps.dh_m[sl],
+                                    self.vmax[sl], self.mass_kg, p.mu, p.cd, p.area_m2)
+            self._segment_args[key] = args
+        return args
+
     def preview(self, i: int, v_mps: float) -> dict:
         """Per level: segment i's exit speed, time, energy, lowest speed; the full-power time after it
         (table estimate, exact at the last segment: 0)."""
         L = self.n_levels
-        args = self._segment_args.get(i)
-        if args is None:                      # the kernel's inputs of segment i at every level, prepared once
-            sl = slice(int(self.edges[i]), int(self.edges[i + 1]))
-            p = self.params
-            args = physics._prepare(np.full(L, p.v_floor_mps), np.repeat(self.levels_w[:, None], sl.stop - sl.start, 1),
-                                    self.steps.ds_m[sl], self.steps.dh_m[sl], self.vmax[sl], self.mass_kg,
-                                    p.mu, p.cd, p.area_m2)
-            self._segment_args[i] = args
+        args = self._kernel_args(i)
         p = self.params
         v0 = np.full(L, float(v_mps))
         out = [np.empty(L) for _ in range(4)]
         physics._simulate_final_kernel(v0, *args[1:], float(p.v_floor_mps), float(p.g_mps2), float(p.rho_kgm3), *out)
         v, t, e, vmin = out
         after = self.full_power_after_s(i + 1, v) if i + 1 < self.n else np.zeros(L)
+        return {"i": i, "v_mps": v, "t_s": t, "energy_j": e, "v_min_mps": vmin, "t_full_after_s": after}
+
+    def preview_lanes(self, i: int, v_mps: np.ndarray) -> dict:
+        """:meth:`preview` at boundary i for K speeds in one kernel batch: the same entries, (K, L) each."""
+        v_in = np.asarray(v_mps, float)
+        K, L = v_in.size, self.n_levels
+        args = self._kernel_args(i, K)
+        p = self.params
+        out = [np.empty(K * L) for _ in range(4)]
+        physics._simulate_final_kernel(np.repeat(v_in, L), *args[1:], float(p.v_floor_mps), float(p.g_mps2),
+                                       float(p.rho_kgm3), *out)
+        v, t, e, vmin = (a.reshape(K, L) for a in out)
+        after = self.full_power_after_s(i + 1, v) if i + 1 < self.n else np.zeros((K, L))
         return {"i": i, "v_mps": v, "t_s": t, "energy_j": e, "v_min_mps": vmin, "t_full_after_s": after}
 
     def exact_full_power_after_s(self, i: int, v_exit_mps: np.ndarray) -> np.ndarray:
@@ -247,13 +266,26 @@ class Course:
         Exact wherever it matters: the table estimate decides only when it leaves at least
         ``SHIELD_MARGIN_S`` to spare; otherwise every level is re-simulated to the end.
         """
-        est = t_s + pv["t_s"] + pv["t_full_after_s"]
-        if est[level] <= self.t_max_s - SHIELD_MARGIN_S:
-            return level
-        exact = t_s + pv["t_s"] + self.exact_full_power_after_s(pv["i"], pv["v_mps"])
-        ok = np.flatnonzero(exact <= self.t_max_s)
-        ok = ok[ok >= level]
-        return int(ok[0]) if ok.size else self.n_levels - 1
+        return int(self.shield_lanes(np.array([level]), np.array([float(t_s)]),
+                                     {k: (v[None] if isinstance(v, np.ndarray) else v) for k, v in pv.items()})[0])
+
+    def shield_lanes(self, levels: np.ndarray, t_s: np.ndarray, pv: dict) -> np.ndarray:
+        """:meth:`shield` for K trips at the same boundary (levels and times (K,), the preview of
+        :meth:`Course.preview_lanes`); the exact re-checks of all trips in one kernel batch."""
+        levels = np.asarray(levels, dtype=np.int64).copy()
+        K, L = pv["t_s"].shape
+        k = np.arange(K)
+        est = t_s + pv["t_s"][k, levels] + pv["t_full_after_s"][k, levels]
+        check = np.flatnonzero(est > self.t_max_s - SHIELD_MARGIN_S)
+        if check.size:                        # the chosen level exactly first; every level only where it is late
+            a = levels[check]
+            after = self.exact_full_power_after_s(pv["i"], pv["v_mps"][check, a])
+            check = check[t_s[check] + pv["t_s"][check, a] + after > self.t_max_s]
+        if check.size:
+            after = self.exact_full_power_after_s(pv["i"], pv["v_mps"][check].ravel()).reshape(check.size, L)
+            ok = (t_s[check, None] + pv["t_s"][check] + after <= self.t_max_s) & (np.arange(L) >= levels[check, None])
+            levels[check] = np.where(ok.any(axis=1), np.argmax(ok, axis=1), L - 1)
+        return levels
 
     def is_standing_start(self, i: int, v_mps: float, t_s: float) -> bool:
         """True at the trip's own start: boundary 0, the floor speed, no time elapsed."""
@@ -336,23 +368,30 @@ def route_windows(course: Course, windows_km: tuple[float, ...]) -> np.ndarray:
     return out
 
 
-def observe(course: Course, i: int, v_mps: float, t_s: float, config: ObsConfig) -> tuple[np.ndarray, dict]:
+def observe(course: Course, i: int, v_mps: float, t_s: float, config: ObsConfig,
+            t_max_s: float | None = None, mass_kg: float | None = None) -> tuple[np.ndarray, dict]:
     """Route-agnostic observation at boundary i with speed v and elapsed time t; and the preview."""
     pv = course.preview(i, v_mps)
-    return observation(course, i, v_mps, t_s, pv, config), pv
+    return observation(course, i, v_mps, t_s, pv, config, t_max_s, mass_kg), pv
 
 
-def observation(course: Course, i: int, v_mps: float, t_s: float, pv: dict, config: ObsConfig) -> np.ndarray:
-    """The observation at boundary i from the level preview ``pv`` of :meth:`Course.preview` there."""
+def observation(course: Course, i: int, v_mps: float, t_s: float, pv: dict, config: ObsConfig,
+                t_max_s: float | None = None, mass_kg: float | None = None) -> np.ndarray:
+    """The observation at boundary i from the level preview ``pv`` of :meth:`Course.preview` there.
+
+    ``t_max_s`` and ``mass_kg`` are the time target and the mass the observation *reports* (default:
+    the course's own); only :func:`drive`'s ``slack_scale`` and ``mass_scale`` set others.  The preview's
+    physics and the shield always keep the course's."""
     c = course
     rem_m = c.route.length_m - float(c.boundaries_m[i])
-    t_left = c.t_max_s - t_s
+    t_left = (c.t_max_s if t_max_s is None else t_max_s) - t_s
     t_seg = pv["t_s"]
     seg_t_full = float(t_seg[-1])
     t_full = seg_t_full + float(pv["t_full_after_s"][-1])
     lo, hi = -1.0, config.slack_clip
     head = np.array([v_mps / V_REF_MPS, rem_m / DISTANCE_REF_M, min(max(t_left / t_full - 1.0, lo), hi),
-                     min(max(rem_m / max(t_left, 1.0) / V_REF_MPS, 0.0), 4.0), c.mass_kg / c.params.mass_kg])
+                     min(max(rem_m / max(t_left, 1.0) / V_REF_MPS, 0.0), 4.0),
+                     (c.mass_kg if mass_kg is None else mass_kg) / c.params.mass_kg])
     if i + 1 < c.n:
         slack_after = (t_left - t_seg) / np.maximum(pv["t_full_after_s"], 1.0) - 1.0
     else:
@@ -367,6 +406,39 @@ def observation(course: Course, i: int, v_mps: float, t_s: float, pv: dict, conf
         parts += [np.clip(t_left / np.maximum(t_k, 1.0) - 1.0, lo, hi),
                   np.minimum(e_k / (c.p_max_w * max(t_full, 1.0)), CONSTANT_ENERGY_CLIP)]
     return np.concatenate(parts).astype(np.float32)
+
+
+def observation_lanes(course: Course, i: int, v_mps: np.ndarray, t_s: np.ndarray, pv: dict, config: ObsConfig,
+                      t_max_s: np.ndarray, mass_kg: np.ndarray) -> np.ndarray:
+    """:func:`observation` of K trips at the same boundary i (speeds, times, reported targets and masses
+    (K,), the preview of :meth:`Course.preview_lanes`), as rows (K, D): the fast path of
+    :func:`drive_views`, checked against :func:`observation` (tests)."""
+    c = course
+    v, t = np.asarray(v_mps, float), np.asarray(t_s, float)
+    K = v.size
+    rem_m = c.route.length_m - float(c.boundaries_m[i])
+    t_left = np.asarray(t_max_s, float) - t
+    t_seg = pv["t_s"]
+    seg_t_full = t_seg[:, -1]
+    t_full = seg_t_full + pv["t_full_after_s"][:, -1]
+    lo, hi = -1.0, config.slack_clip
+    head = np.column_stack([v / V_REF_MPS, np.full(K, rem_m / DISTANCE_REF_M), np.clip(t_left / t_full - 1.0, lo, hi),
+                            np.clip(rem_m / np.maximum(t_left, 1.0) / V_REF_MPS, 0.0, 4.0),
+                            np.asarray(mass_kg, float) / c.params.mass_kg])
+    if i + 1 < c.n:
+        slack_after = (t_left[:, None] - t_seg) / np.maximum(pv["t_full_after_s"], 1.0) - 1.0
+    else:
+        slack_after = (t_left[:, None] - t_seg) / np.maximum(seg_t_full, 1.0)[:, None]
+    ahead = route_ahead(c, config.horizon)[i]
+    if config.windows_km:
+        ahead = np.concatenate([ahead, route_windows(c, config.windows_km)[i]])
+    parts = [head, np.broadcast_to(ahead, (K, ahead.size)), pv["v_mps"] / V_REF_MPS,
+             pv["energy_j"] / (c.p_max_w * seg_t_full[:, None]), pv["v_min_mps"] / V_REF_MPS, np.clip(slack_after, lo, hi)]
+    if config.constant_levels:
+        tk, ek = (np.stack(a) for a in zip(*(c.constant_level_after(i, x) for x in v)))
+        parts += [np.clip(t_left[:, None] / np.maximum(tk, 1.0) - 1.0, lo, hi),
+                  np.minimum(ek / (c.p_max_w * np.maximum(t_full, 1.0)[:, None]), CONSTANT_ENERGY_CLIP)]
+    return np.concatenate(parts, axis=1).astype(np.float32)
 
 
 # --- the policy ----------------------------------------------------------------------------------------
@@ -508,9 +580,26 @@ class DriveState:
     energy_j: float = 0.0
 
 
-def drive(policy, course: Course, state: DriveState | None = None, shield: bool = True) -> dict:
+def scaled_t_max_s(course: Course, state: DriveState, slack_scale: float) -> float:
+    """The time target whose slack over the fastest trip from ``state`` is ``slack_scale`` times the
+    real one: t + T_full (1 + m s), where s = (t_max - t) / T_full - 1 (unchanged where s <= 0)."""
+    if slack_scale == 1.0:
+        return course.t_max_s
+    t_full = course.full_power_time_s(state.i, state.v_mps)
+    slack = (course.t_max_s - state.t_s) / t_full - 1.0
+    return course.t_max_s if slack <= 0.0 else state.t_s + t_full * (1.0 + slack_scale * slack)
+
+
+def drive(policy, course: Course, state: DriveState | None = None, shield: bool = True,
+          slack_scale: float = 1.0, mass_scale: float = 1.0) -> dict:
     """Drive ``course`` from ``state`` (default: the standing start) with ``policy`` (a :class:`Policy`
     or a function obs -> level index); the one rollout loop of the route-general policy.
+
+    ``slack_scale`` m: the observation reports a time target whose slack over the fastest trip from
+    ``state`` is m times the real one (:func:`scaled_t_max_s`; a policy that drives too fast for a
+    line is told it has more time, m > 1); the shield keeps the real target.  ``mass_scale`` k: the
+    observation reports k times the train's mass (the preview's physics keeps the real one).  Both 1:
+    the policy as trained.
 
     Returns per segment the level chosen and driven, and the state after it, plus totals and the
     time per decision (observation + network) in milliseconds.
@@ -519,10 +608,12 @@ def drive(policy, course: Course, state: DriveState | None = None, shield: bool 
     i, v, t, e = st.i, st.v_mps, st.t_s, st.energy_j
     act = policy.act if hasattr(policy, "act") else policy
     cfg = policy.config.obs if hasattr(policy, "config") else ObsConfig()
+    t_max_obs = scaled_t_max_s(course, st, slack_scale) if i < course.n else course.t_max_s
+    mass_obs = course.mass_kg * mass_scale
     rows, dec = [], []
     while i < course.n:
         t0 = time.perf_counter()
-        obs, pv = observe(course, i, v, t, cfg)
+        obs, pv = observe(course, i, v, t, cfg, t_max_obs, mass_obs)
         t1 = time.perf_counter()
         a = int(act(obs))
         t2 = time.perf_counter()
@@ -537,7 +628,82 @@ def drive(policy, course: Course, state: DriveState | None = None, shield: bool 
     return {"segments": rows, "levels": np.array([r["level"] for r in rows], dtype=np.int64),
             "energy_kwh": e / 3.6e6, "arrival_s": t, "on_time": t <= course.t_max_s + 1e-9,
             "observe_ms": float(np.median(dec[:, 0])), "network_ms": float(np.median(dec[:, 1])),
-            "shielded": int(sum(r["shielded"] for r in rows))}
+            "shielded": int(sum(r["shielded"] for r in rows)), "slack_scale": float(slack_scale),
+            "mass_scale": float(mass_scale)}
+
+
+SLACK_SCALES = tuple(float(m) for m in np.round(np.geomspace(0.25, 4.0, 17), 3))
+"""Slack scales :func:`drive_searched` tries: 0.25 .. 4 in 17 geometric steps (1 among them)."""
+MASS_SCALES = (0.7, 0.8, 0.9, 1.0, 1.1, 1.25, 1.4)
+"""Mass scales :func:`drive_searched` tries (1 among them)."""
+
+
+def _scores(policy, obs: np.ndarray) -> np.ndarray:
+    """Level indices a policy chooses for observation rows (K, D)."""
+    if hasattr(policy, "scores"):
+        return np.argmax(policy.scores(obs), axis=-1)
+    if hasattr(policy, "act_batch"):
+        return np.asarray(policy.act_batch(obs))
+    act = policy.act if hasattr(policy, "act") else policy
+    return np.array([int(act(o)) for o in obs])
+
+
+def drive_views(policy, course: Course, views, state: DriveState | None = None) -> dict:
+    """:func:`drive` (shielded) for several (slack_scale, mass_scale) *views* at once, in lock step: at
+    every boundary one kernel batch previews every trip, one network batch decides for all.
+
+    The fast path of :func:`drive_searched`; returns arrays (K,) "energy_kwh", "arrival_s", "on_time"
+    and (K, segments) "levels".  A batch of rows can round differently from one row in the network's
+    matrix products, so a near-tie may go the other way than in :func:`drive`; the search therefore
+    re-drives the view it picks with :func:`drive` (tests compare the two).
+    """
+    st = state or DriveState(0, course.params.v_floor_mps, 0.0, 0.0)
+    views = [(float(m), float(k)) for m, k in views]
+    K = len(views)
+    cfg = policy.config.obs if hasattr(policy, "config") else ObsConfig()
+    t_obs = np.array([scaled_t_max_s(course, st, m) if st.i < course.n else course.t_max_s for m, _ in views])
+    m_obs = np.array([course.mass_kg * k for _, k in views])
+    v, t, e = np.full(K, st.v_mps), np.full(K, st.t_s), np.full(K, st.energy_j)
+    lanes = np.arange(K)
+    levels = np.zeros((K, max(course.n - st.i, 0)), dtype=np.int64)
+    for i in range(st.i, course.n):
+        pv = course.preview_lanes(i, v)
+        a = _scores(policy, observation_lanes(course, i, v, t, pv, cfg, t_obs, m_obs)).astype(np.int64)
+        a = course.shield_lanes(a, t, pv)
+        levels[:, i - st.i] = a
+        v, t, e = pv["v_mps"][lanes, a], t + pv["t_s"][lanes, a], e + pv["energy_j"][lanes, a]
+    return {"energy_kwh": e / 3.6e6, "arrival_s": t, "on_time": t <= course.t_max_s + 1e-9, "levels": levels,
+            "views": views}
+
+
+def drive_searched(policy, course: Course, state: DriveState | None = None,
+                   slack_scales: tuple[float, ...] = SLACK_SCALES, mass_scales: tuple[float, ...] = MASS_SCALES) -> dict:
+    """The policy's trip with what it is told searched before departure: every view (slack scale m,
+    mass scale k) of :func:`drive` is driven (shielded, from ``state``; :func:`drive_views` in lock
+    step), and the cheapest on-time one is driven again by :func:`drive` and returned.
+
+    The search is over the trip, not per decision: each decision is still one observation and one
+    network pass (``observe_ms`` + ``network_ms``); the search's wall time is ``search_ms``.  The view
+    (1, 1), the policy as trained, is always driven too, and its trip is returned whenever the picked
+    one is dearer or late (a fortified search: never dearer than the policy's own trip).
+    """
+    if 1.0 not in slack_scales or 1.0 not in mass_scales:
+        raise ValueError("drive_searched: the scales must include 1 (the policy as trained)")
+    t0 = time.perf_counter()
+    views = [(m, k) for k in mass_scales for m in slack_scales]
+    lanes = drive_views(policy, course, views, state)
+    own = drive(policy, course, state)
+    best = own
+    cost = np.where(lanes["on_time"], lanes["energy_kwh"], np.inf)
+    if np.isfinite(cost).any():
+        m, k = views[int(np.argmin(cost))]
+        if (m, k) != (1.0, 1.0):
+            trip = drive(policy, course, state, slack_scale=m, mass_scale=k)
+            if trip["on_time"] and trip["energy_kwh"] < own["energy_kwh"]:
+                best = trip
+    ms = (time.perf_counter() - t0) * 1e3
+    return {**best, "search_ms": ms, "views": len(views), "policy_energy_kwh": own["energy_kwh"],
+            "policy_arrival_s": own["arrival_s"], "policy_on_time": own["on_time"]}
 
 
 # --- the Gymnasium environment ---------------------------------------------------------------------

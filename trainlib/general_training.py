@@ -59,7 +59,7 @@ import torch
 from torch import nn
 
 from . import baselines, generator, optimal
-from .general import Course, DriveState, ObsConfig, Policy, PolicyConfig, drive, obs_dim, observe
+from .general import Course, DriveState, ObsConfig, Policy, PolicyConfig, drive, drive_searched, obs_dim, observe
 from .physics import TrainParams
 from .readers import default_route, load_route
 
@@ -346,12 +346,13 @@ GAP_FLOOR_KWH = 1.0
 all (optimum 0 kWh); there the gap is the policy's energy in percent of 1 kWh."""
 
 
-def gaps_pct(policy, courses, optima_kwh) -> np.ndarray:
+def gaps_pct(policy, courses, optima_kwh, driver=drive) -> np.ndarray:
     """Gap in percent of the policy's (shielded) trips to the optima, 100 (E - E*) / max(E*, 1 kWh);
-    +inf where late."""
+    +inf where late.  ``driver``: :func:`trainlib.general.drive` (the policy as trained) or
+    :func:`trainlib.general.drive_searched`."""
     out = []
     for c, e in zip(courses, optima_kwh):
-        r = drive(policy, c)
+        r = driver(policy, c)
         out.append(100.0 * (r["energy_kwh"] - e) / max(e, GAP_FLOOR_KWH) if r["on_time"] else math.inf)
     return np.asarray(out)
 
@@ -581,7 +582,9 @@ _POLICIES: dict[str, Policy] = {}
 
 
 def evaluate_instance(task) -> dict:
-    """One suite instance (a worker task): the policy, the exact optimum, best constant, heuristic.
+    """One suite instance (a worker task): the policy (what it is told searched before departure,
+    :func:`trainlib.general.drive_searched`; the policy as trained beside it, ``policy_*``), the exact
+    optimum, best constant, heuristic.
 
     ``task`` = (group, spec, policy): a :class:`Policy` or a policy folder (None: the shipped one),
     loaded once per process."""
@@ -596,7 +599,7 @@ def evaluate_instance(task) -> dict:
     inst = build_instance(spec, params)
     course = Course.from_instance(inst, params)
     t0 = time.perf_counter()
-    res = drive(policy.frozen(), course)
+    res = drive_searched(policy.frozen(), course)
     t_drive = time.perf_counter() - t0
     t0 = time.perf_counter()
     opt = optimal.solve(inst.route, course.boundaries_m, params, inst.t_max_s, mass_kg=inst.mass_kg, progress=False)
@@ -615,6 +618,9 @@ def evaluate_instance(task) -> dict:
             "heuristic_kwh": heur["energy_kwh"], "heuristic_on_time": bool(heur["arrival_s"] <= inst.t_max_s),
             "heuristic_gap_pct": 100.0 * (heur["energy_kwh"] / opt.energy_kwh - 1.0),
             "decision_ms": res["observe_ms"] + res["network_ms"], "network_ms": res["network_ms"],
+            "slack_scale": res["slack_scale"], "mass_scale": res["mass_scale"], "search_ms": res["search_ms"],
+            "policy_kwh": res["policy_energy_kwh"], "policy_on_time": bool(res["policy_on_time"]),
+            "policy_gap_pct": 100.0 * (res["policy_energy_kwh"] / opt.energy_kwh - 1.0),
             "drive_s": t_drive, "optimum_s": t_opt}
 
 
@@ -676,7 +682,11 @@ def drive_command(args) -> dict:
         state = DriveState(i, v, t0, 0.0)
     else:
         state = DriveState(0, params.v_floor_mps, 0.0, 0.0)
-    res = drive(policy.frozen(), course, state)
+    if getattr(args, "no_search", False):
+        res = drive(policy.frozen(), course, state)
+        res = {**res, "search_ms": 0.0, "policy_energy_kwh": res["energy_kwh"]}
+    else:
+        res = drive_searched(policy.frozen(), course, state)
     opt = optimum_from(course, state)
     fastest = course.full_power_time_s(state.i, state.v_mps) + state.t_s
     feasible = fastest <= t_max
@@ -694,7 +704,8 @@ def drive_command(args) -> dict:
            "optimum_levels_kw": None if opt is None else [float(x) for x in opt.levels_kw],
            "boundaries_m": [float(x) for x in course.boundaries_m[state.i:]],
            "decision_ms": res["observe_ms"] + res["network_ms"], "network_ms": res["network_ms"],
-           "segments": rows}
+           "slack_scale": res["slack_scale"], "mass_scale": res["mass_scale"], "search_ms": res["search_ms"],
+           "policy_energy_kwh": res["policy_energy_kwh"], "segments": rows}
     return out
 
 
@@ -711,7 +722,10 @@ def format_drive(out: dict) -> str:
         lines.append(f"infeasible: even full power from here arrives at {out['fastest_arrival_s']:.1f} s > t_max "
                      f"{out['t_max_s']:.1f} s; the advice is the fastest trip")
     lines.append(f"policy: {out['energy_kwh']:.1f} kWh, arrival {out['arrival_s']:.1f} s "
-                 f"({'on time' if out['on_time'] else 'LATE'})")
+                 f"({'on time' if out['on_time'] else 'LATE'}), told {out['slack_scale']:g} x the slack and "
+                 f"{out['mass_scale']:g} x the mass"
+                 + (f" (searched in {out['search_ms']:.0f} ms; as trained: {out['policy_energy_kwh']:.1f} kWh)"
+                    if out["search_ms"] > 0 else ""))
     if out["optimum_energy_kwh"] is not None:
         lines.append(f"exact optimum: {out['optimum_energy_kwh']:.1f} kWh, arrival {out['optimum_arrival_s']:.1f} s; "
                      f"gap {out['gap_pct']:+.2f} %")
