@@ -264,7 +264,8 @@ class Course:
         """The level driven: ``level`` unless it makes arrival by t_max impossible (module doc).
 
         Exact wherever it matters: the table estimate decides only when it leaves at least
-        ``SHIELD_MARGIN_S`` to spare; otherwise every level is re-simulated to the end.
+        ``SHIELD_MARGIN_S`` to spare; otherwise the chosen level is re-simulated to the end, and where
+        it would be late, every level.
         """
         return int(self.shield_lanes(np.array([level]), np.array([float(t_s)]),
                                      {k: (v[None] if isinstance(v, np.ndarray) else v) for k, v in pv.items()})[0])
@@ -383,36 +384,17 @@ def observation(course: Course, i: int, v_mps: float, t_s: float, pv: dict, conf
     the course's own); only :func:`drive`'s ``slack_scale`` and ``mass_scale`` set others.  The preview's
     physics and the shield always keep the course's."""
     c = course
-    rem_m = c.route.length_m - float(c.boundaries_m[i])
-    t_left = (c.t_max_s if t_max_s is None else t_max_s) - t_s
-    t_seg = pv["t_s"]
-    seg_t_full = float(t_seg[-1])
-    t_full = seg_t_full + float(pv["t_full_after_s"][-1])
-    lo, hi = -1.0, config.slack_clip
-    head = np.array([v_mps / V_REF_MPS, rem_m / DISTANCE_REF_M, min(max(t_left / t_full - 1.0, lo), hi),
-                     min(max(rem_m / max(t_left, 1.0) / V_REF_MPS, 0.0), 4.0),
-                     (c.mass_kg if mass_kg is None else mass_kg) / c.params.mass_kg])
-    if i + 1 < c.n:
-        slack_after = (t_left - t_seg) / np.maximum(pv["t_full_after_s"], 1.0) - 1.0
-    else:
-        slack_after = (t_left - t_seg) / max(seg_t_full, 1.0)
-    ahead = route_ahead(c, config.horizon)[i]
-    if config.windows_km:
-        ahead = np.concatenate([ahead, route_windows(c, config.windows_km)[i]])
-    parts = [head, ahead, pv["v_mps"] / V_REF_MPS, pv["energy_j"] / (c.p_max_w * seg_t_full),
-             pv["v_min_mps"] / V_REF_MPS, np.clip(slack_after, lo, hi)]
-    if config.constant_levels:
-        t_k, e_k = c.constant_level_after(i, v_mps)
-        parts += [np.clip(t_left / np.maximum(t_k, 1.0) - 1.0, lo, hi),
-                  np.minimum(e_k / (c.p_max_w * max(t_full, 1.0)), CONSTANT_ENERGY_CLIP)]
-    return np.concatenate(parts).astype(np.float32)
+    one = {k: (v[None] if isinstance(v, np.ndarray) else v) for k, v in pv.items()}
+    return observation_lanes(c, i, np.array([float(v_mps)]), np.array([float(t_s)]), one, config,
+                             np.array([c.t_max_s if t_max_s is None else float(t_max_s)]),
+                             np.array([c.mass_kg if mass_kg is None else float(mass_kg)]))[0]
 
 
 def observation_lanes(course: Course, i: int, v_mps: np.ndarray, t_s: np.ndarray, pv: dict, config: ObsConfig,
                       t_max_s: np.ndarray, mass_kg: np.ndarray) -> np.ndarray:
     """:func:`observation` of K trips at the same boundary i (speeds, times, reported targets and masses
-    (K,), the preview of :meth:`Course.preview_lanes`), as rows (K, D): the fast path of
-    :func:`drive_views`, checked against :func:`observation` (tests)."""
+    (K,), the preview of :meth:`Course.preview_lanes`), as rows (K, D); :func:`observation` is its
+    batch of one, :func:`drive_views` its batch of many."""
     c = course
     v, t = np.asarray(v_mps, float), np.asarray(t_s, float)
     K = v.size
