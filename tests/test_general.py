@@ -728,6 +728,28 @@ def test_slack_scale_tells_the_policy_m_times_the_slack_and_the_shield_keeps_the
     assert general.scaled_t_max_s(course, late, 3.0) == course.t_max_s
 
 
+def test_grade_scale_reports_the_grades_of_a_route_g_times_as_steep():
+    """drive's grade view against a route whose heights are g times the first's (same boundaries): the
+    observation's route-ahead block told g x the grades equals that route's own, and nothing else of
+    it changes (speed, slack, preview)."""
+    x = np.arange(0, 40_001, 50.0)
+    h = 100 + np.cumsum(np.random.default_rng(3).normal(0, 0.3, x.size))
+    zones = (SpeedZone(5000.0, 9000.0, 50.0),)
+    r1 = build_route(RawRoute("r1", "test", x, h, zones=zones, needs_smoothing=False), sigma_m=None)
+    r2 = build_route(RawRoute("r2", "test", x, 1.6 * h, zones=zones, needs_smoothing=False), sigma_m=None)
+    b = np.array([0, 3000, 5000, 9000, 15_000, 21_000, 27_000, 33_000, 40_000.0])
+    c1, c2 = (general.Course(r, 4000.0, P.mass_kg, P, boundaries_m=b) for r in (r1, r2))
+    cfg = general.ObsConfig(windows_km=WINDOWS_KM)
+    n_ahead = 7 * cfg.horizon + 3 + 3 * len(cfg.windows_km)
+    for i in (0, 3, 6):
+        o1, _ = general.observe(c1, i, 15.0, 900.0, cfg)
+        told, _ = general.observe(c1, i, 15.0, 900.0, cfg, grade_scale=1.6)
+        o2, _ = general.observe(c2, i, 15.0, 900.0, cfg)
+        np.testing.assert_allclose(told[5:5 + n_ahead], o2[5:5 + n_ahead], rtol=1e-5, atol=1e-6)
+        np.testing.assert_array_equal(np.delete(told, np.s_[5:5 + n_ahead]), np.delete(o1, np.s_[5:5 + n_ahead]))
+        assert not np.allclose(told[5:5 + n_ahead], o1[5:5 + n_ahead])
+
+
 def test_lock_step_preview_and_observation_equal_the_per_trip_ones(good_policy, course):
     """Course.preview_lanes and observation_lanes (drive_views' fast path) against preview and
     observation called trip by trip, at several speeds, times, reported targets and masses."""
@@ -737,13 +759,16 @@ def test_lock_step_preview_and_observation_equal_the_per_trip_ones(good_policy, 
         t = np.array([0.0, 300.0, 900.0, 1500.0])
         t_obs = course.t_max_s * np.array([1.0, 1.3, 0.8, 2.0])
         m_obs = course.mass_kg * np.array([1.0, 0.7, 1.25, 1.4])
+        g = np.array([1.0, 0.5, 2.0, 1.4])
         pv = course.preview_lanes(i, v)
-        rows = general.observation_lanes(course, i, v, t, pv, cfg, t_obs, m_obs)
+        rows = general.observation_lanes(course, i, v, t, pv, cfg, t_obs, m_obs,
+                                         np.stack([general.grade_factors(cfg, x) for x in g]))
         for k in range(v.size):
             one = course.preview(i, float(v[k]))
             for key in ("v_mps", "t_s", "energy_j", "v_min_mps", "t_full_after_s"):
                 np.testing.assert_allclose(pv[key][k], one[key], rtol=1e-12, atol=1e-12)
-            ref = general.observation(course, i, float(v[k]), float(t[k]), one, cfg, float(t_obs[k]), float(m_obs[k]))
+            ref = general.observation(course, i, float(v[k]), float(t[k]), one, cfg, float(t_obs[k]), float(m_obs[k]),
+                                      float(g[k]))
             np.testing.assert_allclose(rows[k], ref, rtol=1e-6, atol=1e-6)
 
 
@@ -756,11 +781,11 @@ def test_lock_step_views_drive_as_drive_does(good_policy):
     inst = generator.make_instance(generator.generate_route(2_000_007, generator.GeneratorConfig(length_km=(30.0, 40.0))),
                                    0.4, 1.1, params)
     c = general.Course.from_instance(inst, params)
-    views = [(m, k) for k in (0.8, 1.0, 1.25) for m in (0.5, 1.0, 2.0, 4.0)]
+    views = [(m, k, g) for g in (1.0, 1.6) for k in (0.8, 1.0, 1.25) for m in (0.5, 1.0, 2.0, 4.0)]
     lanes = general.drive_views(pol, c, views)
     same = 0
-    for j, (m, k) in enumerate(views):
-        r = general.drive(pol, c, slack_scale=m, mass_scale=k)
+    for j, (m, k, g) in enumerate(views):
+        r = general.drive(pol, c, slack_scale=m, mass_scale=k, grade_scale=g)
         assert lanes["on_time"][j] and r["on_time"]
         if list(r["levels"]) == list(lanes["levels"][j]):
             same += 1
@@ -781,25 +806,27 @@ def test_search_is_the_cheapest_on_time_view_never_dearer_than_the_policy(good_p
     optimum, and its levels re-simulated by the plain trip simulation give its energy and arrival."""
     pol = gt.load_policy(good_policy).frozen()
     params = pol.config.params
-    slack_scales, mass_scales = (0.5, 1.0, 2.0, 4.0), (0.8, 1.0, 1.25)
+    views = [(m, k, g) for m in (0.5, 1.0, 2.0, 4.0) for k in (0.8, 1.0, 1.25) for g in (1.0, 1.6)]
     for seed, slack in ((2_000_003, 0.3), (2_000_011, 0.6)):
         inst = generator.make_instance(generator.generate_route(seed, generator.GeneratorConfig(length_km=(20.0, 30.0))),
                                        slack, 1.0, params)
         c, opt = gt.solve_instance(inst, params)
-        best = general.drive_searched(pol, c, slack_scales=slack_scales, mass_scales=mass_scales)
-        each = {(m, k): general.drive(pol, c, slack_scale=m, mass_scale=k) for m in slack_scales for k in mass_scales}
+        best = general.drive_searched(pol, c, views=views)
+        each = {(m, k, g): general.drive(pol, c, slack_scale=m, mass_scale=k, grade_scale=g) for m, k, g in views}
         cheapest = min(r["energy_kwh"] for r in each.values() if r["on_time"])
         assert best["energy_kwh"] == pytest.approx(cheapest, rel=1e-12) and best["on_time"]
-        assert best["energy_kwh"] == pytest.approx(each[best["slack_scale"], best["mass_scale"]]["energy_kwh"], rel=1e-12)
-        assert best["policy_energy_kwh"] == pytest.approx(each[1.0, 1.0]["energy_kwh"], rel=1e-12)
+        picked = each[best["slack_scale"], best["mass_scale"], best["grade_scale"]]
+        assert best["energy_kwh"] == pytest.approx(picked["energy_kwh"], rel=1e-12)
+        assert best["policy_energy_kwh"] == pytest.approx(each[1.0, 1.0, 1.0]["energy_kwh"], rel=1e-12)
         assert best["energy_kwh"] <= best["policy_energy_kwh"] + 1e-12
         assert best["energy_kwh"] >= opt.energy_kwh * (1 - 1e-3)
         trip = simulate_trip(inst.route, c.levels_w[best["levels"]], params, t_max_s=inst.t_max_s,
                              boundaries_m=c.boundaries_m, mass_kg=inst.mass_kg)
         assert trip.energy_kwh == pytest.approx(best["energy_kwh"], rel=1e-9)
         assert trip.arrival_s == pytest.approx(best["arrival_s"], abs=1e-6)
-    with pytest.raises(ValueError, match="include 1"):
-        general.drive_searched(pol, course, slack_scales=(0.5, 2.0))
+    with pytest.raises(ValueError, match="include"):
+        general.drive_searched(pol, course, views=[(0.5, 1.0, 1.0), (2.0, 1.0, 1.0)])
+    assert len(general.SEARCH_VIEWS) == len(set(general.SEARCH_VIEWS)) == 199
 
 
 def test_drive_searches_what_the_policy_is_told_unless_told_not_to(good_policy):
@@ -807,10 +834,10 @@ def test_drive_searches_what_the_policy_is_told_unless_told_not_to(good_policy):
     searched = json.loads(p.stdout.strip().splitlines()[-1])
     p = _drive(["--route", str(TRACK), "--t-max", "1700", "--no-search"], good_policy)
     plain = json.loads(p.stdout.strip().splitlines()[-1])
-    assert plain["slack_scale"] == 1.0 and plain["mass_scale"] == 1.0 and plain["search_ms"] == 0.0
+    assert plain["slack_scale"] == plain["mass_scale"] == plain["grade_scale"] == 1.0 and plain["search_ms"] == 0.0
     assert plain["energy_kwh"] == pytest.approx(plain["policy_energy_kwh"], rel=1e-12)
     assert searched["policy_energy_kwh"] == pytest.approx(plain["energy_kwh"], rel=1e-12)
-    assert searched["slack_scale"] in general.SLACK_SCALES and searched["mass_scale"] in general.MASS_SCALES
+    assert (searched["slack_scale"], searched["mass_scale"], searched["grade_scale"]) in general.SEARCH_VIEWS
     assert searched["search_ms"] > 0
     assert searched["on_time"] and searched["energy_kwh"] <= plain["energy_kwh"] + 1e-12
     assert searched["gap_pct"] == pytest.approx(

@@ -632,7 +632,7 @@ def _cmd_drive(args) -> int:
         print(general_training.format_drive(out), file=sys.stderr)
         print(json.dumps({k: out[k] for k in ("energy_kwh", "arrival_s", "on_time", "optimum_energy_kwh", "gap_pct",
                                               "levels_kw", "boundaries_m", "decision_ms", "feasible",
-                                              "slack_scale", "mass_scale", "search_ms",
+                                              "slack_scale", "mass_scale", "grade_scale", "search_ms",
                                               "policy_energy_kwh")},
                          allow_nan=False))
     else:

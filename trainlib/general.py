@@ -214,16 +214,17 @@ class Course:
         return np.interp(np.asarray(v_mps, float), grid, T[j])
 
     def _kernel_args(self, i: int, lanes: int = 1) -> tuple:
-        """The kernel's inputs of segment i at every level, ``lanes`` times over, prepared once."""
-        key = i if lanes == 1 else ("lanes", i, lanes)
-        args = self._segment_args.get(key)
+        """The kernel's inputs of segment i at every level, ``lanes`` times over (prepared once for one
+        lane; for more, anew: a (lanes x levels, steps) power matrix per segment is too large to keep)."""
+        args = self._segment_args.get(i) if lanes == 1 else None
         if args is None:
             sl = slice(int(self.edges[i]), int(self.edges[i + 1]))
             p, L = self.params, self.n_levels
-            power = np.tile(np.repeat(self.levels_w[:, None], sl.stop - sl.start, 1), (lanes, 1))
+            power = np.repeat(np.tile(self.levels_w, lanes)[:, None], sl.stop - sl.start, 1)
             args = physics._prepare(np.full(lanes * L, p.v_floor_mps), power, self.steps.ds_m[sl], self.steps.dh_m[sl],
                                     self.vmax[sl], self.mass_kg, p.mu, p.cd, p.area_m2)
-            self._segment_args[key] = args
+            if lanes == 1:
+                self._segment_args[i] = args
         return args
 
     def preview(self, i: int, v_mps: float) -> dict:
@@ -267,6 +268,8 @@ class Course:
         ``SHIELD_MARGIN_S`` to spare; otherwise the chosen level is re-simulated to the end, and where
         it would be late, every level.
         """
+        if t_s + pv["t_s"][level] + pv["t_full_after_s"][level] <= self.t_max_s - SHIELD_MARGIN_S:
+            return level                      # the table's answer, with the margin to spare
         return int(self.shield_lanes(np.array([level]), np.array([float(t_s)]),
                                      {k: (v[None] if isinstance(v, np.ndarray) else v) for k, v in pv.items()})[0])
 
@@ -370,31 +373,68 @@ def route_windows(course: Course, windows_km: tuple[float, ...]) -> np.ndarray:
 
 
 def observe(course: Course, i: int, v_mps: float, t_s: float, config: ObsConfig,
-            t_max_s: float | None = None, mass_kg: float | None = None) -> tuple[np.ndarray, dict]:
+            t_max_s: float | None = None, mass_kg: float | None = None,
+            grade_scale: float = 1.0) -> tuple[np.ndarray, dict]:
     """Route-agnostic observation at boundary i with speed v and elapsed time t; and the preview."""
     pv = course.preview(i, v_mps)
-    return observation(course, i, v_mps, t_s, pv, config, t_max_s, mass_kg), pv
+    return observation(course, i, v_mps, t_s, pv, config, t_max_s, mass_kg, grade_scale), pv
+
+
+def grade_factors(config: ObsConfig, grade_scale: float) -> np.ndarray:
+    """Factors over the observation's route-ahead block (:func:`route_ahead`, then :func:`route_windows`):
+    ``grade_scale`` at every grade entry (the segments' mean and third slopes, the rest's mean slope and
+    climb per km, the windows' mean slopes), 1 elsewhere."""
+    h = config.horizon
+    f = np.ones(7 * h + 3 + 3 * len(config.windows_km))
+    for j in range(h):
+        f[7 * j + 2:7 * j + 6] = grade_scale
+    f[7 * h + 1:7 * h + 3] = grade_scale
+    f[7 * h + 4::3] = grade_scale
+    return f
 
 
 def observation(course: Course, i: int, v_mps: float, t_s: float, pv: dict, config: ObsConfig,
-                t_max_s: float | None = None, mass_kg: float | None = None) -> np.ndarray:
+                t_max_s: float | None = None, mass_kg: float | None = None, grade_scale: float = 1.0) -> np.ndarray:
     """The observation at boundary i from the level preview ``pv`` of :meth:`Course.preview` there.
 
-    ``t_max_s`` and ``mass_kg`` are the time target and the mass the observation *reports* (default:
-    the course's own); only :func:`drive`'s ``slack_scale`` and ``mass_scale`` set others.  The preview's
-    physics and the shield always keep the course's."""
+    ``t_max_s``, ``mass_kg`` and ``grade_scale`` are what the observation *reports*: the time target,
+    the mass, and the route's grades times that factor (default: the course's own); only
+    :func:`drive`'s views set others.  The preview's physics and the shield always keep the course's."""
     c = course
-    one = {k: (v[None] if isinstance(v, np.ndarray) else v) for k, v in pv.items()}
-    return observation_lanes(c, i, np.array([float(v_mps)]), np.array([float(t_s)]), one, config,
-                             np.array([c.t_max_s if t_max_s is None else float(t_max_s)]),
-                             np.array([c.mass_kg if mass_kg is None else float(mass_kg)]))[0]
+    rem_m = c.route.length_m - float(c.boundaries_m[i])
+    t_left = (c.t_max_s if t_max_s is None else t_max_s) - t_s
+    t_seg = pv["t_s"]
+    seg_t_full = float(t_seg[-1])
+    t_full = seg_t_full + float(pv["t_full_after_s"][-1])
+    lo, hi = -1.0, config.slack_clip
+    head = np.array([v_mps / V_REF_MPS, rem_m / DISTANCE_REF_M, min(max(t_left / t_full - 1.0, lo), hi),
+                     min(max(rem_m / max(t_left, 1.0) / V_REF_MPS, 0.0), 4.0),
+                     (c.mass_kg if mass_kg is None else mass_kg) / c.params.mass_kg])
+    if i + 1 < c.n:
+        slack_after = (t_left - t_seg) / np.maximum(pv["t_full_after_s"], 1.0) - 1.0
+    else:
+        slack_after = (t_left - t_seg) / max(seg_t_full, 1.0)
+    ahead = route_ahead(c, config.horizon)[i]
+    if config.windows_km:
+        ahead = np.concatenate([ahead, route_windows(c, config.windows_km)[i]])
+    if grade_scale != 1.0:
+        ahead = ahead * grade_factors(config, grade_scale)
+    parts = [head, ahead, pv["v_mps"] / V_REF_MPS, pv["energy_j"] / (c.p_max_w * seg_t_full),
+             pv["v_min_mps"] / V_REF_MPS, np.clip(slack_after, lo, hi)]
+    if config.constant_levels:
+        t_k, e_k = c.constant_level_after(i, v_mps)
+        parts += [np.clip(t_left / np.maximum(t_k, 1.0) - 1.0, lo, hi),
+                  np.minimum(e_k / (c.p_max_w * max(t_full, 1.0)), CONSTANT_ENERGY_CLIP)]
+    return np.concatenate(parts).astype(np.float32)
 
 
 def observation_lanes(course: Course, i: int, v_mps: np.ndarray, t_s: np.ndarray, pv: dict, config: ObsConfig,
-                      t_max_s: np.ndarray, mass_kg: np.ndarray) -> np.ndarray:
+                      t_max_s: np.ndarray, mass_kg: np.ndarray, grade_factor_rows: np.ndarray | None = None) -> np.ndarray:
     """:func:`observation` of K trips at the same boundary i (speeds, times, reported targets and masses
-    (K,), the preview of :meth:`Course.preview_lanes`), as rows (K, D); :func:`observation` is its
-    batch of one, :func:`drive_views` its batch of many."""
+    (K,), the preview of :meth:`Course.preview_lanes`, and per trip the :func:`grade_factors` (K, A) or
+    None), as rows (K, D): the batch path of
+    :func:`drive_views`, checked against :func:`observation` row by row (tests; a batch of one costs
+    three times :func:`observation`'s ~50 us, so :func:`drive` keeps the plain one)."""
     c = course
     v, t = np.asarray(v_mps, float), np.asarray(t_s, float)
     K = v.size
@@ -414,7 +454,8 @@ def observation_lanes(course: Course, i: int, v_mps: np.ndarray, t_s: np.ndarray
     ahead = route_ahead(c, config.horizon)[i]
     if config.windows_km:
         ahead = np.concatenate([ahead, route_windows(c, config.windows_km)[i]])
-    parts = [head, np.broadcast_to(ahead, (K, ahead.size)), pv["v_mps"] / V_REF_MPS,
+    ahead = np.broadcast_to(ahead, (K, ahead.size)) if grade_factor_rows is None else ahead * grade_factor_rows
+    parts = [head, ahead, pv["v_mps"] / V_REF_MPS,
              pv["energy_j"] / (c.p_max_w * seg_t_full[:, None]), pv["v_min_mps"] / V_REF_MPS, np.clip(slack_after, lo, hi)]
     if config.constant_levels:
         tk, ek = (np.stack(a) for a in zip(*(c.constant_level_after(i, x) for x in v)))
@@ -573,15 +614,15 @@ def scaled_t_max_s(course: Course, state: DriveState, slack_scale: float) -> flo
 
 
 def drive(policy, course: Course, state: DriveState | None = None, shield: bool = True,
-          slack_scale: float = 1.0, mass_scale: float = 1.0) -> dict:
+          slack_scale: float = 1.0, mass_scale: float = 1.0, grade_scale: float = 1.0) -> dict:
     """Drive ``course`` from ``state`` (default: the standing start) with ``policy`` (a :class:`Policy`
     or a function obs -> level index); the one rollout loop of the route-general policy.
 
     ``slack_scale`` m: the observation reports a time target whose slack over the fastest trip from
     ``state`` is m times the real one (:func:`scaled_t_max_s`; a policy that drives too fast for a
     line is told it has more time, m > 1); the shield keeps the real target.  ``mass_scale`` k: the
-    observation reports k times the train's mass (the preview's physics keeps the real one).  Both 1:
-    the policy as trained.
+    observation reports k times the train's mass, ``grade_scale`` g the route's grades times g (the
+    preview's physics keeps the real ones).  All 1: the policy as trained.
 
     Returns per segment the level chosen and driven, and the state after it, plus totals and the
     time per decision (observation + network) in milliseconds.
@@ -595,7 +636,7 @@ def drive(policy, course: Course, state: DriveState | None = None, shield: bool 
     rows, dec = [], []
     while i < course.n:
         t0 = time.perf_counter()
-        obs, pv = observe(course, i, v, t, cfg, t_max_obs, mass_obs)
+        obs, pv = observe(course, i, v, t, cfg, t_max_obs, mass_obs, grade_scale)
         t1 = time.perf_counter()
         a = int(act(obs))
         t2 = time.perf_counter()
@@ -611,13 +652,20 @@ def drive(policy, course: Course, state: DriveState | None = None, shield: bool 
             "energy_kwh": e / 3.6e6, "arrival_s": t, "on_time": t <= course.t_max_s + 1e-9,
             "observe_ms": float(np.median(dec[:, 0])), "network_ms": float(np.median(dec[:, 1])),
             "shielded": int(sum(r["shielded"] for r in rows)), "slack_scale": float(slack_scale),
-            "mass_scale": float(mass_scale)}
+            "mass_scale": float(mass_scale), "grade_scale": float(grade_scale)}
 
 
 SLACK_SCALES = tuple(float(m) for m in np.round(np.geomspace(0.25, 4.0, 17), 3))
-"""Slack scales :func:`drive_searched` tries: 0.25 .. 4 in 17 geometric steps (1 among them)."""
+"""Slack scales of the search: 0.25 .. 4 in 17 geometric steps (1 among them)."""
 MASS_SCALES = (0.7, 0.8, 0.9, 1.0, 1.1, 1.25, 1.4)
-"""Mass scales :func:`drive_searched` tries (1 among them)."""
+"""Mass scales of the search (1 among them)."""
+GRADE_SCALES = (0.5, 0.7, 1.4, 2.0)
+"""Grade scales of the search besides 1, each with a coarser grid of the other two (:data:`SEARCH_VIEWS`)."""
+SEARCH_VIEWS = tuple([(m, k, 1.0) for k in MASS_SCALES for m in SLACK_SCALES]
+                     + [(m, k, g) for g in GRADE_SCALES for k in (0.7, 0.9, 1.0, 1.25) for m in SLACK_SCALES[::4]])
+"""The (slack, mass, grade) views :func:`drive_searched` drives, 199: every slack x mass scale at the
+real grades (119), and 5 slack x 4 mass scales at each other grade scale (80).  Chosen on validation
+instances (README, "Shipped since: the departure search")."""
 
 
 def _scores(policy, obs: np.ndarray) -> np.ndarray:
@@ -630,57 +678,71 @@ def _scores(policy, obs: np.ndarray) -> np.ndarray:
     return np.array([int(act(o)) for o in obs])
 
 
-def drive_views(policy, course: Course, views, state: DriveState | None = None) -> dict:
-    """:func:`drive` (shielded) for several (slack_scale, mass_scale) *views* at once, in lock step: at
-    every boundary one kernel batch previews every trip, one network batch decides for all.
+def drive_views(policy, course: Course, views, state: DriveState | None = None,
+                bound_kwh: float = math.inf) -> dict:
+    """:func:`drive` (shielded) for several *views* (slack_scale, mass_scale[, grade_scale]) at once, in
+    lock step: at every boundary one kernel batch previews every trip, one network batch decides for all.
 
-    The fast path of :func:`drive_searched`; returns arrays (K,) "energy_kwh", "arrival_s", "on_time"
-    and (K, segments) "levels".  A batch of rows can round differently from one row in the network's
+    The fast path of :func:`drive_searched`; returns arrays (K,) "energy_kwh", "arrival_s", "on_time",
+    "pruned" and (K, segments) "levels".  A trip whose energy passes ``bound_kwh`` (in the search: the
+    policy's own trip) is dropped there, since energy only adds up: "pruned", its totals those of the
+    moment it was dropped, its later levels 0.  A batch of rows can round differently from one row in the network's
     matrix products, so a near-tie may go the other way than in :func:`drive`; the search therefore
     re-drives the view it picks with :func:`drive` (tests compare the two).
     """
     st = state or DriveState(0, course.params.v_floor_mps, 0.0, 0.0)
-    views = [(float(m), float(k)) for m, k in views]
+    views = [tuple(float(x) for x in (tuple(w) + (1.0,))[:3]) for w in views]
     K = len(views)
     cfg = policy.config.obs if hasattr(policy, "config") else ObsConfig()
-    t_obs = np.array([scaled_t_max_s(course, st, m) if st.i < course.n else course.t_max_s for m, _ in views])
-    m_obs = np.array([course.mass_kg * k for _, k in views])
+    t_obs = np.array([scaled_t_max_s(course, st, m) if st.i < course.n else course.t_max_s for m, _, _ in views])
+    m_obs = np.array([course.mass_kg * k for _, k, _ in views])
+    grades = {g for _, _, g in views}
+    g_rows = None if grades == {1.0} else np.stack([grade_factors(cfg, g) for _, _, g in views])
     v, t, e = np.full(K, st.v_mps), np.full(K, st.t_s), np.full(K, st.energy_j)
-    lanes = np.arange(K)
     levels = np.zeros((K, max(course.n - st.i, 0)), dtype=np.int64)
+    live = np.arange(K)                                   # trips still driving
+    bound_j = bound_kwh * 3.6e6
     for i in range(st.i, course.n):
-        pv = course.preview_lanes(i, v)
-        a = _scores(policy, observation_lanes(course, i, v, t, pv, cfg, t_obs, m_obs)).astype(np.int64)
-        a = course.shield_lanes(a, t, pv)
-        levels[:, i - st.i] = a
-        v, t, e = pv["v_mps"][lanes, a], t + pv["t_s"][lanes, a], e + pv["energy_j"][lanes, a]
-    return {"energy_kwh": e / 3.6e6, "arrival_s": t, "on_time": t <= course.t_max_s + 1e-9, "levels": levels,
-            "views": views}
+        live = live[e[live] <= bound_j]
+        if not live.size:
+            break
+        rows = np.arange(live.size)
+        pv = course.preview_lanes(i, v[live])
+        obs = observation_lanes(course, i, v[live], t[live], pv, cfg, t_obs[live], m_obs[live],
+                                None if g_rows is None else g_rows[live])
+        a = course.shield_lanes(_scores(policy, obs).astype(np.int64), t[live], pv)
+        levels[live, i - st.i] = a
+        v[live], t[live], e[live] = pv["v_mps"][rows, a], t[live] + pv["t_s"][rows, a], e[live] + pv["energy_j"][rows, a]
+    pruned = np.ones(K, dtype=bool)
+    pruned[live[e[live] <= bound_j]] = False
+    return {"energy_kwh": e / 3.6e6, "arrival_s": t, "on_time": (t <= course.t_max_s + 1e-9) & ~pruned,
+            "pruned": pruned, "levels": levels, "views": views}
 
 
-def drive_searched(policy, course: Course, state: DriveState | None = None,
-                   slack_scales: tuple[float, ...] = SLACK_SCALES, mass_scales: tuple[float, ...] = MASS_SCALES) -> dict:
+def drive_searched(policy, course: Course, state: DriveState | None = None, views=SEARCH_VIEWS) -> dict:
     """The policy's trip with what it is told searched before departure: every view (slack scale m,
-    mass scale k) of :func:`drive` is driven (shielded, from ``state``; :func:`drive_views` in lock
-    step), and the cheapest on-time one is driven again by :func:`drive` and returned.
+    mass scale k, grade scale g) of :func:`drive` is driven (shielded, from ``state``;
+    :func:`drive_views` in lock step), and the cheapest on-time one is driven again by :func:`drive`
+    and returned.
 
     The search is over the trip, not per decision: each decision is still one observation and one
     network pass (``observe_ms`` + ``network_ms``); the search's wall time is ``search_ms``.  The view
-    (1, 1), the policy as trained, is always driven too, and its trip is returned whenever the picked
-    one is dearer or late (a fortified search: never dearer than the policy's own trip).
+    (1, 1, 1), the policy as trained, must be among ``views``; it is driven first, its energy bounds
+    the others (:func:`drive_views`), and its trip is returned whenever the picked one is dearer or
+    late (a fortified search: never dearer than the policy's own trip).
     """
-    if 1.0 not in slack_scales or 1.0 not in mass_scales:
-        raise ValueError("drive_searched: the scales must include 1 (the policy as trained)")
+    views = [tuple(float(x) for x in w) for w in views]
+    if (1.0, 1.0, 1.0) not in views:
+        raise ValueError("drive_searched: the views must include (1, 1, 1) (the policy as trained)")
     t0 = time.perf_counter()
-    views = [(m, k) for k in mass_scales for m in slack_scales]
-    lanes = drive_views(policy, course, views, state)
     own = drive(policy, course, state)
+    lanes = drive_views(policy, course, views, state, bound_kwh=own["energy_kwh"] if own["on_time"] else math.inf)
     best = own
     cost = np.where(lanes["on_time"], lanes["energy_kwh"], np.inf)
     if np.isfinite(cost).any():
-        m, k = views[int(np.argmin(cost))]
-        if (m, k) != (1.0, 1.0):
-            trip = drive(policy, course, state, slack_scale=m, mass_scale=k)
+        m, k, g = views[int(np.argmin(cost))]
+        if (m, k, g) != (1.0, 1.0, 1.0):
+            trip = drive(policy, course, state, slack_scale=m, mass_scale=k, grade_scale=g)
             if trip["on_time"] and trip["energy_kwh"] < own["energy_kwh"]:
                 best = trip
     ms = (time.perf_counter() - t0) * 1e3

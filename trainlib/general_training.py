@@ -618,8 +618,8 @@ def evaluate_instance(task) -> dict:
             "heuristic_kwh": heur["energy_kwh"], "heuristic_on_time": bool(heur["arrival_s"] <= inst.t_max_s),
             "heuristic_gap_pct": 100.0 * (heur["energy_kwh"] / opt.energy_kwh - 1.0),
             "decision_ms": res["observe_ms"] + res["network_ms"], "network_ms": res["network_ms"],
-            "slack_scale": res["slack_scale"], "mass_scale": res["mass_scale"], "search_ms": res["search_ms"],
-            "policy_kwh": res["policy_energy_kwh"], "policy_on_time": bool(res["policy_on_time"]),
+            "slack_scale": res["slack_scale"], "mass_scale": res["mass_scale"], "grade_scale": res["grade_scale"],
+            "search_ms": res["search_ms"], "policy_kwh": res["policy_energy_kwh"], "policy_on_time": bool(res["policy_on_time"]),
             "policy_gap_pct": 100.0 * (res["policy_energy_kwh"] / opt.energy_kwh - 1.0),
             "drive_s": t_drive, "optimum_s": t_opt}
 
@@ -704,7 +704,8 @@ def drive_command(args) -> dict:
            "optimum_levels_kw": None if opt is None else [float(x) for x in opt.levels_kw],
            "boundaries_m": [float(x) for x in course.boundaries_m[state.i:]],
            "decision_ms": res["observe_ms"] + res["network_ms"], "network_ms": res["network_ms"],
-           "slack_scale": res["slack_scale"], "mass_scale": res["mass_scale"], "search_ms": res["search_ms"],
+           "slack_scale": res["slack_scale"], "mass_scale": res["mass_scale"], "grade_scale": res["grade_scale"],
+           "search_ms": res["search_ms"],
            "policy_energy_kwh": res["policy_energy_kwh"], "segments": rows}
     return out
 
@@ -722,8 +723,8 @@ def format_drive(out: dict) -> str:
         lines.append(f"infeasible: even full power from here arrives at {out['fastest_arrival_s']:.1f} s > t_max "
                      f"{out['t_max_s']:.1f} s; the advice is the fastest trip")
     lines.append(f"policy: {out['energy_kwh']:.1f} kWh, arrival {out['arrival_s']:.1f} s "
-                 f"({'on time' if out['on_time'] else 'LATE'}), told {out['slack_scale']:g} x the slack and "
-                 f"{out['mass_scale']:g} x the mass"
+                 f"({'on time' if out['on_time'] else 'LATE'}), told {out['slack_scale']:g} x the slack, "
+                 f"{out['mass_scale']:g} x the mass and {out['grade_scale']:g} x the grades"
                  + (f" (searched in {out['search_ms']:.0f} ms; as trained: {out['policy_energy_kwh']:.1f} kWh)"
                     if out["search_ms"] > 0 else ""))
     if out["optimum_energy_kwh"] is not None:
