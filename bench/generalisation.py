@@ -12,8 +12,9 @@ The test suite is fixed (no retraining, nothing chosen on it):
 * every TTOBench track in data/ttobench/tracks at s = 0.1, 0.3, 0.6 and masses 0.9 / 1.0 / 1.1.
 
 Per instance: the policy's (shielded) energy and arrival, driven as ``python -m trainlib drive`` drives
-(what it is told of slack and mass searched before departure, ``trainlib.general.drive_searched``; the policy as
-trained beside it, ``policy_*`` and the JSON's ``policy_alone``), the exact optimum (``trainlib.optimal``,
+(what it is told of slack, mass and grades searched before departure,
+``trainlib.general.drive_searched``; the policy as trained beside it, ``policy_*`` and the JSON's
+``policy_alone``), the exact optimum (``trainlib.optimal``,
 default settings), the best on-time constant power and the punctual heuristic; on the default
 route also the per-route ``final_shielded`` model if a trained run is found (``make run`` writes
 runs/final_shielded).  Last line JSON.

@@ -26,11 +26,11 @@
 #
 # It is trained on generated freight lines (`trainlib.generator`) by imitating the exact optimum
 # (`trainlib.optimal`) with DAgger, and measured on routes it never saw against that optimum.
-# Before departure it drives the line once for each of 119 *views*: the observation is told 0.25-4
-# times the real slack and 0.7-1.4 times the real mass (the physics and the shield keep the real
-# ones), and the cheapest on-time trip is driven (`trainlib.general.drive_searched`, as
-# `python -m trainlib drive` does); each decision is still one observation and one network pass.
-# `policy_gap_pct` below is the policy as trained (both scales 1).
+# Before departure it drives the line once for each of 199 *views*: the observation is told 0.25-4
+# times the real slack, 0.7-1.4 times the real mass and 0.5-2 times the real grades (the physics and
+# the shield keep the real ones), and the cheapest on-time trip is driven
+# (`trainlib.general.drive_searched`, as `python -m trainlib drive` does); each decision is still one
+# observation and one network pass.  `policy_gap_pct` below is the policy as trained (all scales 1).
 
 # %% tags=["parameters"]
 fast = True           # True: train a tiny policy on a few short routes; False: the shipped models/general
@@ -90,7 +90,7 @@ pd.DataFrame(ref_stats).round(4)
 # %% [markdown]
 # ## The policy
 # Full mode loads the shipped policy (`models/general`, an ensemble of 4 networks trained by
-# `python -m trainlib train-general configs/general_ensemble.toml --out models/general`); fast mode
+# `python -m trainlib train-general configs/general_hilly_more.toml --out models/general`); fast mode
 # trains a tiny one here on a few short routes, so that the notebook runs in seconds.
 
 # %%

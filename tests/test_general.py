@@ -46,12 +46,12 @@ def test_env_passes_check_env_and_is_registered():
 
 
 def test_env_with_the_shipped_training_config_passes_check_env_and_fits_the_shipped_policy():
-    """The environment of configs/general_ensemble.toml (wide half, distance windows), the config the
-    shipped policy was trained with (its training.json says so), drives the shipped policy."""
-    train = gt.load_config(gt.REPO_DIR / "configs" / "general_ensemble.toml")
+    """The environment of configs/general_hilly_more.toml (three route families, distance windows), the
+    config the shipped policy was trained with (its training.json says so), drives the shipped policy."""
+    train = gt.load_config(gt.REPO_DIR / "configs" / "general_hilly_more.toml")
     shipped = gt.load_policy()
     info = json.loads((gt.SHIPPED_POLICY_DIR / "training.json").read_text())
-    assert "configs/general_ensemble.toml" in info["command"]
+    assert "configs/general_hilly_more.toml" in info["command"]
     assert gt.GeneralTrainConfig.from_dict(info["train_config"]) == train
     assert shipped.config == train.policy and shipped.config.members == 4
     assert sum(f.stat().st_size for f in gt.SHIPPED_POLICY_DIR.iterdir()) < 1_000_000       # the folder under 1 MB
