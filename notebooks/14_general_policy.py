@@ -133,7 +133,7 @@ summary = {"instances": len(table), "on_time_share": float(table["on_time"].mean
            "share_below_best_constant": float((table["gap_vs_best_constant_pct"] < 0).mean()),
            "policy_as_trained_median_gap_pct": float(table["policy_gap_pct"].median()),
            "policy_as_trained_p95_gap_pct": float(table["policy_gap_pct"].quantile(0.95)),
-           "slack_search_median_ms": float(table["search_ms"].median())}
+           "search_median_ms": float(table["search_ms"].median())}
 pd.Series(summary)
 
 # %%
