@@ -793,6 +793,12 @@ def test_lock_step_views_drive_as_drive_does(good_policy):
             assert lanes["arrival_s"][j] == pytest.approx(r["arrival_s"], rel=1e-12)
     assert same >= 0.95 * len(views)
     assert len({tuple(x) for x in lanes["levels"]}) > 1              # the views do drive differently
+    bound = float(np.median(lanes["energy_kwh"]))                   # a bound: trips dearer than it are dropped
+    cut = general.drive_views(pol, c, views, bound_kwh=bound)
+    kept = lanes["energy_kwh"] <= bound
+    assert np.array_equal(cut["pruned"], ~kept) and 0 < kept.sum() < len(views)
+    np.testing.assert_array_equal(cut["energy_kwh"][kept], lanes["energy_kwh"][kept])
+    assert np.all(cut["energy_kwh"][~kept] > bound) and not cut["on_time"][~kept].any()
     mid = general.DriveState(4, 12.0, 600.0, 1.0e8)                  # from a replanning state
     part = general.drive_views(pol, c, [(1.0, 1.0)], mid)
     ref = general.drive(pol, c, mid)

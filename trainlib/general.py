@@ -20,7 +20,10 @@ level that is still on time, so every trip is on time whenever the fastest trip 
 :class:`Course` prepares one instance (route segmented by the thesis's combined strategy, train,
 time target); :func:`observe` computes the observation and the preview at a state; the Gymnasium
 environment :class:`GeneralPowerEnv` (``trainlib/GeneralPower-v0``) draws a generated instance at
-every reset; :func:`drive` runs a policy over a course (from the start, or from a replanning state).
+every reset; :func:`drive` runs a policy over a course (from the start, or from a replanning state);
+:func:`drive_searched` is how ``python -m trainlib drive`` drives: the policy once per *view* (what its
+observation reports of the slack, the mass and the grades, :data:`SEARCH_VIEWS`), all views in lock
+step (:func:`drive_views`), and the cheapest on-time trip driven.
 
 How the shipped policy is trained is :mod:`trainlib.general_training` (imitation of the exact
 optimum, DAgger); this module holds no training.
@@ -686,9 +689,9 @@ def drive_views(policy, course: Course, views, state: DriveState | None = None,
     The fast path of :func:`drive_searched`; returns arrays (K,) "energy_kwh", "arrival_s", "on_time",
     "pruned" and (K, segments) "levels".  A trip whose energy passes ``bound_kwh`` (in the search: the
     policy's own trip) is dropped there, since energy only adds up: "pruned", its totals those of the
-    moment it was dropped, its later levels 0.  A batch of rows can round differently from one row in the network's
-    matrix products, so a near-tie may go the other way than in :func:`drive`; the search therefore
-    re-drives the view it picks with :func:`drive` (tests compare the two).
+    moment it was dropped, its later levels 0.  A batch of rows can round differently from one row in
+    the network's matrix products, so a near-tie may go the other way than in :func:`drive`; the search
+    therefore re-drives the view it picks with :func:`drive` (tests compare the two).
     """
     st = state or DriveState(0, course.params.v_floor_mps, 0.0, 0.0)
     views = [tuple(float(x) for x in (tuple(w) + (1.0,))[:3]) for w in views]
