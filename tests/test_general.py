@@ -551,6 +551,14 @@ def test_the_shipped_training_config_loads_and_bad_distribution_keys_name_file_a
         ensemble.first_instances + ensemble.rounds * ensemble.instances_per_round    # as many default + wide
     assert dataclasses.replace(more, name=hilly.name, first_instances=480, instances_per_round=240, distribution=dataclasses
                                .replace(more.distribution, p_wide=0.35, p_hilly=0.3)) == hilly
+    trend = gt.load_config(gt.REPO_DIR / "configs" / "general_hilly_trend.toml")  # + a grade trend on the wide family
+    assert trend.distribution.wide.trend_slope == 0.01
+    assert dataclasses.replace(trend, name=more.name, distribution=dataclasses.replace(
+        trend.distribution, wide=dataclasses.replace(trend.distribution.wide, trend_slope=0.0))) == more
+    descents = gt.load_config(gt.REPO_DIR / "configs" / "general_descent_lines.toml")  # a measuring set
+    assert descents.validation_instances == 40 and descents.seed == cfg.seed
+    drawn = [gt.validation_instance(descents, k).route for k in range(6)]
+    assert all(r.raw.meta["generator"]["trend_slope"] == 0.01 and 15.0 <= r.length_m / 1000 <= 60.0 for r in drawn)
     cases = {"[distribution.wide]\nzone_gaps_km = 0.0\n": "distribution.wide: unknown key",
              "[distribution]\np_wide = 2.0\n": "p_wide",
              "[distribution.hilly]\nmax_slopes = 0.04\n": "distribution.hilly: unknown key",
