@@ -33,7 +33,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from trainlib.general_training import benchmark_suite, evaluate_instance, load_policy  # noqa: E402
+from trainlib.general_training import benchmark_suite, evaluate_instance, gap_summary, load_policy  # noqa: E402
 
 def per_route_model(run_dir: Path) -> dict | None:
     """The per-route final_shielded model on the default route (if a trained run is there)."""
@@ -115,10 +115,7 @@ def main(argv=None) -> int:
            "share_below_best_constant": float((df["gap_vs_best_constant_pct"] < 0).mean()),
            "decision_ms": float(df["decision_ms"].median()), "network_ms": float(df["network_ms"].median()),
            "search_ms": float(df["search_ms"].median()), "search_ms_max": float(df["search_ms"].max()),
-           "policy_alone": {"on_time_share": float(df["policy_on_time"].mean()),
-                            "median_gap_pct": float(df["policy_gap_pct"].median()),
-                            "p95_gap_pct": float(df["policy_gap_pct"].quantile(0.95)),
-                            "max_gap_pct": float(df["policy_gap_pct"].max())},
+           "policy_alone": {"on_time_share": float(df["policy_on_time"].mean()), **gap_summary(df["policy_gap_pct"])},
            "train_seconds": train_s, "suite_seconds": round(time.perf_counter() - t_all, 1),
            "default_route_gap_pct": float(d["gap_pct"]),
            "per_route_default_kwh": None if prm is None else prm["energy_kwh"]}

@@ -808,7 +808,7 @@ def test_lock_step_views_drive_as_drive_does(good_policy):
     np.testing.assert_array_equal(cut["energy_kwh"][kept], lanes["energy_kwh"][kept])
     assert np.all(cut["energy_kwh"][~kept] > bound) and not cut["on_time"][~kept].any()
     mid = general.DriveState(4, 12.0, 600.0, 1.0e8)                  # from a replanning state
-    part = general.drive_views(pol, c, [(1.0, 1.0)], mid)
+    part = general.drive_views(pol, c, [(1.0, 1.0, 1.0)], mid)
     ref = general.drive(pol, c, mid)
     assert list(part["levels"][0]) == list(ref["levels"])
     assert part["energy_kwh"][0] == pytest.approx(ref["energy_kwh"], rel=1e-12)

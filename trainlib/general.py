@@ -383,6 +383,13 @@ def observe(course: Course, i: int, v_mps: float, t_s: float, config: ObsConfig,
     return observation(course, i, v_mps, t_s, pv, config, t_max_s, mass_kg, grade_scale), pv
 
 
+def route_ahead_block(course: Course, i: int, config: ObsConfig) -> np.ndarray:
+    """The observation's description of the route ahead at boundary i: :func:`route_ahead`, then (with
+    distance windows) :func:`route_windows`."""
+    ahead = route_ahead(course, config.horizon)[i]
+    return np.concatenate([ahead, route_windows(course, config.windows_km)[i]]) if config.windows_km else ahead
+
+
 def grade_factors(config: ObsConfig, grade_scale: float) -> np.ndarray:
     """Factors over the observation's route-ahead block (:func:`route_ahead`, then :func:`route_windows`):
     ``grade_scale`` at every grade entry (the segments' mean and third slopes, the rest's mean slope and
@@ -417,9 +424,7 @@ def observation(course: Course, i: int, v_mps: float, t_s: float, pv: dict, conf
         slack_after = (t_left - t_seg) / np.maximum(pv["t_full_after_s"], 1.0) - 1.0
     else:
         slack_after = (t_left - t_seg) / max(seg_t_full, 1.0)
-    ahead = route_ahead(c, config.horizon)[i]
-    if config.windows_km:
-        ahead = np.concatenate([ahead, route_windows(c, config.windows_km)[i]])
+    ahead = route_ahead_block(c, i, config)
     if grade_scale != 1.0:
         ahead = ahead * grade_factors(config, grade_scale)
     parts = [head, ahead, pv["v_mps"] / V_REF_MPS, pv["energy_j"] / (c.p_max_w * seg_t_full),
@@ -454,9 +459,7 @@ def observation_lanes(course: Course, i: int, v_mps: np.ndarray, t_s: np.ndarray
         slack_after = (t_left[:, None] - t_seg) / np.maximum(pv["t_full_after_s"], 1.0) - 1.0
     else:
         slack_after = (t_left[:, None] - t_seg) / np.maximum(seg_t_full, 1.0)[:, None]
-    ahead = route_ahead(c, config.horizon)[i]
-    if config.windows_km:
-        ahead = np.concatenate([ahead, route_windows(c, config.windows_km)[i]])
+    ahead = route_ahead_block(c, i, config)
     ahead = np.broadcast_to(ahead, (K, ahead.size)) if grade_factor_rows is None else ahead * grade_factor_rows
     parts = [head, ahead, pv["v_mps"] / V_REF_MPS,
              pv["energy_j"] / (c.p_max_w * seg_t_full[:, None]), pv["v_min_mps"] / V_REF_MPS, np.clip(slack_after, lo, hi)]
@@ -606,14 +609,17 @@ class DriveState:
     energy_j: float = 0.0
 
 
-def scaled_t_max_s(course: Course, state: DriveState, slack_scale: float) -> float:
+def scaled_t_max_s(course: Course, state: DriveState, slack_scale):
     """The time target whose slack over the fastest trip from ``state`` is ``slack_scale`` times the
-    real one: t + T_full (1 + m s), where s = (t_max - t) / T_full - 1 (unchanged where s <= 0)."""
-    if slack_scale == 1.0:
-        return course.t_max_s
+    real one: t + T_full (1 + m s), where s = (t_max - t) / T_full - 1; for a scale or an array of
+    them (the fastest trip simulated once).  The real t_max at m = 1, where s <= 0 and at the end."""
+    m = np.asarray(slack_scale, float)
+    real = np.full(m.shape, course.t_max_s)
+    if state.i >= course.n or np.all(m == 1.0):
+        return real
     t_full = course.full_power_time_s(state.i, state.v_mps)
     slack = (course.t_max_s - state.t_s) / t_full - 1.0
-    return course.t_max_s if slack <= 0.0 else state.t_s + t_full * (1.0 + slack_scale * slack)
+    return real if slack <= 0.0 else np.where(m == 1.0, real, state.t_s + t_full * (1.0 + m * slack))
 
 
 def drive(policy, course: Course, state: DriveState | None = None, shield: bool = True,
@@ -634,7 +640,7 @@ def drive(policy, course: Course, state: DriveState | None = None, shield: bool 
     i, v, t, e = st.i, st.v_mps, st.t_s, st.energy_j
     act = policy.act if hasattr(policy, "act") else policy
     cfg = policy.config.obs if hasattr(policy, "config") else ObsConfig()
-    t_max_obs = scaled_t_max_s(course, st, slack_scale) if i < course.n else course.t_max_s
+    t_max_obs = float(scaled_t_max_s(course, st, slack_scale))
     mass_obs = course.mass_kg * mass_scale
     rows, dec = [], []
     while i < course.n:
@@ -683,7 +689,7 @@ def _scores(policy, obs: np.ndarray) -> np.ndarray:
 
 def drive_views(policy, course: Course, views, state: DriveState | None = None,
                 bound_kwh: float = math.inf) -> dict:
-    """:func:`drive` (shielded) for several *views* (slack_scale, mass_scale[, grade_scale]) at once, in
+    """:func:`drive` (shielded) for several *views* (slack_scale, mass_scale, grade_scale) at once, in
     lock step: at every boundary one kernel batch previews every trip, one network batch decides for all.
 
     The fast path of :func:`drive_searched`; returns arrays (K,) "energy_kwh", "arrival_s", "on_time",
@@ -694,13 +700,12 @@ def drive_views(policy, course: Course, views, state: DriveState | None = None,
     therefore re-drives the view it picks with :func:`drive` (tests compare the two).
     """
     st = state or DriveState(0, course.params.v_floor_mps, 0.0, 0.0)
-    views = [tuple(float(x) for x in (tuple(w) + (1.0,))[:3]) for w in views]
-    K = len(views)
+    slack_scales, mass_scales, grade_scales = np.asarray(views, float).reshape(-1, 3).T
+    K = slack_scales.size
     cfg = policy.config.obs if hasattr(policy, "config") else ObsConfig()
-    t_obs = np.array([scaled_t_max_s(course, st, m) if st.i < course.n else course.t_max_s for m, _, _ in views])
-    m_obs = np.array([course.mass_kg * k for _, k, _ in views])
-    grades = {g for _, _, g in views}
-    g_rows = None if grades == {1.0} else np.stack([grade_factors(cfg, g) for _, _, g in views])
+    t_obs = scaled_t_max_s(course, st, slack_scales)
+    m_obs = course.mass_kg * mass_scales
+    g_rows = None if np.all(grade_scales == 1.0) else np.stack([grade_factors(cfg, g) for g in grade_scales])
     v, t, e = np.full(K, st.v_mps), np.full(K, st.t_s), np.full(K, st.energy_j)
     levels = np.zeros((K, max(course.n - st.i, 0)), dtype=np.int64)
     live = np.arange(K)                                   # trips still driving
@@ -719,7 +724,7 @@ def drive_views(policy, course: Course, views, state: DriveState | None = None,
     pruned = np.ones(K, dtype=bool)
     pruned[live[e[live] <= bound_j]] = False
     return {"energy_kwh": e / 3.6e6, "arrival_s": t, "on_time": (t <= course.t_max_s + 1e-9) & ~pruned,
-            "pruned": pruned, "levels": levels, "views": views}
+            "pruned": pruned, "levels": levels}
 
 
 def drive_searched(policy, course: Course, state: DriveState | None = None, views=SEARCH_VIEWS) -> dict:
