@@ -825,7 +825,7 @@ def test_search_is_the_cheapest_on_time_view_never_dearer_than_the_policy(good_p
         inst = generator.make_instance(generator.generate_route(seed, generator.GeneratorConfig(length_km=(20.0, 30.0))),
                                        slack, 1.0, params)
         c, opt = gt.solve_instance(inst, params)
-        best = general.drive_searched(pol, c, views=views)
+        best = general.drive_searched(pol, c, views=views, rollout=False)
         each = {(m, k, g): general.drive(pol, c, slack_scale=m, mass_scale=k, grade_scale=g) for m, k, g in views}
         cheapest = min(r["energy_kwh"] for r in each.values() if r["on_time"])
         assert best["energy_kwh"] == pytest.approx(cheapest, rel=1e-12) and best["on_time"]
@@ -856,3 +856,81 @@ def test_drive_searches_what_the_policy_is_told_unless_told_not_to(good_policy):
     assert searched["on_time"] and searched["energy_kwh"] <= plain["energy_kwh"] + 1e-12
     assert searched["gap_pct"] == pytest.approx(
         100 * (searched["energy_kwh"] / searched["optimum_energy_kwh"] - 1), abs=1e-9)
+
+
+def test_deviation_lanes_drive_as_drive_does_with_the_levels_forced(good_policy):
+    """drive_deviations against drive told the same levels (the trip's before j, level l at j, the
+    policy after): the same levels and energies lane by lane (a near-tie may round the other way in
+    the batch, at most one lane in twenty); a lane the shield would raise at j is dropped, and drive
+    shows the shield raising it there; a bound drops exactly the lanes dearer than it."""
+    pol = gt.load_policy(good_policy).frozen()
+    params = pol.config.params
+    inst = generator.make_instance(generator.generate_route(2_000_003, generator.GeneratorConfig(length_km=(20.0, 30.0))),
+                                   0.15, 1.0, params)
+    c = general.Course.from_instance(inst, params)
+    view = (2.0, 0.9, 1.0)
+    base = general.drive(pol, c, slack_scale=view[0], mass_scale=view[1], grade_scale=view[2])
+    dev = general.drive_deviations(pol, c, base, view)
+    assert len(dev["segment"]) == c.n * (c.n_levels - 1)
+    same = dropped = 0
+    for lane, (j, level) in enumerate(zip(dev["segment"], dev["level"])):
+        told = np.r_[base["levels"][:j], level, np.full(c.n - j - 1, -1)]
+        ref = general.drive(pol, c, slack_scale=view[0], mass_scale=view[1], grade_scale=view[2], levels=told)
+        assert list(ref["levels"][:j]) == list(base["levels"][:j]) and ref["on_time"]
+        if dev["pruned"][lane]:
+            assert ref["levels"][j] > level                          # the shield raised it
+            dropped += 1
+            continue
+        if list(ref["levels"]) == list(dev["levels"][lane]):
+            same += 1
+            assert dev["energy_kwh"][lane] == pytest.approx(ref["energy_kwh"], rel=1e-12)
+            assert dev["arrival_s"][lane] == pytest.approx(ref["arrival_s"], rel=1e-12)
+    driven = len(dev["segment"]) - dropped
+    assert dropped > 0 and same >= 0.95 * driven                  # s = 0.15: low levels are late somewhere
+    bound = float(np.median(dev["energy_kwh"][~dev["pruned"]]))
+    cut = general.drive_deviations(pol, c, base, view, bound_kwh=bound)
+    kept = ~dev["pruned"] & (dev["energy_kwh"] <= bound)
+    assert np.array_equal(~cut["pruned"], kept)
+    np.testing.assert_array_equal(cut["energy_kwh"][kept], dev["energy_kwh"][kept])
+    later = general.drive_deviations(pol, c, base, view, first=c.n - 2)
+    assert set(later["segment"]) == {c.n - 2, c.n - 1}
+
+
+def test_rollout_is_no_dearer_than_the_views_and_no_dearer_than_any_one_deviation(good_policy):
+    """drive_searched's rollout: on time, never dearer than the views' pick, never cheaper than the
+    exact optimum, its levels re-simulated by the plain trip simulation; brute force over every
+    one-segment deviation of the views' pick completed by drive: none is cheaper (where the batch drove
+    the same levels); on a one-segment course it is brute force over the levels."""
+    pol = gt.load_policy(good_policy).frozen()
+    params = pol.config.params
+    views = [(m, k, 1.0) for m in (0.5, 1.0, 2.0) for k in (0.8, 1.0)]
+    steps = 0
+    for seed, slack in ((2_000_003, 0.3), (2_000_011, 0.6)):
+        inst = generator.make_instance(generator.generate_route(seed, generator.GeneratorConfig(length_km=(20.0, 30.0))),
+                                       slack, 1.0, params)
+        c, opt = gt.solve_instance(inst, params)
+        plain = general.drive_searched(pol, c, views=views, rollout=False)
+        best = general.drive_searched(pol, c, views=views)
+        assert best["on_time"] and best["views_energy_kwh"] == pytest.approx(plain["energy_kwh"], rel=1e-12)
+        assert opt.energy_kwh * (1 - 1e-3) <= best["energy_kwh"] <= plain["energy_kwh"] + 1e-12
+        assert (best["rollout_steps"] > 0) == (best["energy_kwh"] < plain["energy_kwh"])
+        steps += best["rollout_steps"]
+        trip = simulate_trip(inst.route, c.levels_w[best["levels"]], params, t_max_s=inst.t_max_s,
+                             boundaries_m=c.boundaries_m, mass_kg=inst.mass_kg)
+        assert trip.energy_kwh == pytest.approx(best["energy_kwh"], rel=1e-9)
+        assert trip.arrival_s == pytest.approx(best["arrival_s"], abs=1e-6)
+        view = (plain["slack_scale"], plain["mass_scale"], plain["grade_scale"])
+        dev = general.drive_deviations(pol, c, plain, view)
+        for lane, (j, level) in enumerate(zip(dev["segment"], dev["level"])):
+            told = np.r_[plain["levels"][:j], level, np.full(c.n - j - 1, -1)]
+            ref = general.drive(pol, c, slack_scale=view[0], mass_scale=view[1], grade_scale=view[2], levels=told)
+            if ref["on_time"] and list(ref["levels"]) == list(dev["levels"][lane]):
+                assert best["energy_kwh"] <= ref["energy_kwh"] + 1e-9
+    assert steps > 0                                                # the rollout did improve somewhere
+    route = generator.generate_route(2_000_005, generator.GeneratorConfig(length_km=(3.0, 3.0)))
+    one = general.Course(route, 1.3 * generator.full_power_time_s(route, params), params.mass_kg, params,
+                         boundaries_m=[0.0, route.length_m])
+    trips = [simulate_trip(route, w, params, t_max_s=one.t_max_s) for w in one.levels_w]
+    cheapest = min((t.energy_kwh, k) for k, t in enumerate(trips) if t.arrival_s <= one.t_max_s)
+    ro = general.drive_searched(pol, one, views=views)
+    assert list(ro["levels"]) == [cheapest[1]] and ro["energy_kwh"] == pytest.approx(cheapest[0], rel=1e-9)

@@ -623,7 +623,8 @@ def scaled_t_max_s(course: Course, state: DriveState, slack_scale):
 
 
 def drive(policy, course: Course, state: DriveState | None = None, shield: bool = True,
-          slack_scale: float = 1.0, mass_scale: float = 1.0, grade_scale: float = 1.0) -> dict:
+          slack_scale: float = 1.0, mass_scale: float = 1.0, grade_scale: float = 1.0,
+          levels: np.ndarray | None = None) -> dict:
     """Drive ``course`` from ``state`` (default: the standing start) with ``policy`` (a :class:`Policy`
     or a function obs -> level index); the one rollout loop of the route-general policy.
 
@@ -631,7 +632,9 @@ def drive(policy, course: Course, state: DriveState | None = None, shield: bool 
     ``state`` is m times the real one (:func:`scaled_t_max_s`; a policy that drives too fast for a
     line is told it has more time, m > 1); the shield keeps the real target.  ``mass_scale`` k: the
     observation reports k times the train's mass, ``grade_scale`` g the route's grades times g (the
-    preview's physics keeps the real ones).  All 1: the policy as trained.
+    preview's physics keeps the real ones).  All 1: the policy as trained.  ``levels``: a level index
+    per segment from ``state`` on that is driven instead of the policy's (shielded like it), -1 where
+    the policy decides (:func:`drive_deviations`).
 
     Returns per segment the level chosen and driven, and the state after it, plus totals and the
     time per decision (observation + network) in milliseconds.
@@ -647,7 +650,8 @@ def drive(policy, course: Course, state: DriveState | None = None, shield: bool 
         t0 = time.perf_counter()
         obs, pv = observe(course, i, v, t, cfg, t_max_obs, mass_obs, grade_scale)
         t1 = time.perf_counter()
-        a = int(act(obs))
+        forced = -1 if levels is None else int(levels[i - st.i])
+        a = int(act(obs)) if forced < 0 else forced
         t2 = time.perf_counter()
         d = course.shield(a, t, pv) if shield else a
         dec.append(((t1 - t0) * 1e3, (t2 - t1) * 1e3))
@@ -675,6 +679,12 @@ SEARCH_VIEWS = tuple([(m, k, 1.0) for k in MASS_SCALES for m in SLACK_SCALES]
 """The (slack, mass, grade) views :func:`drive_searched` drives, 199: every slack x mass scale at the
 real grades (119), and 5 slack x 4 mass scales at each other grade scale (80).  Chosen on validation
 instances (README, "Shipped since: the departure search")."""
+
+
+ROLLOUT_VIEWS = 3
+"""How many of the cheapest views' trips :func:`drive_searched` improves by rollout: 3, chosen on
+validation instances against 1 and 2 (README, "Shipped since: the rollout").  Each costs about as
+much as the views' search again."""
 
 
 def _scores(policy, obs: np.ndarray) -> np.ndarray:
@@ -727,17 +737,98 @@ def drive_views(policy, course: Course, views, state: DriveState | None = None,
             "pruned": pruned, "levels": levels}
 
 
-def drive_searched(policy, course: Course, state: DriveState | None = None, views=SEARCH_VIEWS) -> dict:
+def drive_deviations(policy, course: Course, trip: dict, view=(1.0, 1.0, 1.0), state: DriveState | None = None,
+                     first: int = 0, bound_kwh: float = math.inf) -> dict:
+    """Every one-segment deviation of ``trip`` (a :func:`drive` result from ``state``) at its segment j
+    >= ``first``, completed by the policy: lane (j, l) drives the trip's levels before j, level l (not
+    the trip's) at j, then the policy under ``view`` (slack, mass, grade scale, as in :func:`drive`) to
+    the end, shielded; all lanes in lock step as in :func:`drive_views`, each starting at its j from the
+    trip's state there.  A lane whose level the shield would raise at j is not driven (it repeats
+    another), and one whose energy passes ``bound_kwh`` is dropped ("pruned").
+
+    Returns arrays (K,) "segment" (j, counted from ``state``), "level", "energy_kwh", "arrival_s",
+    "on_time", "pruned" and (K, segments) "levels"; the rollout step of :func:`drive_searched`.
+    """
+    st = state or DriveState(0, course.params.v_floor_mps, 0.0, 0.0)
+    base = np.asarray(trip["levels"], dtype=np.int64)
+    rows = trip["segments"]
+    v0 = np.array([st.v_mps] + [r["speed_mps"] for r in rows])
+    t0 = np.array([st.t_s] + [r["time_s"] for r in rows])
+    e0 = np.array([st.energy_j] + [r["energy_j"] for r in rows])
+    J, A = (x.ravel() for x in np.meshgrid(np.arange(first, base.size), np.arange(course.n_levels), indexing="ij"))
+    keep = A != base[J]
+    J, A = J[keep], A[keep]
+    K = J.size
+    m, k, g = (float(x) for x in view)
+    cfg = policy.config.obs if hasattr(policy, "config") else ObsConfig()
+    t_obs = np.full(K, float(scaled_t_max_s(course, st, m)))
+    m_obs = np.full(K, course.mass_kg * k)
+    g_rows = None if g == 1.0 else np.tile(grade_factors(cfg, g), (K, 1))
+    v, t, e = v0[J], t0[J], e0[J]
+    levels = np.tile(base, (K, 1))
+    alive = np.ones(K, dtype=bool)
+    bound_j = bound_kwh * 3.6e6
+    for rel in range(first, base.size):
+        alive &= e <= bound_j
+        live = np.flatnonzero(alive & (J <= rel))
+        if not live.size:
+            if not (alive & (J > rel)).any():
+                break
+            continue
+        i = st.i + rel
+        pv = course.preview_lanes(i, v[live])
+        obs = observation_lanes(course, i, v[live], t[live], pv, cfg, t_obs[live], m_obs[live],
+                                None if g_rows is None else g_rows[live])
+        starting = J[live] == rel
+        want = np.where(starting, A[live], _scores(policy, obs).astype(np.int64))
+        a = course.shield_lanes(want, t[live], pv)
+        alive[live[starting & (a != want)]] = False
+        r = np.arange(live.size)
+        levels[live, rel] = a
+        v[live], t[live], e[live] = pv["v_mps"][r, a], t[live] + pv["t_s"][r, a], e[live] + pv["energy_j"][r, a]
+    alive &= e <= bound_j
+    return {"segment": J, "level": A, "energy_kwh": e / 3.6e6, "arrival_s": t,
+            "on_time": (t <= course.t_max_s + 1e-9) & alive, "pruned": ~alive, "levels": levels}
+
+
+def improve_by_rollout(policy, course: Course, trip: dict, view=(1.0, 1.0, 1.0),
+                       state: DriveState | None = None) -> tuple[dict, int]:
+    """``trip`` (an on-time :func:`drive` result from ``state`` under ``view``) improved by rollout with
+    the policy as base (Bertsekas' policy improvement): all its one-segment deviations completed by
+    the policy under ``view`` (:func:`drive_deviations`) are driven; the cheapest on-time one, if
+    cheaper, replaces the trip, and the next round tries deviations after the one taken (those before
+    it were driven already), until none is cheaper.  Returns the trip (its level sequence driven by
+    :func:`drive`) and the number of deviations taken."""
+    first, steps = 0, 0
+    while trip["on_time"]:
+        dev = drive_deviations(policy, course, trip, view, state, first, bound_kwh=trip["energy_kwh"])
+        cost = np.where(dev["on_time"], dev["energy_kwh"], np.inf)
+        if not np.isfinite(cost).any():
+            break
+        j = int(np.argmin(cost))
+        new = drive(policy, course, state, slack_scale=view[0], mass_scale=view[1], grade_scale=view[2],
+                    levels=dev["levels"][j])
+        if not (new["on_time"] and new["energy_kwh"] < trip["energy_kwh"]):
+            break
+        trip, first, steps = new, int(dev["segment"][j]) + 1, steps + 1
+    return trip, steps
+
+
+def drive_searched(policy, course: Course, state: DriveState | None = None, views=SEARCH_VIEWS,
+                   rollout: int = ROLLOUT_VIEWS) -> dict:
     """The policy's trip with what it is told searched before departure: every view (slack scale m,
     mass scale k, grade scale g) of :func:`drive` is driven (shielded, from ``state``;
-    :func:`drive_views` in lock step), and the cheapest on-time one is driven again by :func:`drive`
-    and returned.
+    :func:`drive_views` in lock step), and the cheapest on-time one is driven again by :func:`drive`;
+    then the trips of the ``rollout`` cheapest on-time views are each improved by rollout
+    (:func:`improve_by_rollout`) and the cheapest result is returned (0: the views' pick as it is).
 
-    The search is over the trip, not per decision: each decision is still one observation and one
-    network pass (``observe_ms`` + ``network_ms``); the search's wall time is ``search_ms``.  The view
-    (1, 1, 1), the policy as trained, must be among ``views``; it is driven first, its energy bounds
-    the others (:func:`drive_views`), and its trip is returned whenever the picked one is dearer or
-    late (a fortified search: never dearer than the policy's own trip).
+    The view (1, 1, 1), the policy as trained, must be among ``views``; it is driven first, its energy
+    bounds the others (:func:`drive_views`), and its trip is returned whenever nothing found is cheaper
+    and on time (a fortified search: never dearer than the policy's own trip).  The search is per trip,
+    its wall time ``search_ms``; ``observe_ms`` and ``network_ms`` are those of one decision of the
+    policy as trained.  ``views_energy_kwh``: the views' pick before the rollout; ``rollout_steps``:
+    the deviations taken in the trip returned.  Views of equal cost are taken nearest the real values
+    first (the sum of |log| of the scales).
     """
     views = [tuple(float(x) for x in w) for w in views]
     if (1.0, 1.0, 1.0) not in views:
@@ -745,17 +836,29 @@ def drive_searched(policy, course: Course, state: DriveState | None = None, view
     t0 = time.perf_counter()
     own = drive(policy, course, state)
     lanes = drive_views(policy, course, views, state, bound_kwh=own["energy_kwh"] if own["on_time"] else math.inf)
-    best = own
     cost = np.where(lanes["on_time"], lanes["energy_kwh"], np.inf)
-    if np.isfinite(cost).any():
-        m, k, g = views[int(np.argmin(cost))]
-        if (m, k, g) != (1.0, 1.0, 1.0):
-            trip = drive(policy, course, state, slack_scale=m, mass_scale=k, grade_scale=g)
-            if trip["on_time"] and trip["energy_kwh"] < own["energy_kwh"]:
-                best = trip
+    picks = []                                   # the cheapest on-time views' trips, re-driven by drive
+    near = np.abs(np.log(np.asarray(views))).sum(axis=1)   # ties go to the view nearest the truth
+    for j in np.lexsort((near, cost))[:max(int(rollout), 1)]:
+        if not np.isfinite(cost[j]):
+            break
+        m, k, g = views[int(j)]
+        trip = own if (m, k, g) == (1.0, 1.0, 1.0) else drive(policy, course, state, slack_scale=m,
+                                                              mass_scale=k, grade_scale=g)
+        if trip["on_time"]:
+            picks.append(trip)
+    best = min(picks + [own], key=lambda r: (not r["on_time"], r["energy_kwh"], r is not own))
+    views_kwh, steps = best["energy_kwh"], 0
+    for trip in picks[:int(rollout)]:
+        new, n = improve_by_rollout(policy, course, trip, (trip["slack_scale"], trip["mass_scale"],
+                                                           trip["grade_scale"]), state)
+        if new["energy_kwh"] < best["energy_kwh"]:
+            best, steps = new, n
     ms = (time.perf_counter() - t0) * 1e3
-    return {**best, "search_ms": ms, "views": len(views), "policy_energy_kwh": own["energy_kwh"],
-            "policy_arrival_s": own["arrival_s"], "policy_on_time": own["on_time"]}
+    return {**best, "search_ms": ms, "views": len(views), "rollout_steps": steps, "views_energy_kwh": views_kwh,
+            "observe_ms": own["observe_ms"], "network_ms": own["network_ms"],
+            "policy_energy_kwh": own["energy_kwh"], "policy_arrival_s": own["arrival_s"],
+            "policy_on_time": own["on_time"]}
 
 
 # --- the Gymnasium environment ---------------------------------------------------------------------

@@ -582,8 +582,9 @@ _POLICIES: dict[str, Policy] = {}
 
 
 def evaluate_instance(task) -> dict:
-    """One suite instance (a worker task): the policy (what it is told searched before departure,
-    :func:`trainlib.general.drive_searched`; the policy as trained beside it, ``policy_*``), the exact
+    """One suite instance (a worker task): the policy (what it is told searched before departure and
+    the trip improved by rollout, :func:`trainlib.general.drive_searched`; the policy as trained beside
+    it, ``policy_*``, and the views' pick before the rollout, ``views_*``), the exact
     optimum, best constant, heuristic.
 
     ``task`` = (group, spec, policy): a :class:`Policy` or a policy folder (None: the shipped one),
@@ -621,7 +622,8 @@ def evaluate_instance(task) -> dict:
             "slack_scale": res["slack_scale"], "mass_scale": res["mass_scale"], "grade_scale": res["grade_scale"],
             "search_ms": res["search_ms"], "policy_kwh": res["policy_energy_kwh"], "policy_on_time": bool(res["policy_on_time"]),
             "policy_gap_pct": 100.0 * (res["policy_energy_kwh"] / opt.energy_kwh - 1.0),
-            "drive_s": t_drive, "optimum_s": t_opt}
+            "views_kwh": res["views_energy_kwh"], "views_gap_pct": 100.0 * (res["views_energy_kwh"] / opt.energy_kwh - 1.0),
+            "rollout_steps": res["rollout_steps"], "drive_s": t_drive, "optimum_s": t_opt}
 
 
 
