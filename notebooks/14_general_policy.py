@@ -28,9 +28,12 @@
 # (`trainlib.optimal`) with DAgger, and measured on routes it never saw against that optimum.
 # Before departure it drives the line once for each of 199 *views*: the observation is told 0.25-4
 # times the real slack, 0.7-1.4 times the real mass and 0.5-2 times the real grades (the physics and
-# the shield keep the real ones), and the cheapest on-time trip is driven
-# (`trainlib.general.drive_searched`, as `python -m trainlib drive` does); each decision is still one
-# observation and one network pass.  `policy_gap_pct` below is the policy as trained (all scales 1).
+# the shield keep the real ones).  The trips of the three cheapest views are then improved by
+# rollout with the policy as base: every one-segment change of a trip, the policy driving on from
+# there, is tried, and a cheaper on-time one replaces it, until none is cheaper.  The cheapest trip
+# is driven (`trainlib.general.drive_searched`, as `python -m trainlib drive` does); each decision of
+# the policy is one observation and one network pass.  `policy_gap_pct` below is the policy as
+# trained (all scales 1), `views_gap_pct` the views' pick before the rollout.
 
 # %% tags=["parameters"]
 fast = True           # True: train a tiny policy on a few short routes; False: the shipped models/general
@@ -123,7 +126,7 @@ if fast:
 rows = [gt.evaluate_instance((g, spec, policy)) for g, spec in tqdm(suite, desc="suite")]
 table = pd.DataFrame(rows)
 table[["group", "instance", "length_km", "slack", "mass_t", "energy_kwh", "optimum_kwh", "gap_pct", "slack_scale",
-       "policy_gap_pct", "best_constant_kwh", "heuristic_kwh", "on_time"]].round(2)
+       "views_gap_pct", "policy_gap_pct", "best_constant_kwh", "heuristic_kwh", "on_time"]].round(2)
 
 # %%
 summary = {"instances": len(table), "on_time_share": float(table["on_time"].mean()),
@@ -133,7 +136,10 @@ summary = {"instances": len(table), "on_time_share": float(table["on_time"].mean
            "share_below_best_constant": float((table["gap_vs_best_constant_pct"] < 0).mean()),
            "policy_as_trained_median_gap_pct": float(table["policy_gap_pct"].median()),
            "policy_as_trained_p95_gap_pct": float(table["policy_gap_pct"].quantile(0.95)),
-           "search_median_ms": float(table["search_ms"].median())}
+           "views_only_median_gap_pct": float(table["views_gap_pct"].median()),
+           "views_only_p95_gap_pct": float(table["views_gap_pct"].quantile(0.95)),
+           "search_median_ms": float(table["search_ms"].median()),
+           "optimum_median_ms": float(1e3 * table["optimum_s"].median())}
 pd.Series(summary)
 
 # %%
@@ -150,7 +156,7 @@ def both_trips(inst):
     mine = drive_searched(policy, course)
     plan = gt.optimum_from(course, gt.DriveState(0, course.params.v_floor_mps, 0.0, 0.0))
     idx = np.searchsorted(np.asarray(course.params.power_levels_kw), plan.levels_kw)
-    opt = drive(lambda obs, it=iter(idx): int(next(it)), course, shield=False)
+    opt = drive(policy, course, shield=False, levels=idx)
     return course, {"general policy": mine, "exact optimum": opt}
 
 

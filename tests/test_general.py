@@ -411,6 +411,7 @@ def test_replanning_on_time_when_feasible_and_says_infeasible_otherwise(good_pol
     (["--t-max", "-5"], "--t-max"), (["--t-max", "nan"], "--t-max"), (["--t-max", "1400", "--mass-t", "1e9"], "--mass-t"),
     (["--t-max", "1400", "--from-km", "99"], "--from-km"),
     (["--t-max", "1400", "--from-km", "5", "--speed-kmh", "500"], "--speed-kmh"),
+    (["--t-max", "1400", "--rollout", "-1"], "--rollout"), (["--t-max", "1400", "--rollout", "x"], "--rollout"),
 ])
 def test_drive_refuses_bad_numbers_in_one_line(good_policy, args, field):
     p = _drive(["--route", str(TRACK), *args], good_policy)
@@ -674,39 +675,6 @@ def test_tiny_ensemble_training_fits_every_member_and_drives_after_loading(tmp_p
     assert a["on_time"] and list(a["levels"]) == list(b["levels"])
 
 
-def test_rollout_bench_never_costs_more_than_the_policy_and_ends_with_the_cheapest_on_time_level(good_policy, capsys):
-    """bench/rollout.py's fortified one-step rollout: the policy's own continuation is always a
-    candidate, so every trip is on time and no dearer than the policy's (the cost-improvement property
-    of rollout) and no cheaper than the exact optimum; on a one-segment course it is brute force over
-    the levels, checked here with the plain trip simulation."""
-    sys.path.insert(0, str(gt.REPO_DIR / "bench"))
-    import rollout
-
-    pol = gt.load_policy(good_policy).frozen()
-    params = pol.config.params
-    for seed in (2_000_003, 2_000_011):
-        inst = generator.make_instance(generator.generate_route(seed, generator.GeneratorConfig(length_km=(20.0, 30.0))),
-                                       0.3, 1.0, params)
-        course, opt = gt.solve_instance(inst, params)
-        alone, ro = general.drive(pol, course), rollout.rollout_drive(pol, course)
-        assert ro["on_time"] and ro["energy_kwh"] <= alone["energy_kwh"] + 1e-9
-        assert ro["energy_kwh"] >= opt.energy_kwh * (1 - 1e-3)
-        trip = simulate_trip(inst.route, course.levels_w[ro["levels"]], params, t_max_s=inst.t_max_s,
-                             boundaries_m=course.boundaries_m, mass_kg=inst.mass_kg)
-        assert trip.energy_kwh == pytest.approx(ro["energy_kwh"], rel=1e-9)
-    route = generator.generate_route(2_000_005, generator.GeneratorConfig(length_km=(3.0, 3.0)))
-    one = general.Course(route, 1.3 * generator.full_power_time_s(route, params), params.mass_kg, params,
-                         boundaries_m=[0.0, route.length_m])
-    trips = [simulate_trip(route, w, params, t_max_s=one.t_max_s) for w in one.levels_w]
-    cheapest = min((t.energy_kwh, k) for k, t in enumerate(trips) if t.arrival_s <= one.t_max_s)
-    ro = rollout.rollout_drive(pol, one)
-    assert list(ro["levels"]) == [cheapest[1]] and ro["energy_kwh"] == pytest.approx(cheapest[0], rel=1e-9)
-    assert rollout.main(["--policy", str(good_policy), "--workers", "1", "--generated", "1", "--groups", "generated"]) == 0
-    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert out["n_instances"] == 1 and out["rollout_on_time_share"] == 1.0
-    assert out["rollout"]["max_gap_pct"] <= out["policy"]["max_gap_pct"] + 1e-9
-
-
 def test_slack_scale_tells_the_policy_m_times_the_slack_and_the_shield_keeps_the_real_target(course):
     """drive(slack_scale=m): the observation's slack at the start is m times the real one (s = t_max /
     T_full - 1 over the exact full-power trip, the observation's own estimate within table error), scale
@@ -853,6 +821,10 @@ def test_drive_searches_what_the_policy_is_told_unless_told_not_to(good_policy):
     assert searched["policy_energy_kwh"] == pytest.approx(plain["energy_kwh"], rel=1e-12)
     assert (searched["slack_scale"], searched["mass_scale"], searched["grade_scale"]) in general.SEARCH_VIEWS
     assert searched["search_ms"] > 0
+    assert searched["energy_kwh"] <= searched["views_energy_kwh"] + 1e-12
+    p = _drive(["--route", str(TRACK), "--t-max", "1700", "--rollout", "0"], good_policy)
+    views = json.loads(p.stdout.strip().splitlines()[-1])
+    assert views["rollout_steps"] == 0 and views["energy_kwh"] == pytest.approx(searched["views_energy_kwh"], rel=1e-12)
     assert searched["on_time"] and searched["energy_kwh"] <= plain["energy_kwh"] + 1e-12
     assert searched["gap_pct"] == pytest.approx(
         100 * (searched["energy_kwh"] / searched["optimum_energy_kwh"] - 1), abs=1e-9)

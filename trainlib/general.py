@@ -23,7 +23,9 @@ environment :class:`GeneralPowerEnv` (``trainlib/GeneralPower-v0``) draws a gene
 every reset; :func:`drive` runs a policy over a course (from the start, or from a replanning state);
 :func:`drive_searched` is how ``python -m trainlib drive`` drives: the policy once per *view* (what its
 observation reports of the slack, the mass and the grades, :data:`SEARCH_VIEWS`), all views in lock
-step (:func:`drive_views`), and the cheapest on-time trip driven.
+step (:func:`drive_views`); then the cheapest views' trips improved by rollout with the policy as base
+(:func:`improve_by_rollout`, its one-segment changes in lock step by :func:`drive_deviations`), and
+the cheapest on-time trip driven.
 
 How the shipped policy is trained is :mod:`trainlib.general_training` (imitation of the exact
 optimum, DAgger); this module holds no training.

@@ -59,7 +59,8 @@ import torch
 from torch import nn
 
 from . import baselines, generator, optimal
-from .general import Course, DriveState, ObsConfig, Policy, PolicyConfig, drive, drive_searched, obs_dim, observe
+from .general import (SEARCH_VIEWS, Course, DriveState, ObsConfig, Policy, PolicyConfig, drive, drive_searched,
+                      obs_dim, observe)
 from .physics import TrainParams
 from .readers import default_route, load_route
 
@@ -660,6 +661,16 @@ def _finite(name: str, value, lo: float, hi: float, unit: str) -> float:
     return v
 
 
+def _count(name: str, value, hi: int = len(SEARCH_VIEWS)) -> int:
+    try:
+        n = int(str(value))
+    except ValueError:
+        n = -1
+    if not 0 <= n <= hi:
+        raise ValueError(f"--{name}: must be a whole number in [0, {hi}], got {value!r}")
+    return n
+
+
 def drive_command(args) -> dict:
     """What ``python -m trainlib drive`` computes (a dict; printing is the caller's)."""
     policy = load_policy(args.policy)
@@ -686,9 +697,12 @@ def drive_command(args) -> dict:
         state = DriveState(0, params.v_floor_mps, 0.0, 0.0)
     if getattr(args, "no_search", False):
         res = drive(policy.frozen(), course, state)
-        res = {**res, "search_ms": 0.0, "policy_energy_kwh": res["energy_kwh"]}
+        res = {**res, "search_ms": 0.0, "policy_energy_kwh": res["energy_kwh"], "views_energy_kwh": res["energy_kwh"],
+               "rollout_steps": 0}
     else:
-        res = drive_searched(policy.frozen(), course, state)
+        rollout = getattr(args, "rollout", None)
+        res = drive_searched(policy.frozen(), course, state,
+                             **({} if rollout is None else {"rollout": _count("rollout", rollout)}))
     opt = optimum_from(course, state)
     fastest = course.full_power_time_s(state.i, state.v_mps) + state.t_s
     feasible = fastest <= t_max
@@ -707,7 +721,8 @@ def drive_command(args) -> dict:
            "boundaries_m": [float(x) for x in course.boundaries_m[state.i:]],
            "decision_ms": res["observe_ms"] + res["network_ms"], "network_ms": res["network_ms"],
            "slack_scale": res["slack_scale"], "mass_scale": res["mass_scale"], "grade_scale": res["grade_scale"],
-           "search_ms": res["search_ms"],
+           "search_ms": res["search_ms"], "views_energy_kwh": res["views_energy_kwh"],
+           "rollout_steps": res["rollout_steps"],
            "policy_energy_kwh": res["policy_energy_kwh"], "segments": rows}
     return out
 
