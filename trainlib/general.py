@@ -685,8 +685,8 @@ instances (README, "Shipped since: the departure search")."""
 
 ROLLOUT_VIEWS = 3
 """How many of the cheapest views' trips :func:`drive_searched` improves by rollout: 3, chosen on
-validation instances against 1 and 2 (README, "Shipped since: the rollout").  Each costs about as
-much as the views' search again."""
+validation instances against 1 and 2 (README, "Shipped since: the rollout").  Each adds about half
+the views' search time there."""
 
 
 def _scores(policy, obs: np.ndarray) -> np.ndarray:
