@@ -109,6 +109,7 @@ def main(argv=None) -> int:
         print(f"default route: general {d['energy_kwh']:.1f} kWh ({d['gap_pct']:+.2f} %), per-route final_shielded "
               f"{prm['energy_kwh']:.1f} kWh ({100 * (prm['energy_kwh'] / d['optimum_kwh'] - 1):+.2f} %), "
               f"optimum {d['optimum_kwh']:.1f} kWh")
+    ratio = df["search_ms"] / (1e3 * df["optimum_s"])          # per instance, measured in the same worker
     out = {"n_instances": int(len(df)), "on_time_share": float(df["on_time"].mean()),
            "median_gap_pct": float(df["gap_pct"].median()), "p95_gap_pct": float(df["gap_pct"].quantile(0.95)),
            "max_gap_pct": float(df["gap_pct"].max()),
@@ -119,6 +120,8 @@ def main(argv=None) -> int:
            "policy_alone": {"on_time_share": float(df["policy_on_time"].mean()), **gap_summary(df["policy_gap_pct"])},
            "views_only": gap_summary(df["views_gap_pct"]),
            "optimum_ms": float(1e3 * df["optimum_s"].median()), "optimum_ms_max": float(1e3 * df["optimum_s"].max()),
+           "search_over_optimum_time": {"median": float(ratio.median()), "max": float(ratio.max()),
+                                        "share_above_1": float((ratio > 1).mean())},
            "train_seconds": train_s, "suite_seconds": round(time.perf_counter() - t_all, 1),
            "default_route_gap_pct": float(d["gap_pct"]),
            "per_route_default_kwh": None if prm is None else prm["energy_kwh"]}
