@@ -636,7 +636,8 @@ def drive(policy, course: Course, state: DriveState | None = None, shield: bool 
     observation reports k times the train's mass, ``grade_scale`` g the route's grades times g (the
     preview's physics keeps the real ones).  All 1: the policy as trained.  ``levels``: a level index
     per segment from ``state`` on that is driven instead of the policy's (shielded like it), -1 where
-    the policy decides (:func:`drive_deviations`).
+    the policy decides (:func:`drive_deviations`); a forced level needs no observation, so its row's
+    observe time is the preview's alone.
 
     Returns per segment the level chosen and driven, and the state after it, plus totals and the
     time per decision (observation + network) in milliseconds.
@@ -649,10 +650,13 @@ def drive(policy, course: Course, state: DriveState | None = None, shield: bool 
     mass_obs = course.mass_kg * mass_scale
     rows, dec = [], []
     while i < course.n:
-        t0 = time.perf_counter()
-        obs, pv = observe(course, i, v, t, cfg, t_max_obs, mass_obs, grade_scale)
-        t1 = time.perf_counter()
         forced = -1 if levels is None else int(levels[i - st.i])
+        t0 = time.perf_counter()
+        if forced < 0:
+            obs, pv = observe(course, i, v, t, cfg, t_max_obs, mass_obs, grade_scale)
+        else:                                 # a forced level: its preview, no observation
+            pv = course.preview(i, v)
+        t1 = time.perf_counter()
         a = int(act(obs)) if forced < 0 else forced
         t2 = time.perf_counter()
         d = course.shield(a, t, pv) if shield else a
@@ -699,10 +703,47 @@ def _scores(policy, obs: np.ndarray) -> np.ndarray:
     return np.array([int(act(o)) for o in obs])
 
 
+def _drive_lanes(policy, course: Course, st: DriveState, v, t, e, levels, start, forced, t_obs, m_obs, g_rows,
+                 bound_kwh: float):
+    """The lock-step loop of :func:`drive_views` and :func:`drive_deviations`: K trips (lanes) from their
+    states v, t, e (K,), lane k joining at segment ``start[k]`` (counted from ``st``) with level
+    ``forced[k]`` there (-1: the policy's), then the policy told ``t_obs``, ``m_obs`` and the grade
+    factor rows ``g_rows`` (K, A) or None, shielded.  Per boundary one kernel batch previews every lane,
+    one network batch decides for all, one shield batch re-checks them.  ``levels`` (K, segments) holds
+    the levels before each lane's start and is filled in.  A lane whose forced level the shield raises
+    stops there (it repeats another), and one whose energy passes ``bound_kwh`` is dropped, since
+    energy only adds up: its totals those of the moment it stopped.  Returns v, t, e, levels and
+    ``alive`` (K,), False for the lanes that stopped."""
+    cfg = policy.config.obs if hasattr(policy, "config") else ObsConfig()
+    alive = np.ones(v.size, dtype=bool)
+    bound_j = bound_kwh * 3.6e6
+    for rel in range(int(start.min()) if start.size else 0, levels.shape[1]):
+        alive &= e <= bound_j
+        live = np.flatnonzero(alive & (start <= rel))
+        if not live.size:
+            if not (alive & (start > rel)).any():
+                break
+            continue
+        i = st.i + rel
+        pv = course.preview_lanes(i, v[live])
+        obs = observation_lanes(course, i, v[live], t[live], pv, cfg, t_obs[live], m_obs[live],
+                                None if g_rows is None else g_rows[live])
+        starting = (start[live] == rel) & (forced[live] >= 0)
+        want = np.where(starting, forced[live], _scores(policy, obs).astype(np.int64))
+        a = course.shield_lanes(want, t[live], pv)
+        alive[live[starting & (a != want)]] = False
+        r = np.arange(live.size)
+        levels[live, rel] = a
+        v[live], t[live], e[live] = pv["v_mps"][r, a], t[live] + pv["t_s"][r, a], e[live] + pv["energy_j"][r, a]
+    alive &= e <= bound_j
+    return v, t, e, levels, alive
+
+
 def drive_views(policy, course: Course, views, state: DriveState | None = None,
                 bound_kwh: float = math.inf) -> dict:
     """:func:`drive` (shielded) for several *views* (slack_scale, mass_scale, grade_scale) at once, in
-    lock step: at every boundary one kernel batch previews every trip, one network batch decides for all.
+    lock step (:func:`_drive_lanes`): at every boundary one kernel batch previews every trip, one
+    network batch decides for all.
 
     The fast path of :func:`drive_searched`; returns arrays (K,) "energy_kwh", "arrival_s", "on_time",
     "pruned" and (K, segments) "levels".  A trip whose energy passes ``bound_kwh`` (in the search: the
@@ -715,28 +756,13 @@ def drive_views(policy, course: Course, views, state: DriveState | None = None,
     slack_scales, mass_scales, grade_scales = np.asarray(views, float).reshape(-1, 3).T
     K = slack_scales.size
     cfg = policy.config.obs if hasattr(policy, "config") else ObsConfig()
-    t_obs = scaled_t_max_s(course, st, slack_scales)
-    m_obs = course.mass_kg * mass_scales
     g_rows = None if np.all(grade_scales == 1.0) else np.stack([grade_factors(cfg, g) for g in grade_scales])
-    v, t, e = np.full(K, st.v_mps), np.full(K, st.t_s), np.full(K, st.energy_j)
-    levels = np.zeros((K, max(course.n - st.i, 0)), dtype=np.int64)
-    live = np.arange(K)                                   # trips still driving
-    bound_j = bound_kwh * 3.6e6
-    for i in range(st.i, course.n):
-        live = live[e[live] <= bound_j]
-        if not live.size:
-            break
-        rows = np.arange(live.size)
-        pv = course.preview_lanes(i, v[live])
-        obs = observation_lanes(course, i, v[live], t[live], pv, cfg, t_obs[live], m_obs[live],
-                                None if g_rows is None else g_rows[live])
-        a = course.shield_lanes(_scores(policy, obs).astype(np.int64), t[live], pv)
-        levels[live, i - st.i] = a
-        v[live], t[live], e[live] = pv["v_mps"][rows, a], t[live] + pv["t_s"][rows, a], e[live] + pv["energy_j"][rows, a]
-    pruned = np.ones(K, dtype=bool)
-    pruned[live[e[live] <= bound_j]] = False
-    return {"energy_kwh": e / 3.6e6, "arrival_s": t, "on_time": (t <= course.t_max_s + 1e-9) & ~pruned,
-            "pruned": pruned, "levels": levels}
+    v, t, e, levels, alive = _drive_lanes(
+        policy, course, st, np.full(K, st.v_mps), np.full(K, st.t_s), np.full(K, st.energy_j),
+        np.zeros((K, max(course.n - st.i, 0)), dtype=np.int64), np.zeros(K, dtype=np.int64),
+        np.full(K, -1), scaled_t_max_s(course, st, slack_scales), course.mass_kg * mass_scales, g_rows, bound_kwh)
+    return {"energy_kwh": e / 3.6e6, "arrival_s": t, "on_time": (t <= course.t_max_s + 1e-9) & alive,
+            "pruned": ~alive, "levels": levels}
 
 
 def drive_deviations(policy, course: Course, trip: dict, view=(1.0, 1.0, 1.0), state: DriveState | None = None,
@@ -744,7 +770,7 @@ def drive_deviations(policy, course: Course, trip: dict, view=(1.0, 1.0, 1.0), s
     """Every one-segment deviation of ``trip`` (a :func:`drive` result from ``state``) at its segment j
     >= ``first``, completed by the policy: lane (j, l) drives the trip's levels before j, level l (not
     the trip's) at j, then the policy under ``view`` (slack, mass, grade scale, as in :func:`drive`) to
-    the end, shielded; all lanes in lock step as in :func:`drive_views`, each starting at its j from the
+    the end, shielded; all lanes in lock step (:func:`_drive_lanes`), each starting at its j from the
     trip's state there.  A lane whose level the shield would raise at j is not driven (it repeats
     another), and one whose energy passes ``bound_kwh`` is dropped ("pruned").
 
@@ -763,32 +789,10 @@ def drive_deviations(policy, course: Course, trip: dict, view=(1.0, 1.0, 1.0), s
     K = J.size
     m, k, g = (float(x) for x in view)
     cfg = policy.config.obs if hasattr(policy, "config") else ObsConfig()
-    t_obs = np.full(K, float(scaled_t_max_s(course, st, m)))
-    m_obs = np.full(K, course.mass_kg * k)
     g_rows = None if g == 1.0 else np.tile(grade_factors(cfg, g), (K, 1))
-    v, t, e = v0[J], t0[J], e0[J]
-    levels = np.tile(base, (K, 1))
-    alive = np.ones(K, dtype=bool)
-    bound_j = bound_kwh * 3.6e6
-    for rel in range(first, base.size):
-        alive &= e <= bound_j
-        live = np.flatnonzero(alive & (J <= rel))
-        if not live.size:
-            if not (alive & (J > rel)).any():
-                break
-            continue
-        i = st.i + rel
-        pv = course.preview_lanes(i, v[live])
-        obs = observation_lanes(course, i, v[live], t[live], pv, cfg, t_obs[live], m_obs[live],
-                                None if g_rows is None else g_rows[live])
-        starting = J[live] == rel
-        want = np.where(starting, A[live], _scores(policy, obs).astype(np.int64))
-        a = course.shield_lanes(want, t[live], pv)
-        alive[live[starting & (a != want)]] = False
-        r = np.arange(live.size)
-        levels[live, rel] = a
-        v[live], t[live], e[live] = pv["v_mps"][r, a], t[live] + pv["t_s"][r, a], e[live] + pv["energy_j"][r, a]
-    alive &= e <= bound_j
+    v, t, e, levels, alive = _drive_lanes(
+        policy, course, st, v0[J], t0[J], e0[J], np.tile(base, (K, 1)), J, A,
+        np.full(K, float(scaled_t_max_s(course, st, m))), np.full(K, course.mass_kg * k), g_rows, bound_kwh)
     return {"segment": J, "level": A, "energy_kwh": e / 3.6e6, "arrival_s": t,
             "on_time": (t <= course.t_max_s + 1e-9) & alive, "pruned": ~alive, "levels": levels}
 
