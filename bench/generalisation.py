@@ -13,9 +13,10 @@ The test suite is fixed (no retraining, nothing chosen on it):
 
 Per instance: the policy's (shielded) energy and arrival, driven as ``python -m trainlib drive`` drives
 (what it is told of slack, mass and grades searched before departure, then the trip improved by
-rollout with the policy as base, ``trainlib.general.drive_searched``; the policy as trained beside it,
-``policy_*`` and the JSON's ``policy_alone``, and the views' pick before the rollout, ``views_*`` and
-``views_only``), the exact optimum (``trainlib.optimal``,
+rollout with the policy as base and polished by local search, ``trainlib.general.drive_searched``; the
+policy as trained beside it, ``policy_*`` and the JSON's ``policy_alone``, the views' pick before the
+rollout, ``views_*`` and ``views_only``, and the rollout's trip before the polish, ``rollout_*`` and
+``rollout_only``), the exact optimum (``trainlib.optimal``,
 default settings), the best on-time constant power and the punctual heuristic; on the default
 route also the per-route ``final_shielded`` model if a trained run is found (``make run`` writes
 runs/final_shielded).  Last line JSON.
@@ -91,7 +92,8 @@ def main(argv=None) -> int:
     pd.set_option("display.width", 200)
     print(df[["group", "instance", "length_km", "slack", "mass_t", "energy_kwh", "optimum_kwh", "gap_pct",
               "best_constant_kwh", "heuristic_kwh", "on_time"]].to_string(index=False, float_format=lambda x: f"{x:.2f}"))
-    print(df.groupby("group")[["gap_pct", "policy_gap_pct", "views_gap_pct", "gap_vs_best_constant_pct", "best_constant_gap_pct",
+    print(df.groupby("group")[["gap_pct", "policy_gap_pct", "views_gap_pct", "rollout_gap_pct", "gap_vs_best_constant_pct",
+                               "best_constant_gap_pct",
                                "heuristic_gap_pct"]]
           .describe(percentiles=[0.5, 0.95]).T.to_string(float_format=lambda x: f"{x:.2f}"))
     info_path = Path(args.policy or REPO / "models" / "general") / "training.json"
@@ -118,7 +120,7 @@ def main(argv=None) -> int:
            "decision_ms": float(df["decision_ms"].median()), "network_ms": float(df["network_ms"].median()),
            "search_ms": float(df["search_ms"].median()), "search_ms_max": float(df["search_ms"].max()),
            "policy_alone": {"on_time_share": float(df["policy_on_time"].mean()), **gap_summary(df["policy_gap_pct"])},
-           "views_only": gap_summary(df["views_gap_pct"]),
+           "views_only": gap_summary(df["views_gap_pct"]), "rollout_only": gap_summary(df["rollout_gap_pct"]),
            "optimum_ms": float(1e3 * df["optimum_s"].median()), "optimum_ms_max": float(1e3 * df["optimum_s"].max()),
            "search_over_optimum_time": {"median": float(ratio.median()), "max": float(ratio.max()),
                                         "share_above_1": float((ratio > 1).mean())},

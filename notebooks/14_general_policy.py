@@ -30,10 +30,13 @@
 # times the real slack, 0.7-1.4 times the real mass and 0.5-2 times the real grades (the physics and
 # the shield keep the real ones).  The trips of the three cheapest views are then improved by
 # rollout with the policy as base: every one-segment change of a trip, the policy driving on from
-# there, is tried, and a cheaper on-time one replaces it, until none is cheaper.  The cheapest trip
-# is driven (`trainlib.general.drive_searched`, as `python -m trainlib drive` does); each decision of
+# there, is tried, and a cheaper on-time one replaces it, until none is cheaper.  Last, the three
+# cheapest results are polished by local search over their levels (one level up or down, or one down
+# and another up, each move simulated exactly), the policy no longer asked.  The cheapest trip is
+# driven (`trainlib.general.drive_searched`, as `python -m trainlib drive` does); each decision of
 # the policy is one observation and one network pass.  `policy_gap_pct` below is the policy as
-# trained (all scales 1), `views_gap_pct` the views' pick before the rollout.
+# trained (all scales 1), `views_gap_pct` the views' pick before the rollout, `rollout_gap_pct` the
+# rollout's trip before the polish.
 
 # %% tags=["parameters"]
 fast = True           # True: train a tiny policy on a few short routes; False: the shipped models/general
@@ -126,7 +129,7 @@ if fast:
 rows = [gt.evaluate_instance((g, spec, policy)) for g, spec in tqdm(suite, desc="suite")]
 table = pd.DataFrame(rows)
 table[["group", "instance", "length_km", "slack", "mass_t", "energy_kwh", "optimum_kwh", "gap_pct", "slack_scale",
-       "views_gap_pct", "policy_gap_pct", "best_constant_kwh", "heuristic_kwh", "on_time"]].round(2)
+       "views_gap_pct", "rollout_gap_pct", "policy_gap_pct", "best_constant_kwh", "heuristic_kwh", "on_time"]].round(2)
 
 # %%
 summary = {"instances": len(table), "on_time_share": float(table["on_time"].mean()),
@@ -138,6 +141,8 @@ summary = {"instances": len(table), "on_time_share": float(table["on_time"].mean
            "policy_as_trained_p95_gap_pct": float(table["policy_gap_pct"].quantile(0.95)),
            "views_only_median_gap_pct": float(table["views_gap_pct"].median()),
            "views_only_p95_gap_pct": float(table["views_gap_pct"].quantile(0.95)),
+           "rollout_only_median_gap_pct": float(table["rollout_gap_pct"].median()),
+           "rollout_only_p95_gap_pct": float(table["rollout_gap_pct"].quantile(0.95)),
            "search_median_ms": float(table["search_ms"].median()),
            "optimum_median_ms": float(1e3 * table["optimum_s"].median())}
 pd.Series(summary)

@@ -412,6 +412,7 @@ def test_replanning_on_time_when_feasible_and_says_infeasible_otherwise(good_pol
     (["--t-max", "1400", "--from-km", "99"], "--from-km"),
     (["--t-max", "1400", "--from-km", "5", "--speed-kmh", "500"], "--speed-kmh"),
     (["--t-max", "1400", "--rollout", "-1"], "--rollout"), (["--t-max", "1400", "--rollout", "x"], "--rollout"),
+    (["--t-max", "1400", "--polish", "1.5"], "--polish"), (["--t-max", "1400", "--polish", "-2"], "--polish"),
 ])
 def test_drive_refuses_bad_numbers_in_one_line(good_policy, args, field):
     p = _drive(["--route", str(TRACK), *args], good_policy)
@@ -793,7 +794,7 @@ def test_search_is_the_cheapest_on_time_view_never_dearer_than_the_policy(good_p
         inst = generator.make_instance(generator.generate_route(seed, generator.GeneratorConfig(length_km=(20.0, 30.0))),
                                        slack, 1.0, params)
         c, opt = gt.solve_instance(inst, params)
-        best = general.drive_searched(pol, c, views=views, rollout=False)
+        best = general.drive_searched(pol, c, views=views, rollout=False, polished=False)
         each = {(m, k, g): general.drive(pol, c, slack_scale=m, mass_scale=k, grade_scale=g) for m, k, g in views}
         cheapest = min(r["energy_kwh"] for r in each.values() if r["on_time"])
         assert best["energy_kwh"] == pytest.approx(cheapest, rel=1e-12) and best["on_time"]
@@ -822,9 +823,13 @@ def test_drive_searches_what_the_policy_is_told_unless_told_not_to(good_policy):
     assert (searched["slack_scale"], searched["mass_scale"], searched["grade_scale"]) in general.SEARCH_VIEWS
     assert searched["search_ms"] > 0
     assert searched["energy_kwh"] <= searched["views_energy_kwh"] + 1e-12
-    p = _drive(["--route", str(TRACK), "--t-max", "1700", "--rollout", "0"], good_policy)
+    p = _drive(["--route", str(TRACK), "--t-max", "1700", "--rollout", "0", "--polish", "0"], good_policy)
     views = json.loads(p.stdout.strip().splitlines()[-1])
     assert views["rollout_steps"] == 0 and views["energy_kwh"] == pytest.approx(searched["views_energy_kwh"], rel=1e-12)
+    p = _drive(["--route", str(TRACK), "--t-max", "1700", "--polish", "0"], good_policy)
+    rolled = json.loads(p.stdout.strip().splitlines()[-1])
+    assert rolled["polish_moves"] == 0 and rolled["energy_kwh"] == pytest.approx(searched["rollout_energy_kwh"], rel=1e-12)
+    assert searched["energy_kwh"] <= rolled["energy_kwh"] + 1e-12
     assert searched["on_time"] and searched["energy_kwh"] <= plain["energy_kwh"] + 1e-12
     assert searched["gap_pct"] == pytest.approx(
         100 * (searched["energy_kwh"] / searched["optimum_energy_kwh"] - 1), abs=1e-9)
@@ -881,8 +886,8 @@ def test_rollout_is_no_dearer_than_the_views_and_no_dearer_than_any_one_deviatio
         inst = generator.make_instance(generator.generate_route(seed, generator.GeneratorConfig(length_km=(20.0, 30.0))),
                                        slack, 1.0, params)
         c, opt = gt.solve_instance(inst, params)
-        plain = general.drive_searched(pol, c, views=views, rollout=False)
-        best = general.drive_searched(pol, c, views=views)
+        plain = general.drive_searched(pol, c, views=views, rollout=False, polished=False)
+        best = general.drive_searched(pol, c, views=views, polished=False)
         assert best["on_time"] and best["views_energy_kwh"] == pytest.approx(plain["energy_kwh"], rel=1e-12)
         assert opt.energy_kwh * (1 - 1e-3) <= best["energy_kwh"] <= plain["energy_kwh"] + 1e-12
         assert (best["rollout_steps"] > 0) == (best["energy_kwh"] < plain["energy_kwh"])
@@ -904,5 +909,65 @@ def test_rollout_is_no_dearer_than_the_views_and_no_dearer_than_any_one_deviatio
                          boundaries_m=[0.0, route.length_m])
     trips = [simulate_trip(route, w, params, t_max_s=one.t_max_s) for w in one.levels_w]
     cheapest = min((t.energy_kwh, k) for k, t in enumerate(trips) if t.arrival_s <= one.t_max_s)
-    ro = general.drive_searched(pol, one, views=views)
+    ro = general.drive_searched(pol, one, views=views, polished=False)
     assert list(ro["levels"]) == [cheapest[1]] and ro["energy_kwh"] == pytest.approx(cheapest[0], rel=1e-9)
+
+
+def _neighbours(levels: np.ndarray, n_levels: int) -> list[np.ndarray]:
+    """Every schedule one move of the polish away: one segment one level up or down, or one down and
+    any other one up (within the levels)."""
+    out = []
+    for i in range(levels.size):
+        for d in (-1, 1):
+            c = levels.copy()
+            c[i] += d
+            out.append(c)
+        for j in range(levels.size):
+            if j != i:
+                c = levels.copy()
+                c[i] -= 1
+                c[j] += 1
+                out.append(c)
+    return [c for c in out if c.min() >= 0 and c.max() < n_levels]
+
+
+def test_polish_leaves_no_cheaper_on_time_move_and_replans_as_the_solver_does(good_policy):
+    """drive_searched's polish: on time, never dearer than the rollout's trip, never cheaper than the
+    exact optimum, its levels re-simulated by the plain trip simulation; brute force over every move
+    of the polished levels (one level up or down, or one down and another up), each simulated by
+    simulate_trip: none is on time and cheaper.  From a mid-route state it takes the same moves as the
+    exact solver's local_improve on the rest of the route as a route of its own."""
+    pol = gt.load_policy(good_policy).frozen()
+    params = pol.config.params
+    views = [(m, k, 1.0) for m in (0.5, 1.0, 2.0) for k in (0.8, 1.0)]
+    moves = 0
+    for seed, slack in ((2_000_003, 0.3), (2_000_011, 0.6)):
+        inst = generator.make_instance(generator.generate_route(seed, generator.GeneratorConfig(length_km=(20.0, 30.0))),
+                                       slack, 1.0, params)
+        c, opt = gt.solve_instance(inst, params)
+        rolled = general.drive_searched(pol, c, views=views, polished=False)
+        best = general.drive_searched(pol, c, views=views)
+        assert best["on_time"] and best["rollout_energy_kwh"] == pytest.approx(rolled["energy_kwh"], rel=1e-12)
+        assert opt.energy_kwh * (1 - 1e-3) <= best["energy_kwh"] <= rolled["energy_kwh"] + 1e-12
+        assert (best["polish_moves"] > 0) == (best["energy_kwh"] < rolled["energy_kwh"])
+        moves += best["polish_moves"]
+        trip = simulate_trip(inst.route, c.levels_w[best["levels"]], params, t_max_s=inst.t_max_s,
+                             boundaries_m=c.boundaries_m, mass_kg=inst.mass_kg)
+        assert trip.energy_kwh == pytest.approx(best["energy_kwh"], rel=1e-9)
+        assert trip.arrival_s == pytest.approx(best["arrival_s"], abs=1e-6)
+        for cand in _neighbours(np.asarray(best["levels"]), c.n_levels):
+            t = simulate_trip(inst.route, c.levels_w[cand], params, t_max_s=inst.t_max_s,
+                              boundaries_m=c.boundaries_m, mass_kg=inst.mass_kg)
+            assert t.arrival_s > inst.t_max_s or t.energy_kwh >= best["energy_kwh"] * (1 - 1e-9)
+        k = c.n // 3                                                     # replanning from a mid-route state
+        r = best["segments"][k - 1]
+        mid = general.DriveState(k, r["speed_mps"], r["time_s"], r["energy_j"])
+        start = general.drive(pol, c, mid, slack_scale=0.5)
+        mine, m = general.polish(pol, c, start, mid)
+        route, b = c.rest(k)
+        prob = optimal.Problem(route, b, params, mid.v_mps, inst.mass_kg)
+        lv, e_j, t_s, _ = optimal.local_improve(prob, start["levels"], inst.t_max_s - mid.t_s, max_rounds=1000, window=c.n)
+        assert list(mine["levels"]) == list(lv) and m > 0 and mine["on_time"]
+        assert mine["energy_kwh"] == pytest.approx((e_j + mid.energy_j) / 3.6e6, rel=1e-9)
+        assert mine["arrival_s"] == pytest.approx(t_s + mid.t_s, abs=1e-6)
+    assert moves > 0                                                     # the polish did improve somewhere

@@ -633,7 +633,8 @@ def _cmd_drive(args) -> int:
         print(json.dumps({k: out[k] for k in ("energy_kwh", "arrival_s", "on_time", "optimum_energy_kwh", "gap_pct",
                                               "levels_kw", "boundaries_m", "decision_ms", "feasible",
                                               "slack_scale", "mass_scale", "grade_scale", "search_ms",
-                                              "views_energy_kwh", "rollout_steps", "policy_energy_kwh")},
+                                              "views_energy_kwh", "rollout_steps", "rollout_energy_kwh",
+                                              "polish_moves", "policy_energy_kwh")},
                          allow_nan=False))
     else:
         print(general_training.format_drive(out))
@@ -670,6 +671,8 @@ def _add_general_commands(subparsers) -> None:
                    help="drive the policy as trained (no search of what it is told before departure)")
     p.add_argument("--rollout", default=None,
                    help="improve the trips of this many of the cheapest views by rollout (default 3; 0: none)")
+    p.add_argument("--polish", default=None,
+                   help="polish this many of the rollout's cheapest trips by local search (default 3; 0: none)")
     p.add_argument("--json", action="store_true", help="last line JSON (the table goes to stderr)")
     p.add_argument("--csv", default=None, help="write the per-segment advice to this CSV")
     p.add_argument("--force", action="store_true", help="overwrite --csv")

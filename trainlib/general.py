@@ -24,8 +24,9 @@ every reset; :func:`drive` runs a policy over a course (from the start, or from 
 :func:`drive_searched` is how ``python -m trainlib drive`` drives: the policy once per *view* (what its
 observation reports of the slack, the mass and the grades, :data:`SEARCH_VIEWS`), all views in lock
 step (:func:`drive_views`); then the cheapest views' trips improved by rollout with the policy as base
-(:func:`improve_by_rollout`, its one-segment changes in lock step by :func:`drive_deviations`), and
-the cheapest on-time trip driven.
+(:func:`improve_by_rollout`, its one-segment changes in lock step by :func:`drive_deviations`) and
+the cheapest results polished by local search over their levels (:func:`polish`); the cheapest
+on-time trip is driven.
 
 How the shipped policy is trained is :mod:`trainlib.general_training` (imitation of the exact
 optimum, DAgger); this module holds no training.
@@ -820,20 +821,109 @@ def improve_by_rollout(policy, course: Course, trip: dict, view=(1.0, 1.0, 1.0),
     return trip, steps
 
 
+class _RestOfCourse:
+    """The rest of ``course`` from ``state`` as :func:`trainlib.optimal.local_improve` takes it:
+    ``n`` segments, ``n_levels``, and ``simulate_many`` (level indices (B, n) -> the exact trips'
+    FinalState, the state's own time and energy included) over the course's 50 m steps.
+
+    One schedule (B = 1) becomes the *base*, its state at every boundary kept; a batch of schedules
+    is then simulated in one kernel batch per first segment where a schedule leaves the base, from
+    the base's state there (the moves of a round leave the base at most at two segments)."""
+
+    def __init__(self, course: Course, state: DriveState):
+        self.course, self.state = course, state
+        self.n, self.n_levels = course.n - state.i, course.n_levels
+        self.base = None
+
+    def _from(self, j: int, v0, levels) -> physics.FinalState:
+        """Schedules' levels (B, n) driven from boundary state.i + j at speeds v0 (B,) to the end."""
+        c = self.course
+        start = int(c.edges[self.state.i + j])
+        seg = c.steps.segment_index[start:] - self.state.i
+        return c.final(np.asarray(v0, float), c.levels_w[levels][:, seg], slice(start, None))
+
+    def simulate_many(self, levels_idx) -> physics.FinalState:
+        lv = np.atleast_2d(np.asarray(levels_idx, dtype=np.int64))
+        st = self.state
+        if lv.shape[0] == 1 or self.base is None:
+            f = self._from(0, np.full(lv.shape[0], st.v_mps), lv)
+            if lv.shape[0] == 1:                  # the new base: its state at every boundary
+                self.base = lv[0].copy()
+                b = [(st.v_mps, st.t_s, st.energy_j, st.v_mps)]
+                c = self.course
+                for j in range(self.n):
+                    sl = slice(int(c.edges[st.i + j]), int(c.edges[st.i + j + 1]))
+                    g = c.final(np.array([b[-1][0]]), np.full((1, sl.stop - sl.start), c.levels_w[lv[0, j]]), sl)
+                    b.append((float(g.v_mps[0]), b[-1][1] + float(g.t_s[0]), b[-1][2] + float(g.energy_j[0]),
+                              min(b[-1][3], float(g.v_min_mps[0]))))
+                self.states = np.array(b)
+            return dataclasses.replace(f, t_s=f.t_s + st.t_s, energy_j=f.energy_j + st.energy_j)
+        diff = lv != self.base
+        first = np.where(diff.any(axis=1), np.argmax(diff, axis=1), self.n)
+        v, t, e, vmin = (np.repeat(self.states[self.n, k], lv.shape[0]) for k in range(4))
+        for j in np.unique(first[first < self.n]):
+            rows = np.flatnonzero(first == j)
+            s0 = self.states[j]
+            f = self._from(int(j), np.full(rows.size, s0[0]), lv[rows])
+            v[rows], t[rows], e[rows] = f.v_mps, s0[1] + f.t_s, s0[2] + f.energy_j
+            vmin[rows] = np.minimum(s0[3], f.v_min_mps)
+        return physics.FinalState(v_mps=v, t_s=t, energy_j=e, v_min_mps=vmin)
+
+
+POLISH_ROUNDS = 100
+"""At most this many moves of the polish (:func:`polish`)."""
+POLISH_TRIPS = 3
+"""How many of the rollout's cheapest trips :func:`drive_searched` polishes (:func:`polish`): 3, chosen
+on validation instances against 1, and moves at any distance against 8 segments at most (README,
+"Shipped since: the polish")."""
+
+
+def polish(policy, course: Course, trip: dict, state: DriveState | None = None,
+           window: int | None = None, rounds: int = POLISH_ROUNDS) -> tuple[dict, int]:
+    """``trip`` (an on-time :func:`drive` result from ``state``) polished by steepest descent over its
+    levels, the policy no longer asked (:func:`trainlib.optimal.local_improve`, the exact solver's
+    last step, on the rest of the course, :class:`_RestOfCourse`): one segment one level up or down, or one down and another (at most ``window``
+    segments away; None: any) up, every move exactly re-simulated, the cheapest on-time one taken
+    until none saves energy.  Returns the trip (its levels driven by :func:`drive`: the shield never
+    raises an on-time schedule's level) and the number of moves taken."""
+    from .optimal import local_improve
+
+    st = state or DriveState(0, course.params.v_floor_mps, 0.0, 0.0)
+    rest = _RestOfCourse(course, st)
+    if not trip["on_time"] or rest.n < 1:
+        return trip, 0
+    lv, moves = np.asarray(trip["levels"], dtype=np.int64), 0
+    while moves < rounds:                     # one round a call (a cheaper move, or the same levels)
+        nxt = local_improve(rest, lv, course.t_max_s, max_rounds=1, window=rest.n if window is None else int(window))[0]
+        if np.array_equal(nxt, lv):
+            break
+        lv, moves = nxt, moves + 1
+    if not moves:
+        return trip, 0
+    new = drive(policy, course, state, slack_scale=trip["slack_scale"], mass_scale=trip["mass_scale"],
+                grade_scale=trip["grade_scale"], levels=lv)
+    if new["on_time"] and new["energy_kwh"] < trip["energy_kwh"]:
+        return new, moves
+    return trip, 0
+
+
 def drive_searched(policy, course: Course, state: DriveState | None = None, views=SEARCH_VIEWS,
-                   rollout: int = ROLLOUT_VIEWS) -> dict:
+                   rollout: int = ROLLOUT_VIEWS, polished: int = POLISH_TRIPS) -> dict:
     """The policy's trip with what it is told searched before departure: every view (slack scale m,
     mass scale k, grade scale g) of :func:`drive` is driven (shielded, from ``state``;
     :func:`drive_views` in lock step), and the cheapest on-time one is driven again by :func:`drive`;
     then the trips of the ``rollout`` cheapest on-time views are each improved by rollout
-    (:func:`improve_by_rollout`) and the cheapest result is returned (0: the views' pick as it is).
+    (:func:`improve_by_rollout`; 0: the views' pick as it is), the ``polished`` cheapest distinct
+    results are each polished by local search (:func:`polish`; 0: none), and the cheapest trip is
+    returned.
 
     The view (1, 1, 1), the policy as trained, must be among ``views``; it is driven first, its energy
     bounds the others (:func:`drive_views`), and its trip is returned whenever nothing found is cheaper
     and on time (a fortified search: never dearer than the policy's own trip).  The search is per trip,
     its wall time ``search_ms``; ``observe_ms`` and ``network_ms`` are those of one decision of the
     policy as trained.  ``views_energy_kwh``: the views' pick before the rollout; ``rollout_steps``:
-    the deviations taken in the trip returned.  Views of equal cost are taken nearest the real values
+    the deviations taken in the trip returned; ``rollout_energy_kwh``: the rollout's best before the
+    polish; ``polish_moves``: the polish's moves in the trip returned.  Views of equal cost are taken nearest the real values
     first (the sum of |log| of the scales).
     """
     views = [tuple(float(x) for x in w) for w in views]
@@ -855,13 +945,27 @@ def drive_searched(policy, course: Course, state: DriveState | None = None, view
             picks.append(trip)
     best = min(picks + [own], key=lambda r: (not r["on_time"], r["energy_kwh"], r is not own))
     views_kwh, steps = best["energy_kwh"], 0
+    improved = []
     for trip in picks[:int(rollout)]:
         new, n = improve_by_rollout(policy, course, trip, (trip["slack_scale"], trip["mass_scale"],
                                                            trip["grade_scale"]), state)
+        improved.append((new, n))
         if new["energy_kwh"] < best["energy_kwh"]:
             best, steps = new, n
+    rollout_kwh, moves = best["energy_kwh"], 0
+    if polished:
+        cands, seen = [], set()
+        for trip, n in sorted(improved, key=lambda x: x[0]["energy_kwh"]) or [(best, steps)]:
+            if tuple(trip["levels"]) not in seen:       # the same levels polish to the same trip
+                seen.add(tuple(trip["levels"]))
+                cands.append((trip, n))
+        for trip, n in cands[:int(polished)]:
+            new, m = polish(policy, course, trip, state)
+            if new["energy_kwh"] < best["energy_kwh"]:
+                best, steps, moves = new, n, m
     ms = (time.perf_counter() - t0) * 1e3
     return {**best, "search_ms": ms, "views": len(views), "rollout_steps": steps, "views_energy_kwh": views_kwh,
+            "rollout_energy_kwh": rollout_kwh, "polish_moves": moves,
             "observe_ms": own["observe_ms"], "network_ms": own["network_ms"],
             "policy_energy_kwh": own["energy_kwh"], "policy_arrival_s": own["arrival_s"],
             "policy_on_time": own["on_time"]}

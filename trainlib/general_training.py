@@ -584,8 +584,9 @@ _POLICIES: dict[str, Policy] = {}
 
 def evaluate_instance(task) -> dict:
     """One suite instance (a worker task): the policy (what it is told searched before departure and
-    the trip improved by rollout, :func:`trainlib.general.drive_searched`; the policy as trained beside
-    it, ``policy_*``, and the views' pick before the rollout, ``views_*``), the exact
+    the trip improved by rollout and polished, :func:`trainlib.general.drive_searched`; the policy as
+    trained beside it, ``policy_*``, the views' pick before the rollout, ``views_*``, and the rollout's
+    trip before the polish, ``rollout_*``), the exact
     optimum, best constant, heuristic.
 
     ``task`` = (group, spec, policy): a :class:`Policy` or a policy folder (None: the shipped one),
@@ -624,7 +625,9 @@ def evaluate_instance(task) -> dict:
             "search_ms": res["search_ms"], "policy_kwh": res["policy_energy_kwh"], "policy_on_time": bool(res["policy_on_time"]),
             "policy_gap_pct": 100.0 * (res["policy_energy_kwh"] / opt.energy_kwh - 1.0),
             "views_kwh": res["views_energy_kwh"], "views_gap_pct": 100.0 * (res["views_energy_kwh"] / opt.energy_kwh - 1.0),
-            "rollout_steps": res["rollout_steps"], "drive_s": t_drive, "optimum_s": t_opt}
+            "rollout_steps": res["rollout_steps"], "rollout_kwh": res["rollout_energy_kwh"],
+            "rollout_gap_pct": 100.0 * (res["rollout_energy_kwh"] / opt.energy_kwh - 1.0),
+            "polish_moves": res["polish_moves"], "drive_s": t_drive, "optimum_s": t_opt}
 
 
 
@@ -698,11 +701,11 @@ def drive_command(args) -> dict:
     if getattr(args, "no_search", False):
         res = drive(policy.frozen(), course, state)
         res = {**res, "search_ms": 0.0, "policy_energy_kwh": res["energy_kwh"], "views_energy_kwh": res["energy_kwh"],
-               "rollout_steps": 0}
+               "rollout_steps": 0, "rollout_energy_kwh": res["energy_kwh"], "polish_moves": 0}
     else:
-        rollout = getattr(args, "rollout", None)
-        res = drive_searched(policy.frozen(), course, state,
-                             **({} if rollout is None else {"rollout": _count("rollout", rollout)}))
+        told = {k: _count(k, getattr(args, k)) for k in ("rollout", "polish") if getattr(args, k, None) is not None}
+        res = drive_searched(policy.frozen(), course, state, **{("polished" if k == "polish" else k): v
+                                                                 for k, v in told.items()})
     opt = optimum_from(course, state)
     fastest = course.full_power_time_s(state.i, state.v_mps) + state.t_s
     feasible = fastest <= t_max
@@ -722,7 +725,8 @@ def drive_command(args) -> dict:
            "decision_ms": res["observe_ms"] + res["network_ms"], "network_ms": res["network_ms"],
            "slack_scale": res["slack_scale"], "mass_scale": res["mass_scale"], "grade_scale": res["grade_scale"],
            "search_ms": res["search_ms"], "views_energy_kwh": res["views_energy_kwh"],
-           "rollout_steps": res["rollout_steps"],
+           "rollout_steps": res["rollout_steps"], "rollout_energy_kwh": res["rollout_energy_kwh"],
+           "polish_moves": res["polish_moves"],
            "policy_energy_kwh": res["policy_energy_kwh"], "segments": rows}
     return out
 

@@ -463,6 +463,9 @@ def local_improve(problem: Problem, levels_idx, t_max_s: float, t_min_s: float |
     Moves: one segment one level up or down; one segment down and another (at most ``window``
     segments away) up.  All moves of a round are simulated in one batch; the feasible move with
     the largest energy saving is taken, until none saves energy.  Returns (levels, E_J, T_s, rounds).
+    ``problem``: a :class:`Problem`, or anything with ``n``, ``n_levels`` and a ``simulate_many``
+    giving the trips' ``energy_j`` and ``t_s`` (the route-general planner's polish drives it on the
+    rest of a course from a mid-route state, ``trainlib.general.polish``).
     """
     lv = np.asarray(levels_idx, dtype=np.int64).copy()
     n, L = problem.n, problem.n_levels
