@@ -12,7 +12,7 @@ is JSON: {policy: {"mean_gap_pct", "median_gap_pct", "p95_gap_pct", "max_gap_pct
 ``--ensemble`` adds one more row, ``ensemble(A+B+...)``: the given policies driving together, each
 decision the level of highest mean softmax of their networks (:class:`Ensemble`).  ``--search``
 adds, per policy, ``NAME +search``: the policy driven as ``python -m trainlib drive`` drives it, with
-what it is told of slack, mass and grades searched before departure and the trip improved by rollout
+what it is told of slack, mass and grades searched before departure, the trip improved by rollout and polished
 (:func:`trainlib.general.drive_searched`).
 """
 from __future__ import annotations
