@@ -46,6 +46,7 @@ from gymnasium import spaces
 
 from . import generator, physics
 from .dqn import QNetwork
+from .optimal import local_improve
 from .physics import TrainParams, simulate
 from .route import Route, SpeedZone
 from .segmentation import segment
@@ -882,12 +883,11 @@ def polish(policy, course: Course, trip: dict, state: DriveState | None = None,
            window: int | None = None, rounds: int = POLISH_ROUNDS) -> tuple[dict, int]:
     """``trip`` (an on-time :func:`drive` result from ``state``) polished by steepest descent over its
     levels, the policy no longer asked (:func:`trainlib.optimal.local_improve`, the exact solver's
-    last step, on the rest of the course, :class:`_RestOfCourse`): one segment one level up or down, or one down and another (at most ``window``
-    segments away; None: any) up, every move exactly re-simulated, the cheapest on-time one taken
-    until none saves energy.  Returns the trip (its levels driven by :func:`drive`: the shield never
-    raises an on-time schedule's level) and the number of moves taken."""
-    from .optimal import local_improve
-
+    last step, on the rest of the course, :class:`_RestOfCourse`): one segment one level up or down,
+    or one down and another (at most ``window`` segments away; None: any) up, every move exactly
+    re-simulated, the cheapest on-time one taken until none saves energy.  Returns the trip (its
+    levels driven by :func:`drive`: the shield never raises an on-time schedule's level) and the
+    number of moves taken."""
     st = state or DriveState(0, course.params.v_floor_mps, 0.0, 0.0)
     rest = _RestOfCourse(course, st)
     if not trip["on_time"] or rest.n < 1:
@@ -923,8 +923,8 @@ def drive_searched(policy, course: Course, state: DriveState | None = None, view
     its wall time ``search_ms``; ``observe_ms`` and ``network_ms`` are those of one decision of the
     policy as trained.  ``views_energy_kwh``: the views' pick before the rollout; ``rollout_steps``:
     the deviations taken in the trip returned; ``rollout_energy_kwh``: the rollout's best before the
-    polish; ``polish_moves``: the polish's moves in the trip returned.  Views of equal cost are taken nearest the real values
-    first (the sum of |log| of the scales).
+    polish; ``polish_moves``: the polish's moves in the trip returned.  Views of equal cost are taken
+    nearest the real values first (the sum of |log| of the scales).
     """
     views = [tuple(float(x) for x in w) for w in views]
     if (1.0, 1.0, 1.0) not in views:
