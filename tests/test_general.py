@@ -873,6 +873,27 @@ def test_deviation_lanes_drive_as_drive_does_with_the_levels_forced(good_policy)
     assert set(later["segment"]) == {c.n - 2, c.n - 1}
 
 
+SMALL_VIEWS = [(m, k, 1.0) for m in (0.5, 1.0, 2.0) for k in (0.8, 1.0)]
+
+
+def _planning_instances(params):
+    """The two 20-30 km generated instances (slacks 0.3 and 0.6) the planning tests drive, each
+    (instance, course, exact optimum)."""
+    for seed, slack in ((2_000_003, 0.3), (2_000_011, 0.6)):
+        inst = generator.make_instance(generator.generate_route(seed, generator.GeneratorConfig(length_km=(20.0, 30.0))),
+                                       slack, 1.0, params)
+        c, opt = gt.solve_instance(inst, params)
+        yield inst, c, opt
+
+
+def _assert_resimulated(inst, c, params, res):
+    """``res``'s levels re-simulated by the plain trip simulation give its energy and arrival."""
+    trip = simulate_trip(inst.route, c.levels_w[res["levels"]], params, t_max_s=inst.t_max_s,
+                         boundaries_m=c.boundaries_m, mass_kg=inst.mass_kg)
+    assert trip.energy_kwh == pytest.approx(res["energy_kwh"], rel=1e-9)
+    assert trip.arrival_s == pytest.approx(res["arrival_s"], abs=1e-6)
+
+
 def test_rollout_is_no_dearer_than_the_views_and_no_dearer_than_any_one_deviation(good_policy):
     """drive_searched's rollout: on time, never dearer than the views' pick, never cheaper than the
     exact optimum, its levels re-simulated by the plain trip simulation; brute force over every
@@ -880,22 +901,16 @@ def test_rollout_is_no_dearer_than_the_views_and_no_dearer_than_any_one_deviatio
     the same levels); on a one-segment course it is brute force over the levels."""
     pol = gt.load_policy(good_policy).frozen()
     params = pol.config.params
-    views = [(m, k, 1.0) for m in (0.5, 1.0, 2.0) for k in (0.8, 1.0)]
+    views = SMALL_VIEWS
     steps = 0
-    for seed, slack in ((2_000_003, 0.3), (2_000_011, 0.6)):
-        inst = generator.make_instance(generator.generate_route(seed, generator.GeneratorConfig(length_km=(20.0, 30.0))),
-                                       slack, 1.0, params)
-        c, opt = gt.solve_instance(inst, params)
+    for inst, c, opt in _planning_instances(params):
         plain = general.drive_searched(pol, c, views=views, rollout=False, polished=False)
         best = general.drive_searched(pol, c, views=views, polished=False)
         assert best["on_time"] and best["views_energy_kwh"] == pytest.approx(plain["energy_kwh"], rel=1e-12)
         assert opt.energy_kwh * (1 - 1e-3) <= best["energy_kwh"] <= plain["energy_kwh"] + 1e-12
         assert (best["rollout_steps"] > 0) == (best["energy_kwh"] < plain["energy_kwh"])
         steps += best["rollout_steps"]
-        trip = simulate_trip(inst.route, c.levels_w[best["levels"]], params, t_max_s=inst.t_max_s,
-                             boundaries_m=c.boundaries_m, mass_kg=inst.mass_kg)
-        assert trip.energy_kwh == pytest.approx(best["energy_kwh"], rel=1e-9)
-        assert trip.arrival_s == pytest.approx(best["arrival_s"], abs=1e-6)
+        _assert_resimulated(inst, c, params, best)
         view = (plain["slack_scale"], plain["mass_scale"], plain["grade_scale"])
         dev = general.drive_deviations(pol, c, plain, view)
         for lane, (j, level) in enumerate(zip(dev["segment"], dev["level"])):
@@ -939,22 +954,16 @@ def test_polish_leaves_no_cheaper_on_time_move_and_replans_as_the_solver_does(go
     exact solver's local_improve on the rest of the route as a route of its own."""
     pol = gt.load_policy(good_policy).frozen()
     params = pol.config.params
-    views = [(m, k, 1.0) for m in (0.5, 1.0, 2.0) for k in (0.8, 1.0)]
+    views = SMALL_VIEWS
     moves = 0
-    for seed, slack in ((2_000_003, 0.3), (2_000_011, 0.6)):
-        inst = generator.make_instance(generator.generate_route(seed, generator.GeneratorConfig(length_km=(20.0, 30.0))),
-                                       slack, 1.0, params)
-        c, opt = gt.solve_instance(inst, params)
+    for inst, c, opt in _planning_instances(params):
         rolled = general.drive_searched(pol, c, views=views, polished=False)
         best = general.drive_searched(pol, c, views=views)
         assert best["on_time"] and best["rollout_energy_kwh"] == pytest.approx(rolled["energy_kwh"], rel=1e-12)
         assert opt.energy_kwh * (1 - 1e-3) <= best["energy_kwh"] <= rolled["energy_kwh"] + 1e-12
         assert (best["polish_moves"] > 0) == (best["energy_kwh"] < rolled["energy_kwh"])
         moves += best["polish_moves"]
-        trip = simulate_trip(inst.route, c.levels_w[best["levels"]], params, t_max_s=inst.t_max_s,
-                             boundaries_m=c.boundaries_m, mass_kg=inst.mass_kg)
-        assert trip.energy_kwh == pytest.approx(best["energy_kwh"], rel=1e-9)
-        assert trip.arrival_s == pytest.approx(best["arrival_s"], abs=1e-6)
+        _assert_resimulated(inst, c, params, best)
         for cand in _neighbours(np.asarray(best["levels"]), c.n_levels):
             t = simulate_trip(inst.route, c.levels_w[cand], params, t_max_s=inst.t_max_s,
                               boundaries_m=c.boundaries_m, mass_kg=inst.mass_kg)
