@@ -151,10 +151,12 @@ class Course:
         return cls(inst.route, inst.t_max_s, inst.mass_kg, params)
 
     # --- exact physics over the course ------------------------------------------------------------
-    def final(self, v0_mps, power_w, sl: slice):
-        p = self.params
+    def final(self, v0_mps, power_w, sl: slice, steps: bool = False):
+        """The exact simulation of steps ``sl`` from speeds ``v0_mps`` (B,) at step powers (B, steps): the
+        end state (FinalState), or with ``steps`` the state after every step (StepResult)."""
         st = self.steps
-        return simulate(v0_mps, power_w, st.ds_m[sl], st.dh_m[sl], self.vmax[sl], p, mass_kg=self.mass_kg, final=True)
+        return simulate(v0_mps, power_w, st.ds_m[sl], st.dh_m[sl], self.vmax[sl], self.params, mass_kg=self.mass_kg,
+                        final=not steps)
 
     def full_power_time_s(self, i: int, v_mps: float) -> float:
         """Time of full power from boundary i at speed v to the end."""
@@ -823,49 +825,40 @@ def improve_by_rollout(policy, course: Course, trip: dict, view=(1.0, 1.0, 1.0),
 
 
 class _RestOfCourse:
-    """The rest of ``course`` from ``state`` as :func:`trainlib.optimal.local_improve` takes it:
-    ``n`` segments, ``n_levels``, and ``simulate_many`` (level indices (B, n) -> the exact trips'
-    FinalState, the state's own time and energy included) over the course's 50 m steps.
+    """The rest of ``course`` from ``state`` around a *base* schedule ``levels`` (level indices, one per
+    segment from ``state`` on), as :func:`trainlib.optimal.local_improve` takes it: ``n`` segments,
+    ``n_levels``, and ``simulate_many`` (schedules (B, n) -> their exact FinalState over the course's
+    50 m steps, the state's own time and energy included).
 
-    One schedule (B = 1) becomes the *base*, its state at every boundary kept; a batch of schedules
-    is then simulated in one kernel batch per first segment where a schedule leaves the base, from
-    the base's state there (the moves of a round leave the base at most at two segments)."""
+    The base is simulated once, its state kept at every boundary; each schedule is then simulated from
+    the first segment where it leaves the base, from the base's state there (a round's moves change
+    at most two segments), one kernel batch per such segment; the base itself is its end state."""
 
-    def __init__(self, course: Course, state: DriveState):
+    def __init__(self, course: Course, state: DriveState, levels):
         self.course, self.state = course, state
         self.n, self.n_levels = course.n - state.i, course.n_levels
-        self.base = None
+        self.base = np.asarray(levels, dtype=np.int64)
+        start = int(course.edges[state.i])
+        tr = course.final(state.v_mps, self._power(start, self.base[None]), slice(start, None), steps=True)
+        at = course.edges[state.i:] - start
+        v = tr.v_mps[0]
+        self.states = np.column_stack([v[at], state.t_s + tr.t_s[0, at], state.energy_j + tr.energy_j[0, at],
+                                       np.minimum.accumulate(v)[at]])   # (n + 1, 4): v, t, e, lowest v
 
-    def _from(self, j: int, v0, levels) -> physics.FinalState:
-        """Schedules' levels (B, n) driven from boundary state.i + j at speeds v0 (B,) to the end."""
-        c = self.course
-        start = int(c.edges[self.state.i + j])
-        seg = c.steps.segment_index[start:] - self.state.i
-        return c.final(np.asarray(v0, float), c.levels_w[levels][:, seg], slice(start, None))
+    def _power(self, start: int, levels: np.ndarray) -> np.ndarray:
+        """Step powers (B, steps from step ``start`` on) of schedules (B, n)."""
+        return self.course.levels_w[levels][:, self.course.steps.segment_index[start:] - self.state.i]
 
     def simulate_many(self, levels_idx) -> physics.FinalState:
         lv = np.atleast_2d(np.asarray(levels_idx, dtype=np.int64))
-        st = self.state
-        if lv.shape[0] == 1 or self.base is None:
-            f = self._from(0, np.full(lv.shape[0], st.v_mps), lv)
-            if lv.shape[0] == 1:                  # the new base: its state at every boundary
-                self.base = lv[0].copy()
-                b = [(st.v_mps, st.t_s, st.energy_j, st.v_mps)]
-                c = self.course
-                for j in range(self.n):
-                    sl = slice(int(c.edges[st.i + j]), int(c.edges[st.i + j + 1]))
-                    g = c.final(np.array([b[-1][0]]), np.full((1, sl.stop - sl.start), c.levels_w[lv[0, j]]), sl)
-                    b.append((float(g.v_mps[0]), b[-1][1] + float(g.t_s[0]), b[-1][2] + float(g.energy_j[0]),
-                              min(b[-1][3], float(g.v_min_mps[0]))))
-                self.states = np.array(b)
-            return dataclasses.replace(f, t_s=f.t_s + st.t_s, energy_j=f.energy_j + st.energy_j)
         diff = lv != self.base
         first = np.where(diff.any(axis=1), np.argmax(diff, axis=1), self.n)
-        v, t, e, vmin = (np.repeat(self.states[self.n, k], lv.shape[0]) for k in range(4))
+        v, t, e, vmin = self.states[first].T.copy()     # the base's end state where nothing changes
         for j in np.unique(first[first < self.n]):
             rows = np.flatnonzero(first == j)
             s0 = self.states[j]
-            f = self._from(int(j), np.full(rows.size, s0[0]), lv[rows])
+            start = int(self.course.edges[self.state.i + j])
+            f = self.course.final(np.full(rows.size, s0[0]), self._power(start, lv[rows]), slice(start, None))
             v[rows], t[rows], e[rows] = f.v_mps, s0[1] + f.t_s, s0[2] + f.energy_j
             vmin[rows] = np.minimum(s0[3], f.v_min_mps)
         return physics.FinalState(v_mps=v, t_s=t, energy_j=e, v_min_mps=vmin)
@@ -889,12 +882,13 @@ def polish(policy, course: Course, trip: dict, state: DriveState | None = None,
     levels driven by :func:`drive`: the shield never raises an on-time schedule's level) and the
     number of moves taken."""
     st = state or DriveState(0, course.params.v_floor_mps, 0.0, 0.0)
-    rest = _RestOfCourse(course, st)
-    if not trip["on_time"] or rest.n < 1:
+    n = course.n - st.i
+    if not trip["on_time"] or n < 1:
         return trip, 0
     lv, moves = np.asarray(trip["levels"], dtype=np.int64), 0
     while moves < rounds:                     # one round a call (a cheaper move, or the same levels)
-        nxt = local_improve(rest, lv, course.t_max_s, max_rounds=1, window=rest.n if window is None else int(window))[0]
+        nxt = local_improve(_RestOfCourse(course, st, lv), lv, course.t_max_s, max_rounds=1,
+                            window=n if window is None else int(window))[0]
         if np.array_equal(nxt, lv):
             break
         lv, moves = nxt, moves + 1

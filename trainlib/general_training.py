@@ -703,9 +703,9 @@ def drive_command(args) -> dict:
         res = {**res, "search_ms": 0.0, "policy_energy_kwh": res["energy_kwh"], "views_energy_kwh": res["energy_kwh"],
                "rollout_steps": 0, "rollout_energy_kwh": res["energy_kwh"], "polish_moves": 0}
     else:
-        told = {k: _count(k, getattr(args, k)) for k in ("rollout", "polish") if getattr(args, k, None) is not None}
-        res = drive_searched(policy.frozen(), course, state, **{("polished" if k == "polish" else k): v
-                                                                 for k, v in told.items()})
+        told = {param: _count(flag, getattr(args, flag)) for flag, param in (("rollout", "rollout"), ("polish", "polished"))
+                if getattr(args, flag, None) is not None}   # the flags set, as drive_searched's arguments
+        res = drive_searched(policy.frozen(), course, state, **told)
     opt = optimum_from(course, state)
     fastest = course.full_power_time_s(state.i, state.v_mps) + state.t_s
     feasible = fastest <= t_max
