@@ -88,7 +88,10 @@ def main(argv=None) -> int:
 
     df = pd.DataFrame(rows)
     if args.csv:
-        df.to_csv(args.csv, index=False)
+        from trainlib.fileio import atomic_writer
+
+        with atomic_writer(args.csv, "w", newline="") as fh:
+            df.to_csv(fh, index=False)
     pd.set_option("display.width", 200)
     print(df[["group", "instance", "length_km", "slack", "mass_t", "energy_kwh", "optimum_kwh", "gap_pct",
               "best_constant_kwh", "heuristic_kwh", "on_time"]].to_string(index=False, float_format=lambda x: f"{x:.2f}"))

@@ -51,6 +51,7 @@ from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
+from .fileio import atomic_write_text, atomic_writer
 from .physics import TrainParams, simulate
 
 REQUIRED_COLUMNS = ("distance_m", "speed_mps", "power_kw", "braking")
@@ -160,7 +161,8 @@ class Recording:
                              "power_kw": self.power_kw, "braking": self.braking})
 
     def to_csv(self, path) -> None:
-        self.to_frame().to_csv(path, index=False, float_format="%.6f")
+        with atomic_writer(path, "w", newline="") as fh:
+            self.to_frame().to_csv(fh, index=False, float_format="%.6f")
 
 
 def _validate_arrays(src, x, v, p, brk) -> None:
@@ -550,11 +552,10 @@ class CalibrationResult:
                 "surface_accumulated_mps": self.surface_accumulated_mps.tolist()}
 
     def save(self, path) -> Path:
-        """Write :meth:`to_dict` as JSON."""
+        """Write :meth:`to_dict` as JSON (atomically: a failure keeps the old file)."""
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(self.to_dict(), indent=1) + "\n")
-        return path
+        return atomic_write_text(path, json.dumps(self.to_dict(), indent=1) + "\n")
 
 
 _WARM: set[int] = set()

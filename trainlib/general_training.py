@@ -46,7 +46,6 @@ import hashlib
 import io
 import json
 import math
-import os
 import subprocess
 import sys
 import time
@@ -59,6 +58,7 @@ import torch
 from torch import nn
 
 from . import baselines, generator, optimal
+from .fileio import atomic_write_bytes, atomic_write_text
 from .general import (SEARCH_VIEWS, Course, DriveState, ObsConfig, Policy, PolicyConfig, drive, drive_searched,
                       obs_dim, observe)
 from .physics import TrainParams
@@ -513,15 +513,13 @@ def save_policy(policy: Policy, out_dir, cfg: GeneralTrainConfig, summary: dict,
     out.mkdir(parents=True, exist_ok=True)
     buf = io.BytesIO()                  # to a buffer: a file name would be stored in the archive (its pid)
     torch.save(policy.net.state_dict(), buf)
-    tmp = out / f".policy.{os.getpid()}.tmp"
-    tmp.write_bytes(buf.getvalue())
-    tmp.replace(out / "policy.pt")
-    (out / "config.json").write_text(json.dumps(policy.config.to_dict(), indent=2) + "\n")
+    atomic_write_bytes(out / "policy.pt", buf.getvalue())
+    atomic_write_text(out / "config.json", json.dumps(policy.config.to_dict(), indent=2) + "\n")
     info = {"command": " ".join(["python", "-m", "trainlib"] + sys.argv[1:]) if sys.argv[0].endswith("trainlib")
             or "trainlib" in sys.argv[0] else " ".join(sys.argv), "commit": summary.get("commit") or _commit(),
             "train_config": cfg.to_dict(), "sha256_policy_pt": _sha256(out / "policy.pt"),
             **{k: v for k, v in summary.items() if k != "policy"}}
-    (out / "training.json").write_text(json.dumps(info, indent=2, default=float) + "\n")
+    atomic_write_text(out / "training.json", json.dumps(info, indent=2, default=float) + "\n")
     return out
 
 
@@ -674,37 +672,45 @@ def _count(name: str, value, hi: int = len(SEARCH_VIEWS)) -> int:
     return n
 
 
-def drive_command(args) -> dict:
-    """What ``python -m trainlib drive`` computes (a dict; printing is the caller's)."""
-    policy = load_policy(args.policy)
+def plan_drive(policy=None, route=None, *, t_max_s: float | None, mass_t: float | None = None, from_km: float = 0.0,
+               speed_kmh: float | None = None, elapsed_s: float | None = None, search: bool = True,
+               rollout=None, polish=None) -> dict:
+    """What ``python -m trainlib drive`` computes (a dict; printing is the caller's): the advice of the
+    policy folder ``policy`` (None: the shipped one) on ``route`` (a path; None: the default route) for
+    the time target ``t_max_s`` and ``mass_t`` tonnes (None: nominal), replanned from ``from_km`` at
+    ``speed_kmh`` with ``elapsed_s`` gone; ``search=False`` drives the policy as trained, else
+    :func:`trainlib.general.drive_searched` with ``rollout`` / ``polish`` (None: its defaults).  A bad
+    value raises ValueError naming the drive command's flag."""
+    policy = load_policy(policy)
     params = policy.config.params
-    route = load_route(args.route)
-    mass_t = _finite("mass-t", args.mass_t if args.mass_t is not None else params.mass_kg / 1000.0,
+    route = load_route(route)
+    mass_t = _finite("mass-t", mass_t if mass_t is not None else params.mass_kg / 1000.0,
                      0.5 * params.mass_kg / 1000.0, 2.0 * params.mass_kg / 1000.0, "t (0.5-2 x the nominal train)")
     mass = mass_t * 1000.0
-    if args.t_max is None:
+    if t_max_s is None:
         raise ValueError("--t-max: the time target in seconds is required")
-    t_max = _finite("t-max", args.t_max, 1.0, 1e7, "s")
-    from_m = _finite("from-km", args.from_km, 0.0, route.length_m / 1000.0, "km (the route's length)") * 1000.0
+    t_max = _finite("t-max", t_max_s, 1.0, 1e7, "s")
+    from_m = _finite("from-km", from_km, 0.0, route.length_m / 1000.0, "km (the route's length)") * 1000.0
     if from_m >= route.length_m - 1.0:
-        raise ValueError(f"--from-km: {args.from_km} is at or past the end of the route ({route.length_m / 1000:.3f} km)")
+        raise ValueError(f"--from-km: {from_km} is at or past the end of the route ({route.length_m / 1000:.3f} km)")
     course, i = replan_course(route, t_max, mass, params, from_m)
-    if from_m > 0 or args.speed_kmh is not None or args.elapsed_s is not None:
+    if from_m > 0 or speed_kmh is not None or elapsed_s is not None:
         cap_kmh = float(course.vmax[int(course.edges[i])]) * 3.6
-        v = _finite("speed-kmh", 0.0 if args.speed_kmh is None else args.speed_kmh, 0.0, cap_kmh,
+        v = _finite("speed-kmh", 0.0 if speed_kmh is None else speed_kmh, 0.0, cap_kmh,
                     f"km/h (the limit at {from_m / 1000:.3f} km)") / 3.6
         v = max(v, params.v_floor_mps)
-        t0 = _finite("elapsed-s", 0.0 if args.elapsed_s is None else args.elapsed_s, 0.0, 1e7, "s")
+        t0 = _finite("elapsed-s", 0.0 if elapsed_s is None else elapsed_s, 0.0, 1e7, "s")
         state = DriveState(i, v, t0, 0.0)
     else:
         state = DriveState(0, params.v_floor_mps, 0.0, 0.0)
-    if getattr(args, "no_search", False):
+    if not search:
         res = drive(policy.frozen(), course, state)
         res = {**res, "search_ms": 0.0, "policy_energy_kwh": res["energy_kwh"], "views_energy_kwh": res["energy_kwh"],
                "rollout_steps": 0, "rollout_energy_kwh": res["energy_kwh"], "polish_moves": 0}
     else:
-        told = {param: _count(flag, getattr(args, flag)) for flag, param in (("rollout", "rollout"), ("polish", "polished"))
-                if getattr(args, flag, None) is not None}   # the flags set, as drive_searched's arguments
+        told = {param: _count(flag, value) for flag, param, value in (("rollout", "rollout", rollout),
+                                                                      ("polish", "polished", polish))
+                if value is not None}                     # the ones given, as drive_searched's arguments
         res = drive_searched(policy.frozen(), course, state, **told)
     opt = optimum_from(course, state)
     fastest = course.full_power_time_s(state.i, state.v_mps) + state.t_s

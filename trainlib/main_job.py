@@ -20,15 +20,15 @@ given, so the tracked ``figures/main_*.png`` are only rewritten by a training ru
 from __future__ import annotations
 
 import json
-import shutil
 import sys
 import time
 from pathlib import Path
 
 from . import baselines
+from .fileio import atomic_copy, atomic_write_text
 from .plots import FIGURES_DIR, save
 from .plots.training import plot_comparison
-from .training import CONFIG_DIR, RUNS_DIR, atomic_write_text, format_recommendation, load_config, load_run, \
+from .training import CONFIG_DIR, RUNS_DIR, format_recommendation, load_config, load_run, \
     recommend, train, write_recommendation_csv, write_run_figures
 
 FINAL_CONFIG = CONFIG_DIR / "final_shielded.toml"
@@ -129,10 +129,10 @@ def main_job(episodes: int | None = None, out_dir=None, figures_dir=None, seed: 
     atomic_write_text(out / "comparison.json", json.dumps(cmp, indent=2, default=float))
     figs.mkdir(parents=True, exist_ok=True)
     if from_run is not None and (run.path / "history.csv").exists():   # the learning curves of the reused run
-        shutil.copyfile(run.path / "history.csv", out / "history.csv")
+        atomic_copy(run.path / "history.csv", out / "history.csv")
     write_run_figures(out, run.route, run.config, run.boundaries_m, {"levels_kw": [r["power_kw"] for r in rec["rows"]]})
-    shutil.copyfile(out / "figures" / "trip.png", figs / "main_trip.png")
-    shutil.copyfile(out / "figures" / "loss_reward.png", figs / "main_loss_reward.png")
+    atomic_copy(out / "figures" / "trip.png", figs / "main_trip.png")
+    atomic_copy(out / "figures" / "loss_reward.png", figs / "main_loss_reward.png")
     save(plot_comparison(cmp), figs / "main_comparison.png")
     print(format_recommendation(rec))
     return cmp

@@ -86,9 +86,9 @@ def save_numbers(name: str, numbers: dict, figures_dir=None) -> Path:
 def _write_atomic(path: Path, data: bytes) -> None:
     """Write ``data`` to ``path`` through a temporary file and a rename: a reader (another notebook
     writing the same ignored folder) never sees half a file."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_bytes(data)
-    tmp.replace(path)
+    from .fileio import atomic_write_bytes
+
+    atomic_write_bytes(path, data)
 
 
 def save_figure(fig, filename: str, figures_dir=None, dpi: int = 120) -> Path:

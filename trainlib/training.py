@@ -39,9 +39,7 @@ import hashlib
 import io
 import json
 import math
-import os
 import shutil
-import tempfile
 import time
 import tomllib
 from dataclasses import dataclass, field
@@ -51,6 +49,7 @@ import numpy as np
 import torch
 
 from . import optimal
+from .fileio import atomic_write_text, atomic_writer
 from tqdm.auto import tqdm
 
 from .dqn import (NStepAccumulator, QNetwork, ReplayBuffer, epsilon_greedy, greedy_action, halflife_decay, learn_step,
@@ -377,31 +376,11 @@ def _sha256_file(path: Path) -> str:
     return h.hexdigest()
 
 
-def atomic_write_bytes(path, data: bytes) -> Path:
-    """Write ``data`` to a unique temporary file beside ``path``, then rename it over ``path``."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
-
-
-def atomic_write_text(path, text: str) -> Path:
-    return atomic_write_bytes(path, text.encode("utf-8"))
-
-
 def atomic_torch_save(obj, path) -> Path:
-    buf = io.BytesIO()
-    torch.save(obj, buf)
-    return atomic_write_bytes(path, buf.getvalue())
+    """``torch.save`` through :func:`trainlib.fileio.atomic_writer` (a kill mid-write keeps the old file)."""
+    with atomic_writer(path, "wb") as fh:
+        torch.save(obj, fh)
+    return Path(path)
 
 
 def run_folder_state(out: Path) -> list[str]:

@@ -15,17 +15,24 @@ FIGURES_DIR = Path(__file__).resolve().parents[2] / "figures"
 
 
 def save(fig, path, dpi: int = 120, **savefig_kw) -> Path:
-    """Write ``fig`` to ``path`` (PNG unless the suffix says otherwise; parent folders created), close it.
+    """Write ``fig`` to ``path`` (PNG unless the suffix says otherwise; parent folders created; atomically,
+    :func:`trainlib.fileio.atomic_writer`), close it.
 
     ``savefig_kw`` go to :meth:`matplotlib.figure.Figure.savefig` (e.g. ``bbox_inches="tight"``).
     Returns the path written.
     """
     import matplotlib.pyplot as plt
 
+    from ..fileio import atomic_writer
+
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=dpi, **savefig_kw)
-    plt.close(fig)
+    savefig_kw.setdefault("format", path.suffix[1:].lower() or None)
+    try:
+        with atomic_writer(path, "wb") as fh:      # a failure mid-write keeps the old figure
+            fig.savefig(fh, dpi=dpi, **savefig_kw)
+    finally:
+        plt.close(fig)
     return path
 
 
