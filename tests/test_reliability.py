@@ -155,3 +155,84 @@ def test_a_forced_overwrite_that_fails_keeps_the_old_file(tmp_path, monkeypatch,
     err = capsys.readouterr().err
     assert rc == 2 and err.count("\n") == 1 and "No space left on device" in err
     assert target.read_text() == '{"old": true}\n' and _leftovers(tmp_path) == []
+
+
+# ---------------------------------------------------------------------------
+# B. a route folder's files stay inside it
+# ---------------------------------------------------------------------------
+
+_SECRET = "root:x:0:0:SECRET-FIRST-LINE"
+
+
+def _route_folder(tmp_path: Path, points: str) -> Path:
+    import json
+
+    d = tmp_path / "route"
+    d.mkdir()
+    (d / "points.csv").write_text("lat,lon,elevation_m\n54.0,23.0,100\n54.0,23.1,101\n54.0,23.2,102\n")
+    (d / "route.json").write_text(json.dumps({"points": points}))
+    outside = tmp_path / "outside.csv"
+    outside.write_text(_SECRET + "\n1,2\n")
+    return d
+
+
+@pytest.mark.parametrize("how", ["dotdot", "absolute", "symlink", "symlink_dir", "loop"])
+def test_b_route_folder_refuses_files_outside_it(tmp_path, capsys, how):
+    from trainlib.readers import read_route
+
+    d = _route_folder(tmp_path, "points.csv")
+    outside = tmp_path / "outside.csv"
+    name = {"dotdot": "../outside.csv", "absolute": str(outside), "symlink": "link.csv",
+            "symlink_dir": "sub/outside.csv", "loop": "loop.csv"}[how]
+    if how == "symlink":
+        (d / "link.csv").symlink_to(outside)
+    elif how == "symlink_dir":
+        (d / "sub").symlink_to(tmp_path)
+    elif how == "loop":
+        (d / "loop.csv").symlink_to(d / "loop.csv")
+    import json
+
+    (d / "route.json").write_text(json.dumps({"points": name}))
+    with pytest.raises(ValueError) as info:
+        read_route(d)
+    msg = str(info.value)
+    assert "route.json: field 'points'" in msg and "SECRET" not in msg and "\n" not in msg
+    assert ("symbolic link loop" in msg) if how == "loop" else ("outside the folder" in msg)
+    rc = cli_main(["route", "--route", str(d)])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.count("\n") == 1 and "SECRET" not in err and "route.json" in err
+
+
+def test_b_a_link_inside_the_folder_is_followed(tmp_path):
+    """A symbolic link to another file of the same folder is inside it: read as the file itself."""
+    from trainlib.readers import read_route
+
+    d = _route_folder(tmp_path, "alias.csv")
+    (d / "alias.csv").symlink_to(d / "points.csv")
+    linked = read_route(d)
+    (d / "route.json").write_text('{"points": "points.csv"}')
+    direct = read_route(d)
+    assert linked.distance_m.tolist() == direct.distance_m.tolist()
+
+
+# ---------------------------------------------------------------------------
+# C. messages that say what and where
+# ---------------------------------------------------------------------------
+
+@pytest.mark.parametrize("kind", ["fifo", "loop", "broken", "device"])
+def test_c_a_path_that_is_not_a_file_says_what_it_is(tmp_path, capsys, kind):
+    p = tmp_path / "route.csv"
+    if kind == "fifo":
+        os.mkfifo(p)
+    elif kind == "loop":
+        p.symlink_to(p)
+    elif kind == "broken":
+        p.symlink_to(tmp_path / "gone.csv")
+    else:
+        p = Path("/dev/zero")
+    words = {"fifo": "a named pipe (FIFO), not a file", "loop": "a symbolic link loop, not a file",
+             "broken": "a broken symbolic link, not a file", "device": "a device, not a file"}[kind]
+    for argv in (["route", "--route", str(p)], ["calibrate", "--recording", str(p)]):
+        rc = cli_main(argv)                 # a FIFO is never opened: this would block
+        err = capsys.readouterr().err
+        assert rc == 2 and err == f"error: {p}: {words}\n", err

@@ -51,7 +51,7 @@ from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
-from .fileio import atomic_write_text, atomic_writer
+from .fileio import atomic_write_text, atomic_writer, require_file
 from .physics import TrainParams, simulate
 
 REQUIRED_COLUMNS = ("distance_m", "speed_mps", "power_kw", "braking")
@@ -218,8 +218,7 @@ def load_recording(path=None, route=None) -> Recording:
 
     path = Path(DEFAULT_RECORDING if path is None else path)
     src = str(path)
-    if not path.is_file():
-        raise ValueError(f"{src}: recording file not found")
+    require_file(path, missing="recording file not found")
     try:
         df = pd.read_csv(path, dtype=str, keep_default_na=False, skipinitialspace=True)
     except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:

@@ -13,6 +13,9 @@ If anything raises before step 3 (a full disk, an error in the code that streams
 ``KeyboardInterrupt``) the temporary file is removed and the target is untouched: either the old
 file byte for byte, or no file.  A new file gets the permissions ``open()`` would give it (0666
 less the umask); a replaced file keeps its own.
+
+Reading: :func:`require_file` says what a path is when it is not a regular file (a FIFO, a device, a
+symbolic link loop, ...), and :func:`resolve_inside` keeps the files a folder names inside it.
 """
 from __future__ import annotations
 
@@ -24,7 +27,8 @@ import stat
 import tempfile
 from pathlib import Path
 
-__all__ = ["atomic_writer", "atomic_write_bytes", "atomic_write_text", "atomic_copy", "fsync_folder"]
+__all__ = ["atomic_writer", "atomic_write_bytes", "atomic_write_text", "atomic_copy", "fsync_folder", "file_kind",
+           "require_file", "resolve_inside"]
 
 
 def _umask() -> int:
@@ -110,3 +114,63 @@ def atomic_copy(src, dst) -> Path:
     with open(src, "rb") as fin, atomic_writer(dst, "wb") as fout:
         shutil.copyfileobj(fin, fout, 1 << 20)
     return Path(dst)
+
+
+# ---------------------------------------------------------------------------------------------
+# reading: say what a path is when it is not a regular file
+
+
+def file_kind(path) -> str:
+    """What ``path`` is, in words: ``'file'`` (a regular file, symbolic links followed), ``'folder'``, or why
+    it cannot be read as one: ``'a symbolic link loop'``, ``'a broken symbolic link'``, ``'a named pipe
+    (FIFO)'``, ``'a socket'``, ``'a device'``, ``'no such file or folder'``, ``'not accessible (...)'``."""
+    try:
+        mode = os.stat(path).st_mode
+    except OSError as exc:
+        if exc.errno == errno.ELOOP:
+            return "a symbolic link loop"
+        if exc.errno == errno.ENOENT:
+            return "a broken symbolic link" if os.path.islink(path) else "no such file or folder"
+        if exc.errno == errno.ENOTDIR:
+            return "no such file or folder (a part of the path is a file)"
+        if exc.errno == errno.ENAMETOOLONG:
+            return "a file name too long"
+        return f"not accessible ({exc.strerror or type(exc).__name__})"
+    if stat.S_ISREG(mode):
+        return "file"
+    if stat.S_ISDIR(mode):
+        return "folder"
+    if stat.S_ISFIFO(mode):
+        return "a named pipe (FIFO)"
+    if stat.S_ISSOCK(mode):
+        return "a socket"
+    if stat.S_ISCHR(mode) or stat.S_ISBLK(mode):
+        return "a device"
+    return "not a regular file"
+
+
+def require_file(path, what: str = "", missing: str = "no such file") -> Path:
+    """``path`` if it is a regular file; else a one-line ``ValueError`` saying what it is instead (a
+    FIFO or device is never opened: reading one could block or never end).  ``what`` goes before the path
+    (e.g. ``'--policy'``); ``missing`` is the words for a path that does not exist."""
+    kind = file_kind(path)
+    if kind != "file":
+        lead = f"{what} {path}" if what else f"{path}"
+        raise ValueError(f"{lead}: {missing if kind == 'no such file or folder' else kind + ', not a file'}")
+    return Path(path)
+
+
+def resolve_inside(folder, name: str, where: str) -> Path:
+    """``folder / name`` if it resolves (symbolic links followed) to a path inside ``folder``; otherwise a
+    one-line ``ValueError`` naming ``where`` (e.g. ``"route.json: field 'points'"``), never the content of
+    what it points at."""
+    root = Path(folder).resolve()
+    p = Path(folder) / name
+    try:
+        real = p.resolve()
+    except (OSError, RuntimeError):          # a symbolic link loop (RuntimeError before Python 3.13)
+        raise ValueError(f"{where}: {name!r} is {file_kind(p)}") from None
+    if Path(name).is_absolute() or not real.is_relative_to(root) or real == root:
+        raise ValueError(f"{where}: {name!r} lies outside the folder {folder} (the files a folder names must "
+                         f"be inside it)")
+    return p

@@ -40,6 +40,7 @@ from typing import Callable, NamedTuple
 import numpy as np
 
 from . import srtm
+from .fileio import file_kind, require_file, resolve_inside
 from .route import DEFAULT_LIMIT_KMH, DEFAULT_ROUTE_DIR, DEFAULT_SIGMA_M, DEFAULT_STEP_M, ELEVATION_RANGE_M, \
     MAX_GRADIENT, MAX_ROUTE_LENGTH_M, MAX_SPEED_LIMIT_KMH, MIN_ROUTE_LENGTH_M, RawRoute, Route, SpeedZone, \
     along_track_m, build_route
@@ -85,8 +86,7 @@ class PointsTable(NamedTuple):
 
 def _read_csv_rows(path: Path) -> tuple[list[str], list[tuple[int, list[str]]]]:
     """Header (lower-cased, stripped) and (line number, cells) of every data row; blank and '#' lines skipped."""
-    if not path.is_file():
-        raise ValueError(f"{path}: file not found")
+    require_file(path, missing="file not found")
     rows: list[tuple[int, list[str]]] = []
     try:
         return _csv_rows(path, rows)
@@ -310,9 +310,7 @@ def read_points_gpx(path) -> PointsTable:
     All tracks and segments are joined in document order.  Points are named by their
     1-based trkpt number.  Either every point has ``<ele>`` or none has.
     """
-    path = Path(path)
-    if not path.is_file():
-        raise ValueError(f"{path}: file not found")
+    path = require_file(path, missing="file not found")
     try:
         root = ET.parse(path).getroot()
     except (OSError, UnicodeDecodeError) as exc:
@@ -414,7 +412,7 @@ def read_route_folder(path, dem=None, srtm_dir=None) -> RawRoute:
     """
     folder = Path(path)
     spec_path = folder / _ROUTE_JSON
-    if not spec_path.is_file():
+    if file_kind(spec_path) == "no such file or folder":
         raise ValueError(f"{folder}: not a route folder (no {_ROUTE_JSON})")
     spec = _load_json(spec_path)
     if not isinstance(spec, dict):
@@ -428,9 +426,11 @@ def read_route_folder(path, dem=None, srtm_dir=None) -> RawRoute:
             raise ValueError(f"{spec_path}: field '{field}' must be a file name, got {val!r}")
         if "\x00" in val:
             raise ValueError(f"{spec_path}: field '{field}': a file name may not hold a NUL character")
-        p = folder / val
-        if not p.is_file():
-            raise ValueError(f"{spec_path}: field '{field}': file {p} not found")
+        p = resolve_inside(folder, val, f"{spec_path}: field '{field}'")    # never read what lies outside
+        kind = file_kind(p)
+        if kind != "file":
+            raise ValueError(f"{spec_path}: field '{field}': file {p} "
+                             + ("not found" if kind == "no such file or folder" else f"is {kind}, not a file"))
         return p
 
     table = read_points_csv(sub("points"))
@@ -463,6 +463,7 @@ def read_route_folder(path, dem=None, srtm_dir=None) -> RawRoute:
 
 
 def _load_json(path: Path):
+    require_file(path, missing="file not found")
     try:
         with open(path, encoding="utf-8") as fh:
             return json.load(fh)
@@ -640,8 +641,7 @@ def read_route(path, dem: str | Path | Callable | None = None, *, srtm_dir=None)
     path = Path(path)
     if path.is_dir():
         return read_route_folder(path, dem=dem, srtm_dir=srtm_dir)
-    if not path.exists():
-        raise ValueError(f"{path}: no such file or folder")
+    require_file(path, missing="no such file or folder")
     suffix = path.suffix.lower()
     if suffix == ".csv":
         return _points_route(read_points_csv(path), path.stem, str(path), dem, srtm_dir)
