@@ -152,3 +152,219 @@ def test_course_sub_keeps_the_track_between_two_positions():
     r = c.sub(1000.0, 15000.0, rebase=True)
     assert r.position_m[0] == 0 and r.length_m == pytest.approx(14000.0)
     assert r.height_m[-1] - r.height_m[0] == pytest.approx(np.sum(s.grade * s.ds_m))
+
+
+# ---------------------------------------------------------------------------------------------
+# the step model
+
+from scipy.optimize import brentq  # noqa: E402
+
+from trainlib.journeys import (minimum_running_time, simulate_controls, simulate_controls_reference,  # noqa: E402
+                               trajectory_from_speeds)
+
+G = 9.81
+
+
+def _train(**kw) -> TrainModel:
+    base = dict(name="test", mass_kg=300e3, rho=0.05, max_traction_power_w=1e12, max_traction_force_n=math.inf,
+                max_regen_power_w=0.0, max_regen_force_n=0.0, max_pneumatic_force_n=1e6, max_accel_mps2=math.inf,
+                max_decel_mps2=math.inf, max_speed_mps=100.0, r0_n=0.0, r1_n_per_mps=0.0, r2_n_per_mps2=0.0,
+                eta_traction=1.0, eta_regen=1.0)
+    return TrainModel(**{**base, **kw})
+
+
+def _course(ds, grade=0.0, limit=100.0, stops=()):
+    x = np.concatenate([[0.0], np.cumsum(ds)])
+    n = len(ds)
+    return Course("test", x, np.broadcast_to(grade, (n,)).astype(float), np.broadcast_to(limit, (n,)).astype(float),
+                  stops)
+
+
+def _random_course(rng, n=120):
+    ds = rng.uniform(10.0, 60.0, n)
+    return _course(ds, grade=rng.uniform(-0.015, 0.015, n), limit=38.0)
+
+
+def test_constant_force_on_a_flat_track_without_resistance_is_kinematics():
+    rng = np.random.default_rng(1)
+    train = _train()
+    c = _course(rng.uniform(5.0, 80.0, 60))
+    force, v0 = 90e3, 2.0
+    a = force / train.effective_mass_kg
+    for run in (simulate_controls, simulate_controls_reference):
+        tr = run(c, train, v0, np.full(c.n_steps, force), np.zeros(c.n_steps))
+        s = c.position_m
+        v = np.sqrt(v0 ** 2 + 2 * force * s / train.effective_mass_kg)
+        assert np.allclose(tr.table.speed_mps, v, rtol=1e-12)
+        assert np.allclose(tr.table.time_s, (v - v0) / a, rtol=1e-10)
+        assert tr.feasible and tr.energy_wheel_kwh == pytest.approx(force * s[-1] / 3.6e6, rel=1e-12)
+
+
+def test_braking_distance_at_constant_deceleration_is_v2_over_2a():
+    decel, v = 0.7, 25.0
+    train = _train(max_pneumatic_force_n=0.7 * 300e3 * 1.05, max_decel_mps2=0.7)
+    dist = v * v / (2 * decel)
+    c = _course(np.full(40, dist / 40))
+    tr = simulate_controls(c, train, v, np.zeros(40), np.full(40, train.max_pneumatic_force_n))
+    assert tr.table.speed_mps.iloc[-1] == pytest.approx(0.0, abs=1e-5) and tr.arrival_s == pytest.approx(v / decel)
+    assert tr.braking_kwh == pytest.approx(0.5 * train.effective_mass_kg * v * v / 3.6e6, rel=1e-9)
+    # the envelope's braking curve before a stop: v(x) = sqrt(2 a (L - x)) where the curve is below the cap
+    c2 = _course(np.full(200, 10.0), limit=20.0)
+    env = minimum_running_time(c2, train.replace(max_traction_force_n=50e3), 0.0, 0.0).table
+    curve = np.sqrt(2 * decel * (c2.length_m - env.position_m))
+    on = curve < 19.0
+    assert on.sum() > 20 and np.allclose(env.speed_mps[on], curve[on], rtol=1e-9, atol=1e-9)
+    assert env.speed_mps.max() == pytest.approx(20.0)
+
+
+def test_full_power_on_a_flat_track_converges_to_the_davis_balance_speed():
+    train = load_train("NL_Intercity_VIRM6").replace(max_speed_mps=60.0)
+    v_star = brentq(lambda v: train.max_traction_power_w / v - float(train.resistance_n(v)), 1.0, 100.0, xtol=1e-13)
+    c = _course(np.full(4000, 50.0), limit=60.0)
+    tr = minimum_running_time(c, train, 1.0, 59.0)
+    assert 40.0 < v_star < 59.0
+    assert tr.table.speed_mps.iloc[-1] == pytest.approx(v_star, rel=1e-7)
+    assert tr.table.traction_force_n.iloc[-2] == pytest.approx(train.max_traction_power_w / v_star, rel=1e-6)
+
+
+def _random_controls(rng, c, train, n_trips):
+    """Blocks of traction, coasting and braking, each force within its limit at any speed below the limit."""
+    ft_max = min(train.max_traction_force_n, train.max_traction_power_w / 38.0)
+    b_max = min(train.max_decel_mps2 * train.effective_mass_kg * 0.9, train.max_pneumatic_force_n)
+    ft, b = np.zeros((n_trips, c.n_steps)), np.zeros((n_trips, c.n_steps))
+    for i in range(n_trips):
+        k = 0
+        while k < c.n_steps:
+            m = rng.integers(3, 25)
+            kind = rng.choice(3, p=[0.5, 0.25, 0.25])
+            if kind == 0:
+                ft[i, k:k + m] = rng.uniform(0.2, 1.0) * ft_max
+            elif kind == 2:
+                b[i, k:k + m] = rng.uniform(0.05, 1.0) * b_max
+            k += m
+    return ft, b
+
+
+def test_kernel_equals_the_plain_reference_on_random_controls():
+    rng = np.random.default_rng(7)
+    train = load_train("NL_Intercity_VIRM6")
+    c = _random_course(rng)
+    ft, b = _random_controls(rng, c, train, 40)
+    fast = simulate_controls(c, train, rng.uniform(0.0, 15.0, 40), ft, b)
+    slow = simulate_controls_reference(c, train, [t.table.speed_mps.iloc[0] for t in fast], ft, b)
+    n_stop = 0
+    for f, s in zip(fast, slow):
+        assert f.violation == s.violation
+        num = f.table.select_dtypes("number")
+        assert np.allclose(num, s.table[num.columns], rtol=1e-9, atol=1e-9, equal_nan=True)
+        n_stop += int(np.isnan(f.table.speed_mps).any())
+    assert 0 < n_stop < 40 and sum(t.feasible for t in fast) >= 5
+
+
+def _balance_from_table(tab, train):
+    d = tab.select_dtypes("number").diff().iloc[1:]
+    ds = d.position_m.to_numpy()
+    v0, v1 = tab.speed_mps.to_numpy()[:-1], tab.speed_mps.to_numpy()[1:]
+    grade = tab.grade.to_numpy()[:-1]
+    w_t = tab.traction_force_n.to_numpy()[:-1] * ds
+    w_r = tab.regen_force_n.to_numpy()[:-1] * ds
+    w_p = tab.pneumatic_force_n.to_numpy()[:-1] * ds
+    w_res = train.resistance_n(0.5 * (v0 + v1)) * ds
+    pot = train.mass_kg * G * grade * ds
+    kin = 0.5 * train.effective_mass_kg * (v1 ** 2 - v0 ** 2)
+    terms = np.abs(np.stack([w_t, w_r, w_p, w_res, pot, kin]))
+    resid = w_t - (pot + kin + w_res + w_r + w_p)
+    assert np.allclose(d.wheel_kwh * 3.6e6, w_t, rtol=1e-9, atol=1e-3)
+    assert np.allclose(d.supply_kwh * 3.6e6, w_t / train.eta_traction - train.eta_regen * w_r
+                       + train.aux_power_w * d.time_s, rtol=1e-9, atol=1e-3)
+    return np.max(np.abs(resid) / np.maximum(terms.max(axis=0), 1e-300))
+
+
+def test_energy_balance_closes_and_speeds_give_back_their_controls():
+    rng = np.random.default_rng(11)
+    train = load_train("CH_Stadler_KISS_SBB").replace(aux_power_w=120e3)
+    c = _random_course(rng, 150)
+    ft, b = _random_controls(rng, c, train, 60)
+    runs = simulate_controls(c, train, 5.0, ft, b)
+    ok = [i for i, t in enumerate(runs) if t.feasible]
+    assert len(ok) >= 10
+    for i in ok:
+        tab = runs[i].table
+        assert _balance_from_table(tab, train) < 1e-6 and runs[i].balance_residual_rel < 1e-6
+        back = trajectory_from_speeds(c, train, tab.speed_mps.to_numpy())
+        assert np.allclose(back.table.traction_force_n[:-1], ft[i], rtol=1e-6, atol=1e-3)
+        assert np.allclose((back.table.regen_force_n + back.table.pneumatic_force_n)[:-1], b[i], rtol=1e-6, atol=1e-3)
+        assert back.energy_kwh == pytest.approx(runs[i].energy_kwh, rel=1e-9)
+        assert (back.table.regen_force_n > 0).any() and back.regen_kwh > 0
+
+
+ENVELOPE_CASES = [("CH_StGallen_Wil", "CH_Stadler_FLIRT_TPF"), ("00_reference", "NL_Intercity_VIRM6"),
+                  ("CH_Stadelhofen_Altstetten", "CN_Beijing_Subway"), ("CH_Fribourg_Bern", "freight")]
+
+
+@pytest.mark.parametrize("track, train_id", ENVELOPE_CASES)
+def test_envelope_keeps_every_limit_and_stops_at_standstill(track, train_id):
+    raw = read_ttobench_track(DATA / "tracks" / f"{track}.json")
+    c = course_from_route(raw)
+    train = load_train(train_id)
+    tr = minimum_running_time(c, train, 0.0, 0.0, stops_m=c.stops_m)
+    tab = tr.table
+    v = tab.speed_mps.to_numpy()
+    vhi = np.maximum(v[:-1], v[1:])
+    ft, fr, fp = (tab[k].to_numpy()[:-1] for k in ("traction_force_n", "regen_force_n", "pneumatic_force_n"))
+    assert np.all(ft <= np.minimum(train.max_traction_force_n, train.max_traction_power_w / vhi) * (1 + 1e-6) + 1e-6)
+    assert np.all(fr <= np.minimum(train.max_regen_force_n, train.max_regen_power_w / vhi) * (1 + 1e-6) + 1e-6)
+    assert np.all(fp <= train.max_pneumatic_force_n * (1 + 1e-6) + 1e-6)
+    # the speed limit of every step from the file itself, at both ends of the step (braking curves included)
+    doc = json.loads((DATA / "tracks" / f"{track}.json").read_text())
+    pos, lim = _pieces(doc, "speed limits")
+    mid = 0.5 * (c.position_m[:-1] + c.position_m[1:])
+    step_lim = np.minimum(lim[np.searchsorted(pos, mid, side="right") - 1] / 3.6, train.max_speed_mps)
+    assert np.all(vhi <= step_lim * (1 + 1e-9))
+    at_stops = np.isin(tab.position_m, doc["stops"]["values"])
+    assert at_stops.sum() == len(doc["stops"]["values"]) and np.all(v[at_stops] == 0) and np.all(v[~at_stops] > 0)
+    assert (tab.regime == "brake").any() and tr.balance_residual_rel < 1e-9
+    # the envelope is the fastest run: full traction or the cap wherever the train is not braking
+    cap_or_full = np.isclose(ft, np.minimum(train.max_traction_force_n, train.max_traction_power_w / vhi), rtol=1e-6) | \
+        np.isclose(v[1:], step_lim, rtol=1e-9) | (ft == 0)
+    assert cap_or_full.mean() > 0.97
+
+
+def _fine_envelope(x, grade, lim, train, v_start, v_end, stops):
+    """An independent fine-step envelope: explicit steps in v^2 on a fine grid (forward: min(F, P/v) -
+    R - m g g; backward from every stop, limit drop and the end: regen + pneumatic + R + m g g, decel cap)."""
+    me, mg = train.effective_mass_kg, train.mass_kg * G
+    r0, r1, r2 = train.r0_n, train.r1_n_per_mps, train.r2_n_per_mps2
+    n = x.size
+    stop = np.isin(np.round(x, 6), np.round(stops, 6)).tolist()
+    h, gr, lm = np.diff(x).tolist(), grade.tolist(), lim.tolist()
+    fwd, bwd = [v_start] * n, [v_end] * n
+    for i in range(n - 1):
+        v = fwd[i]
+        f = min(train.max_traction_force_n, train.max_traction_power_w / max(v, 1e-9))
+        acc = min((f - (r0 + r1 * v + r2 * v * v) - mg * gr[i]) / me, train.max_accel_mps2)
+        fwd[i + 1] = 0.0 if stop[i + 1] else min(math.sqrt(max(v * v + 2 * acc * h[i], 0.0)), lm[i])
+    for i in range(n - 2, -1, -1):
+        v = bwd[i + 1]
+        brake = train.max_pneumatic_force_n + min(train.max_regen_force_n, train.max_regen_power_w / max(v, 1e-9))
+        dec = min((brake + r0 + r1 * v + r2 * v * v + mg * gr[i]) / me, train.max_decel_mps2)
+        cap = lm[i] if i == 0 else min(lm[i], lm[i - 1])
+        bwd[i] = 0.0 if stop[i] else min(math.sqrt(v * v + 2 * dec * h[i]), cap)
+    v = np.minimum(fwd, bwd)
+    return float(np.sum(2 * np.diff(x) / (v[:-1] + v[1:])))
+
+
+def test_minimum_running_time_equals_an_independent_fine_step_simulation():
+    ds = np.full(600, 10.0)
+    grade = np.where(np.arange(600) < 250, 0.0, np.where(np.arange(600) < 400, 0.008, -0.01))
+    limit = np.where((np.arange(600) >= 300) & (np.arange(600) < 380), 15.0, 30.0)
+    c = _course(ds, grade, limit, stops=(3500.0,))
+    train = load_train("NL_Intercity_VIRM6")
+    tr = minimum_running_time(c, train, 0.0, 0.0, stops_m=(3500.0,))
+    fine_x = np.linspace(0.0, 6000.0, 60001)
+    k = np.minimum(np.searchsorted(c.position_m, fine_x[:-1], side="right") - 1, 599)
+    t_fine = _fine_envelope(fine_x, grade[k], limit[k], train, 0.0, 0.0, (3500.0,))
+    assert tr.arrival_s == pytest.approx(t_fine, rel=2e-3)
+    coarse = minimum_running_time(_course(np.full(120, 50.0), grade[::5], limit[::5], (3500.0,)), train, 0.0, 0.0,
+                                  stops_m=(3500.0,))
+    assert abs(tr.arrival_s - t_fine) < abs(coarse.arrival_s - t_fine)       # converges as the steps shrink
