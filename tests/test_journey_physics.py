@@ -368,3 +368,101 @@ def test_minimum_running_time_equals_an_independent_fine_step_simulation():
     coarse = minimum_running_time(_course(np.full(120, 50.0), grade[::5], limit[::5], (3500.0,)), train, 0.0, 0.0,
                                   stops_m=(3500.0,))
     assert abs(tr.arrival_s - t_fine) < abs(coarse.arrival_s - t_fine)       # converges as the steps shrink
+
+
+def test_dwell_at_a_stop_is_a_stand_row_with_auxiliaries_only():
+    c = _course(np.full(100, 20.0), limit=20.0, stops=(1000.0,))
+    train = load_train("CH_Stadler_FLIRT_TPF").replace(aux_power_w=50e3)
+    base = minimum_running_time(c, train, 0.0, 0.0, stops_m=(1000.0,))
+    v = base.table.speed_mps.to_numpy()
+    tr = trajectory_from_speeds(c, train, v, dwell_s={1000.0: 60.0})
+    tab = tr.table
+    rows = tab[tab.position_m == 1000.0]
+    assert len(rows) == 2 and rows.regime.iloc[0] == "stand" and rows.time_s.diff().iloc[1] == pytest.approx(60.0)
+    assert rows.traction_force_n.iloc[0] == 0 and rows.traction_force_n.iloc[1] > 0
+    assert tr.arrival_s == pytest.approx(base.arrival_s + 60.0)
+    assert tr.aux_kwh == pytest.approx(50e3 * tr.arrival_s / 3.6e6) and tr.aux_kwh - base.aux_kwh == pytest.approx(50e3 * 60 / 3.6e6)
+    assert tr.energy_kwh - base.energy_kwh == pytest.approx(50e3 * 60 / 3.6e6)
+    with pytest.raises(ValueError, match="only where the train stands"):
+        trajectory_from_speeds(c, train, v, dwell_s={500.0: 10.0})
+
+
+def test_speeds_that_break_a_limit_are_refused_naming_the_step_and_the_limit():
+    c = _course(np.full(50, 20.0), limit=20.0)
+    train = load_train("NL_Intercity_VIRM6")
+    env = minimum_running_time(c, train, 0.0, 0.0).table.speed_mps.to_numpy()
+    too_fast = env.copy()
+    too_fast[10] *= 1.05                                      # more than the traction force can give
+    with pytest.raises(ValueError, match=r"step 9 \(180.0-200.0 m\): traction force above"):
+        trajectory_from_speeds(c, train, too_fast)
+    over = np.full(51, 20.5)
+    with pytest.raises(ValueError, match="speed above the limit"):
+        trajectory_from_speeds(c, train, over)
+    late = env.copy()
+    late[-5] = env[-5] * 1.1                                  # on the braking curve: brakes harder afterwards
+    with pytest.raises(ValueError, match=r"step 46 \(920.0-940.0 m\): pneumatic force above F_p_max"):
+        trajectory_from_speeds(c, train, late)
+
+
+# ---------------------------------------------------------------------------------------------
+# journeys
+
+from trainlib.journeys import journey_between_stops, read_ttobench_journey  # noqa: E402
+
+JOURNEY = DATA / "journeys" / "CH_StGallen_Wil_Journey_01.json"
+
+
+def test_st_gallen_wil_journey_reads_as_two_legs_around_the_stop_at_15_km():
+    j = read_ttobench_journey(JOURNEY)
+    assert j.track == "CH_StGallen_Wil" and len(j.points) == 6
+    assert j.legs() == [(0, 2), (3, 5)] and j.stops_m == (0.0, 15000.0, 29556.1)
+    arr, dep = j.points[2], j.points[3]
+    assert arr.is_stop and dep.is_stop and (arr.earliest_s, arr.latest_s, dep.earliest_s, dep.latest_s) == (620, 680, 800, 840)
+    passing = j.points[1]
+    assert not passing.is_stop and passing.min_speed_mps == pytest.approx(10 / 3.6) and passing.max_speed_mps is None
+    assert (j.points[-1].earliest_s, j.points[-1].latest_s) == (1400, 1450)
+    # the track's course with the journey's points as extra nodes has a node at each
+    c = course_from_route(read_ttobench_track(DATA / "tracks" / "CH_StGallen_Wil.json"),
+                          extra_nodes_m=[p.position_m for p in j.points])
+    assert all(c.node_index(p.position_m) >= 0 for p in j.points)
+
+
+def test_journey_between_stops_passes_or_stops_at_the_stations_between():
+    stops = (0.0, 8500.0, 13710.0, 48531.0)
+    j = journey_between_stops(stops, 0, 3, 2000.0)
+    assert j.legs() == [(0, 1)] and j.points[-1].latest_s == 2000.0 and j.points[0].latest_s == 0.0
+    k = journey_between_stops(stops, 1, 3, 1500.0, stop_at_intermediate=True, dwell_s=30.0)
+    assert k.stops_m == (8500.0, 13710.0, 48531.0) and k.legs() == [(0, 1), (2, 3)] and k.min_dwell_s == 30.0
+    with pytest.raises(ValueError, match="need 0 <= i < j"):
+        journey_between_stops(stops, 2, 1, 100.0)
+
+
+@pytest.mark.parametrize("edit, where", [
+    (lambda v: v.__setitem__(slice(None), v[:1]), "'timing points'"),
+    (lambda v: v[4].__setitem__(0, 14000.0), "'timing points[4]'"),
+    (lambda v: v[1].__setitem__(0, 15000.0), "'timing points[2]'"),
+    (lambda v: v[5].__setitem__(4, 20), "'timing points[5]'"),
+    (lambda v: v[0].__setitem__(3, None), "'timing points[0]'"),
+    (lambda v: v[2].__setitem__(1, 700), "'timing points[2]'"),
+    (lambda v: v[1].__setitem__(3, "fast"), "'timing points[1]'"),
+    (lambda v: v[4].__setitem__(3, 50) or v[4].__setitem__(4, 40), "'timing points[4]'"),
+    (lambda v: v[3].__setitem__(2, -5), "'timing points[3]'"),
+])
+def test_bad_journey_is_one_line_naming_file_and_timing_point(edit, where, tmp_path):
+    doc = json.loads(JOURNEY.read_text())
+    edit(doc["timing points"]["values"])
+    path = tmp_path / "bad.json"
+    path.write_text(json.dumps(doc))
+    with pytest.raises(ValueError) as err:
+        read_ttobench_journey(path)
+    msg = str(err.value)
+    assert "\n" not in msg and msg.startswith(f"{path}: field {where}"), msg
+
+
+def test_journey_units_are_checked(tmp_path):
+    doc = json.loads(JOURNEY.read_text())
+    doc["timing points"]["units"]["position"] = "km"
+    path = tmp_path / "units.json"
+    path.write_text(json.dumps(doc))
+    with pytest.raises(ValueError, match=r"units.position': unit 'km', expected m"):
+        read_ttobench_journey(path)
