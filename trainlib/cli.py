@@ -618,7 +618,9 @@ def _cmd_drive(args) -> int:
     from . import general_training
 
     torch.set_num_threads(1)                 # a batch of one: no thread-pool wake-ups per decision
-    out = general_training.drive_command(args)
+    out = general_training.plan_drive(args.policy, args.route, t_max_s=args.t_max, mass_t=args.mass_t,
+                                      from_km=args.from_km, speed_kmh=args.speed_kmh, elapsed_s=args.elapsed_s,
+                                      search=not args.no_search, rollout=args.rollout, polish=args.polish)
     if args.csv is not None:
         import pandas as pd
 
