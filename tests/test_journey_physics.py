@@ -160,7 +160,7 @@ def test_course_sub_keeps_the_track_between_two_positions():
 from scipy.optimize import brentq  # noqa: E402
 
 from trainlib.journeys import (minimum_running_time, simulate_controls, simulate_controls_reference,  # noqa: E402
-                               trajectory_from_speeds)
+                               simulate_speeds, step_exit_speed, trajectory_from_speeds)
 
 G = 9.81
 
@@ -259,6 +259,10 @@ def test_kernel_equals_the_plain_reference_on_random_controls():
         assert np.allclose(num, s.table[num.columns], rtol=1e-9, atol=1e-9, equal_nan=True)
         n_stop += int(np.isnan(f.table.speed_mps).any())
     assert 0 < n_stop < 40 and sum(t.feasible for t in fast) >= 5
+    v0 = np.array([t.table.speed_mps.iloc[0] for t in fast])
+    first = step_exit_speed(v0, ft[:, 0] - b[:, 0], c.ds_m[0], c.grade[0], train)      # the vectorised quadratic
+    assert np.allclose(first, [t.table.speed_mps.iloc[1] for t in slow], rtol=1e-9, equal_nan=True)
+    assert np.allclose(simulate_speeds(c, train, v0, ft, b), [t.table.speed_mps for t in fast], equal_nan=True)
 
 
 def _balance_from_table(tab, train):

@@ -10,5 +10,5 @@ from .trains import (FREIGHT_SERVICE_DECEL_MPS2, NO_LIMIT_KN, TRAINS_DIR, TrainM
                      read_ttobench_train, train_to_ttobench)
 from .course import Course, course_from_route
 from .physics import (LIMIT_TOL, Trajectory, envelope_speeds, minimum_running_time, net_force_n, simulate_controls,
-                      simulate_controls_reference, step_exit_speed, trajectory_from_speeds)
+                      simulate_controls_reference, simulate_speeds, step_exit_speed, trajectory_from_speeds)
 from .journey import Journey, TimingPoint, journey_between_stops, read_ttobench_journey

@@ -109,8 +109,8 @@ def _exit_speeds_kernel(v0, force, ds, grade, me, mg, r0, r1, r2, out):
 class Trajectory:
     """A run over a course: one row per node (two at a stop with dwell), see the contract.
 
-    Columns: position_m, time_s, speed_mps, limit_mps, grade, and for the step from the row to the
-    next (0 on the last row) traction_force_n, regen_force_n, pneumatic_force_n, accel_mps2, regime
+    Columns: position_m, time_s, speed_mps, and for the step from the row to the next: limit_mps (capped
+    by the train; the last row repeats the last step's), grade, (0 on the last row) traction_force_n, regen_force_n, pneumatic_force_n, accel_mps2, regime
     ("traction", "coast", "brake", "stand"); cumulative up to the row: supply_kwh (S4), wheel_kwh
     (Ft ds), regen_kwh (Fr ds at the wheel), pneumatic_kwh (Fp ds), resistance_kwh (R(vbar) ds),
     potential_kwh (m g g ds), aux_kwh (P_aux t).
@@ -219,9 +219,10 @@ def _frame(course, train, v, ft, fr, fp, dwell):
     balance = float(np.max(np.abs(resid) / np.where(scale > 0, scale, 1.0))) if ds.size else 0.0
     supply = terms["wheel"] / train.eta_traction - train.eta_regen * terms["regen"] + train.aux_power_w * dt
     regime = np.where(ft > 0, "traction", np.where(fr + fp > 0, "brake", "coast"))
+    lim = np.minimum(course.limit_mps, train.max_speed_mps)
     step = {"time_s": dt, "supply": supply, "aux": train.aux_power_w * dt, **terms}
     cols = {"position_m": course.position_m, "speed_mps": v,
-            "limit_mps": np.append(np.minimum(course.limit_mps, train.max_speed_mps), np.nan),
+            "limit_mps": np.append(lim, lim[-1]),
             "grade": np.append(gr, 0.0), "traction_force_n": np.append(ft, 0.0), "regen_force_n": np.append(fr, 0.0),
             "pneumatic_force_n": np.append(fp, 0.0), "accel_mps2": np.append(kin / (train.effective_mass_kg * ds), 0.0),
             "regime": np.append(regime, "stand" if v[-1] == 0 else "coast")}
@@ -302,6 +303,17 @@ def _check_controls(course, traction_n, brake_n):
     return ft, b
 
 
+def simulate_speeds(course: Course, train: TrainModel, v0_mps, traction_n, brake_n) -> np.ndarray:
+    """(B, N+1) node speeds of (B, N) controls by (S1), the compiled kernel only (no tables, no checks
+    of the limits (S3): :func:`simulate_controls` adds them); NaN from the step where a trip stops."""
+    ft, b = _check_controls(course, traction_n, brake_n)
+    v0 = np.broadcast_to(np.asarray(v0_mps, float), (ft.shape[0],)).copy()
+    v = np.empty((ft.shape[0], course.n_steps + 1))
+    _exit_speeds_kernel(v0, np.ascontiguousarray(ft - b), course.ds_m, course.grade, train.effective_mass_kg,
+                        train.mass_kg * G_MPS2, train.r0_n, train.r1_n_per_mps, train.r2_n_per_mps2, v)
+    return v
+
+
 def simulate_controls(course: Course, train: TrainModel, v0_mps, traction_n, brake_n, *, regen: bool = True):
     """Run control sequences ((N,) or (B, N) traction and braking forces, N) from ``v0_mps`` (scalar or (B,)).
 
@@ -312,10 +324,7 @@ def simulate_controls(course: Course, train: TrainModel, v0_mps, traction_n, bra
     """
     one = np.ndim(traction_n) == 1
     ft, b = _check_controls(course, traction_n, brake_n)
-    v0 = np.broadcast_to(np.asarray(v0_mps, float), (ft.shape[0],)).copy()
-    v = np.empty((ft.shape[0], course.n_steps + 1))
-    _exit_speeds_kernel(v0, np.ascontiguousarray(ft - b), course.ds_m, course.grade, train.effective_mass_kg,
-                        train.mass_kg * G_MPS2, train.r0_n, train.r1_n_per_mps, train.r2_n_per_mps2, v)
+    v = simulate_speeds(course, train, v0_mps, ft, b)
     vhi = np.maximum(v[:, :-1], v[:, 1:])
     fr, fp = _split_brake(train, b, np.nan_to_num(vhi), regen)
     code = _violations(course, train, v, ft, fr, fp, regen)
