@@ -304,14 +304,14 @@ def test_loader_reads_good_file(tmp_path, route):
 
 @pytest.mark.parametrize("text, pattern", [
     ("distance_m,speed_mps,braking\n0,1,False\n", r"missing column\(s\) \['power_kw'\]"),
-    (GOOD.replace("400,11,800", "400,,800"), r"row 1: speed_mps is missing"),
-    (GOOD.replace("800,11.5", "800,nan"), r"row 2: speed_mps"),
-    (GOOD.replace("1200,11,0", "1200,abc,0"), r"row 3: speed_mps 'abc' is not a finite number"),
-    (GOOD.replace("800,11.5", "400,11.5"), r"row 2: distance_m must increase strictly"),
-    (GOOD.replace("400,11,800", "400,11,-5"), r"row 1: power_kw -5.0 is negative"),
-    (GOOD.replace("800,11.5", "800,-1"), r"row 2: speed_mps -1.0 is negative"),
-    (GOOD.replace(",1\n", ",maybe\n"), r"row 2: braking 'maybe' is not a boolean"),
-    (GOOD.replace("1200,11,0,0", "1200,11,0,"), r"row 3: braking missing"),
+    (GOOD.replace("400,11,800", "400,,800"), r"line 3 \(data row 2\): speed_mps is missing"),
+    (GOOD.replace("800,11.5", "800,nan"), r"line 4 \(data row 3\): speed_mps"),
+    (GOOD.replace("1200,11,0", "1200,abc,0"), r"line 5 \(data row 4\): speed_mps 'abc' is not a finite number"),
+    (GOOD.replace("800,11.5", "400,11.5"), r"line 4 \(data row 3\): distance_m must increase strictly"),
+    (GOOD.replace("400,11,800", "400,11,-5"), r"line 3 \(data row 2\): power_kw -5.0 is negative"),
+    (GOOD.replace("800,11.5", "800,-1"), r"line 4 \(data row 3\): speed_mps -1.0 is negative"),
+    (GOOD.replace(",1\n", ",maybe\n"), r"line 4 \(data row 3\): braking 'maybe' is not a boolean"),
+    (GOOD.replace("1200,11,0,0", "1200,11,0,"), r"line 5 \(data row 4\): braking missing"),
 ])
 def test_loader_errors_name_file_and_row(tmp_path, text, pattern):
     p = _write(tmp_path, text)
@@ -323,9 +323,9 @@ def test_loader_errors_name_file_and_row(tmp_path, text, pattern):
 def test_loader_refuses_distance_beyond_route(tmp_path, route):
     L = route.length_m
     p = _write(tmp_path, GOOD.replace("1200,11,0,0", f"{L + 10:.1f},11,0,0"))
-    with pytest.raises(ValueError, match=rf"{p}: row 3: distance_m .* beyond the end of route"):
+    with pytest.raises(ValueError, match=rf"{p}: line 5 \(data row 4\): distance_m .* beyond the end of route"):
         C.load_recording(p, route=route)
-    with pytest.raises(ValueError, match=r"row 3: distance_m .* beyond"):
+    with pytest.raises(ValueError, match=r"line 5 \(data row 4\): distance_m .* beyond"):
         C.grid_search(route, C.load_recording(p), progress=False)
     with pytest.raises(ValueError, match="recording file not found"):
         C.load_recording(tmp_path / "nope.csv")
@@ -359,7 +359,7 @@ def test_cli_bad_recording_exits_2(tmp_path, capsys):
 
     p = _write(tmp_path, GOOD.replace("400,11,800", "400,11,-5"))
     assert main(["calibrate", "--recording", str(p), "--json"]) == 2
-    assert "row 1: power_kw" in capsys.readouterr().err
+    assert "line 3 (data row 2): power_kw" in capsys.readouterr().err
 
 
 def test_error_surface_figure_shows_both_surfaces_and_marks_their_optima(default):

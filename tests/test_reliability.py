@@ -236,3 +236,100 @@ def test_c_a_path_that_is_not_a_file_says_what_it_is(tmp_path, capsys, kind):
         rc = cli_main(argv)                 # a FIFO is never opened: this would block
         err = capsys.readouterr().err
         assert rc == 2 and err == f"error: {p}: {words}\n", err
+
+
+def test_c_calibrate_names_rows_as_the_route_reader_does(tmp_path, capsys):
+    """A bad value on file line 5 (a blank line above it): both readers say 'line 5 (data row 3)'."""
+    rec = tmp_path / "rec.csv"
+    rec.write_text("distance_m,speed_mps,power_kw,braking\n0,10,800,0\n\n400,11,800,0\n800,x,600,0\n")
+    pts = tmp_path / "pts.csv"
+    pts.write_text("lat,lon,elevation_m\n54.0,23.0,100\n\n54.0,23.1,101\n54.0,23.2,x\n")
+    assert cli_main(["calibrate", "--recording", str(rec)]) == 2
+    err_rec = capsys.readouterr().err
+    assert cli_main(["route", "--route", str(pts)]) == 2
+    err_pts = capsys.readouterr().err
+    assert "line 5 (data row 3): speed_mps 'x' is not a finite number" in err_rec
+    assert "line 5 (data row 3)" in err_pts
+
+
+def _policy_copy(tmp_path: Path) -> Path:
+    import shutil
+
+    d = tmp_path / "policy"
+    shutil.copytree(REPO / "models" / "general", d)
+    return d
+
+
+def _rehash(d: Path) -> None:
+    import hashlib
+    import json
+
+    info = json.loads((d / "training.json").read_text())
+    info["sha256_policy_pt"] = hashlib.sha256((d / "policy.pt").read_bytes()).hexdigest()
+    (d / "training.json").write_text(json.dumps(info))
+
+
+class _Evil:
+    def __reduce__(self):
+        return (os.system, ("echo PWNED > /dev/null",))
+
+
+def test_c_a_foreign_pickle_in_a_policy_folder_is_refused_in_one_line(tmp_path, capsys):
+    import pickle
+
+    d = _policy_copy(tmp_path)
+    (d / "policy.pt").write_bytes(pickle.dumps(_Evil()))
+    _rehash(d)                                  # the sha256 matches: only the content can tell
+    assert cli_main(["drive", "--policy", str(d)]) == 2
+    err = capsys.readouterr().err
+    assert err == f"error: {d / 'policy.pt'}: not a policy written by trainlib (it holds Python objects other " \
+                  f"than tensors and plain containers); refused\n"
+    assert "weights_only" not in err
+
+
+def test_c_a_bad_value_in_a_policy_config_names_the_file(tmp_path, capsys):
+    import json
+
+    d = _policy_copy(tmp_path)
+    cfg = json.loads((d / "config.json").read_text())
+    cfg["params"]["mass_kg"] = -5
+    (d / "config.json").write_text(json.dumps(cfg))
+    assert cli_main(["drive", "--policy", str(d)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: {d / 'config.json'}: TrainParams.mass_kg must be") and err.count("\n") == 1
+
+
+def test_c_a_bad_value_in_a_run_config_names_the_file():
+    from trainlib import training
+
+    d = training.load_config(REPO / "configs" / "final_shielded.toml").to_dict()
+    for table, key, bad in (("env", "t_max_s", -1.0), ("params", "mass_kg", -5.0), (None, "gamma", 2.0)):
+        dd = {**d, table: {**d[table], key: bad}} if table else {**d, key: bad}
+        with pytest.raises(ValueError, match=rf"^RUN/config\.json: \w+\.{key} must"):
+            training.TrainConfig.from_dict(dd, source="RUN/config.json")
+
+
+def test_c_main_episodes_zero_names_the_option(capsys):
+    assert cli_main(["main", "--episodes", "0"]) == 2
+    assert capsys.readouterr().err == "error: --episodes must be a positive integer, got 0\n"
+
+
+def test_c_a_stdout_that_cannot_encode_the_result_is_named(tmp_path):
+    """A route named with a non-ASCII character, printed to an ASCII stdout: one line saying it is stdout."""
+    import json
+    import subprocess
+    import sys
+
+    d = _route_folder(tmp_path, "points.csv")
+    (d / "route.json").write_text(json.dumps({"points": "points.csv", "name": "Kaunas\u2013Vilnius"}))
+    r = subprocess.run([sys.executable, "-m", "trainlib", "route", "--route", str(d), "--sigma", "none"],
+                       capture_output=True, text=True, env={**os.environ, "PYTHONIOENCODING": "ascii"}, cwd=REPO)
+    assert r.returncode == 2
+    assert r.stderr == "error: the standard output (encoding ascii) cannot print '\\u2013' (U+2013) of the result; " \
+                       "set PYTHONIOENCODING=utf-8 or redirect it to a file with that encoding\n"
+
+
+def test_c_an_output_in_a_missing_folder_is_named(tmp_path, capsys):
+    out = tmp_path / "nodir" / "sub" / "out.png"
+    assert cli_main(["simulate", "--plot", str(out)]) == 2
+    assert capsys.readouterr().err == f"error: --plot {out}: the folder {out.parent} does not exist\n"

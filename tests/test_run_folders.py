@@ -217,15 +217,17 @@ def _second_trainer(cfg, out) -> str:
 
 def test_atomic_writes_use_unique_temporary_names(tmp_path, monkeypatch):
     """Two writers of one file never share a temporary name (the old fixed checkpoint.tmp)."""
+    from trainlib import fileio
+
     names = []
-    real = training.tempfile.mkstemp
+    real = fileio.tempfile.mkstemp
 
     def spy(*a, **k):
         fd, name = real(*a, **k)
         names.append(name)
         return fd, name
 
-    monkeypatch.setattr(training.tempfile, "mkstemp", spy)
+    monkeypatch.setattr(fileio.tempfile, "mkstemp", spy)
     training.atomic_write_text(tmp_path / "a.json", "1")
     training.atomic_write_text(tmp_path / "a.json", "2")
     assert len(set(names)) == 2 and all(Path(n).parent == tmp_path for n in names)

@@ -101,12 +101,19 @@ class Recording:
     """File the recording came from (named in every error)."""
     meta: dict = field(default_factory=dict)
     """Metadata, e.g. the true parameters of a synthetic recording."""
+    rows: tuple = field(default=(), repr=False)
+    """How each point is named in messages: ``line N (data row M)`` of the file as the route reader
+    counts them; empty (arrays): ``row i``, the 0-based index."""
 
     def __post_init__(self) -> None:
         for name in ("distance_m", "speed_mps", "power_kw"):
             object.__setattr__(self, name, np.asarray(getattr(self, name), dtype=float))
         object.__setattr__(self, "braking", np.asarray(self.braking, dtype=bool))
-        _validate_arrays(self.source, self.distance_m, self.speed_mps, self.power_kw, self.braking)
+        _validate_arrays(self.source, self.distance_m, self.speed_mps, self.power_kw, self.braking, self.rows)
+
+    def row(self, i: int) -> str:
+        """The name of point ``i`` in messages (:attr:`rows`)."""
+        return _row(self.rows, i)
 
     @property
     def n_points(self) -> int:
@@ -136,7 +143,7 @@ class Recording:
         bad = np.flatnonzero(self.distance_m > length + _EDGE_TOL_M)
         if bad.size:
             i = int(bad[0])
-            raise ValueError(f"{self.source}: row {i}: distance_m {self.distance_m[i]:.3f} m lies beyond the "
+            raise ValueError(f"{self.source}: {self.row(i)}: distance_m {self.distance_m[i]:.3f} m lies beyond the "
                              f"end of route {route.name!r} ({length:.3f} m)")
 
     def check_usable(self) -> None:
@@ -165,7 +172,11 @@ class Recording:
             self.to_frame().to_csv(fh, index=False, float_format="%.6f")
 
 
-def _validate_arrays(src, x, v, p, brk) -> None:
+def _row(rows, i) -> str:
+    return rows[int(i)] if len(rows) > int(i) else f"row {int(i)}"
+
+
+def _validate_arrays(src, x, v, p, brk, rows=()) -> None:
     n = x.size
     if x.ndim != 1 or any(a.shape != x.shape for a in (v, p, brk)):
         raise ValueError(f"{src}: distance_m, speed_mps, power_kw and braking must be 1-D of equal length, "
@@ -175,23 +186,23 @@ def _validate_arrays(src, x, v, p, brk) -> None:
     for name, arr in (("distance_m", x), ("speed_mps", v), ("power_kw", p)):
         bad = np.flatnonzero(~np.isfinite(arr))
         if bad.size:
-            raise ValueError(f"{src}: row {bad[0]}: {name} is missing or not a finite number")
+            raise ValueError(f"{src}: {_row(rows, bad[0])}: {name} is missing or not a finite number")
     bad = np.flatnonzero(x < -_EDGE_TOL_M)
     if bad.size:
-        raise ValueError(f"{src}: row {bad[0]}: distance_m {x[bad[0]]} m is negative")
+        raise ValueError(f"{src}: {_row(rows, bad[0])}: distance_m {x[bad[0]]} m is negative")
     bad = np.flatnonzero(np.diff(x) <= 0)
     if bad.size:
         i = int(bad[0]) + 1
-        raise ValueError(f"{src}: row {i}: distance_m must increase strictly ({x[i - 1]} m then {x[i]} m)")
+        raise ValueError(f"{src}: {_row(rows, i)}: distance_m must increase strictly ({x[i - 1]} m then {x[i]} m)")
     bad = np.flatnonzero(v < 0)
     if bad.size:
-        raise ValueError(f"{src}: row {bad[0]}: speed_mps {v[bad[0]]} is negative")
+        raise ValueError(f"{src}: {_row(rows, bad[0])}: speed_mps {v[bad[0]]} is negative")
     bad = np.flatnonzero(p < 0)
     if bad.size:
-        raise ValueError(f"{src}: row {bad[0]}: power_kw {p[bad[0]]} is negative")
+        raise ValueError(f"{src}: {_row(rows, bad[0])}: power_kw {p[bad[0]]} is negative")
 
 
-def _parse_bool(values, src) -> np.ndarray:
+def _parse_bool(values, src, rows=()) -> np.ndarray:
     out = np.empty(len(values), dtype=bool)
     for i, raw in enumerate(values):
         s = str(raw).strip().lower()
@@ -201,14 +212,32 @@ def _parse_bool(values, src) -> np.ndarray:
             out[i] = False
         else:
             what = "missing" if s in ("", "nan", "none") else f"{raw!r} is not a boolean (true/false, 1/0)"
-            raise ValueError(f"{src}: row {i}: braking {what}")
+            raise ValueError(f"{src}: {_row(rows, i)}: braking {what}")
     return out
+
+
+def _data_row_labels(path: Path, n_rows: int) -> tuple:
+    """``line N (data row M)`` of each of the ``n_rows`` data rows pandas read (blank lines skipped, as
+    pandas skips them); () if the count does not match (then messages use 0-based row indices)."""
+    import csv
+
+    lines = []
+    with open(path, newline="", encoding="utf-8-sig") as fh:
+        reader = csv.reader(fh)
+        for cells in reader:
+            if cells and any(c.strip() for c in cells):
+                lines.append(reader.line_num)
+    lines = lines[1:]                                # the header
+    if len(lines) != n_rows:
+        return ()
+    return tuple(f"line {n} (data row {k})" for k, n in enumerate(lines, start=1))
 
 
 def load_recording(path=None, route=None) -> Recording:
     """Read a recording CSV (columns distance_m, speed_mps, power_kw, braking) and check it.
 
-    Rows are numbered from 0 (the first data row below the header).  Missing
+    Rows are named as the route reader names them: ``line N (data row M)`` (file line N, 1-based; M-th
+    data row below the header, 1-based; blank lines are skipped and counted as lines).  Missing
     columns, missing or non-numeric values, non-increasing distance, negative
     speed or power, and (with ``route``) a distance beyond the route's end raise
     ``ValueError`` naming the file and the row.  Metadata next to the CSV
@@ -224,6 +253,7 @@ def load_recording(path=None, route=None) -> Recording:
     except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
         raise ValueError(f"{src}: cannot parse as CSV: {exc}") from exc
     df.columns = [c.strip() for c in df.columns]
+    rows = _data_row_labels(path, len(df))
     missing = [c for c in REQUIRED_COLUMNS if c not in df.columns]
     if missing:
         raise ValueError(f"{src}: missing column(s) {missing}; a recording needs {list(REQUIRED_COLUMNS)}, "
@@ -237,9 +267,9 @@ def load_recording(path=None, route=None) -> Recording:
             i = int(bad[0])
             shown = text.iloc[i]
             what = "is missing" if shown in ("", "nan", "NaN") else f"{shown!r} is not a finite number"
-            raise ValueError(f"{src}: row {i}: {name} {what}")
+            raise ValueError(f"{src}: {_row(rows, i)}: {name} {what}")
         cols[name] = num
-    braking = _parse_bool(df["braking"].tolist(), src)
+    braking = _parse_bool(df["braking"].tolist(), src, rows)
     meta = {}
     meta_path = path.with_suffix(".json")
     if meta_path.is_file():
@@ -247,7 +277,8 @@ def load_recording(path=None, route=None) -> Recording:
             meta = json.loads(meta_path.read_text())
         except json.JSONDecodeError as exc:
             raise ValueError(f"{meta_path}: metadata is not valid JSON: {exc}") from exc
-    rec = Recording(cols["distance_m"], cols["speed_mps"], cols["power_kw"], braking, source=src, meta=meta)
+    rec = Recording(cols["distance_m"], cols["speed_mps"], cols["power_kw"], braking, source=src, meta=meta,
+                    rows=rows)
     if route is not None:
         rec.check_route(route)
     return rec

@@ -25,10 +25,11 @@ import os
 import shutil
 import stat
 import tempfile
+import warnings
 from pathlib import Path
 
 __all__ = ["atomic_writer", "atomic_write_bytes", "atomic_write_text", "atomic_copy", "fsync_folder", "file_kind",
-           "require_file", "resolve_inside"]
+           "require_file", "resolve_inside", "MAX_MODEL_BYTES", "sha256_file", "load_torch"]
 
 
 def _umask() -> int:
@@ -174,3 +175,58 @@ def resolve_inside(folder, name: str, where: str) -> Path:
         raise ValueError(f"{where}: {name!r} lies outside the folder {folder} (the files a folder names must "
                          f"be inside it)")
     return p
+
+
+MAX_MODEL_BYTES = 256 * 2 ** 20
+"""Largest model file trainlib reads (policy.pt, model.pt, the files a run's summary.json hashes): 256 MiB.
+The networks trainlib builds are far smaller (the shipped route-general policy is 0.7 MB, a DQN run's
+model.pt a few hundred kB; a network at that bound would have 64 million float32 weights), so a larger
+file is not one of them, and is refused before it is read (a link to an endless or huge file)."""
+
+
+def sha256_file(path, max_bytes: int = MAX_MODEL_BYTES, what: str = "file") -> str:
+    """The hex sha256 of a regular file, read in 1 MiB chunks; a ``ValueError`` for anything that is not a
+    regular file (:func:`require_file`) or is larger than ``max_bytes`` (checked before and while reading)."""
+    import hashlib
+
+    path = require_file(path)
+    size = os.stat(path).st_size
+    if size > max_bytes:
+        raise ValueError(f"{path}: {size / 2 ** 20:.1f} MiB is larger than any {what} trainlib writes "
+                         f"({max_bytes / 2 ** 20:g} MiB at most); not read")
+    h = hashlib.sha256()
+    read = 0
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            read += len(block)
+            if read > max_bytes:              # the file grew while it was read
+                raise ValueError(f"{path}: larger than any {what} trainlib writes ({max_bytes / 2 ** 20:g} MiB "
+                                 f"at most); not read")
+            h.update(block)
+    return h.hexdigest()
+
+
+def load_torch(path, what: str = "model", max_bytes: int = MAX_MODEL_BYTES):
+    """``torch.load(path, weights_only=True)`` of a file trainlib wrote, with one-line ``ValueError``s: not a
+    regular file, too large, truncated or damaged, or a pickle holding more than tensors and plain
+    containers ("not a ... written by trainlib": such a file is never loaded)."""
+    import pickle
+
+    import torch
+
+    path = require_file(path)
+    size = os.stat(path).st_size
+    if size > max_bytes:
+        raise ValueError(f"{path}: {size / 2 ** 20:.1f} MiB is larger than any {what} trainlib writes "
+                         f"({max_bytes / 2 ** 20:g} MiB at most); not read")
+    try:
+        with warnings.catch_warnings():              # torch's note on a foreign pickle's protocol: not ours to print
+            warnings.simplefilter("ignore", UserWarning)
+            return torch.load(path, weights_only=True)
+    except pickle.UnpicklingError:
+        raise ValueError(f"{path}: not a {what} written by trainlib (it holds Python objects other than tensors "
+                         f"and plain containers); refused") from None
+    except (EOFError, RuntimeError, OSError, ValueError, TypeError, KeyError, AttributeError) as exc:
+        detail = " ".join(str(exc).split())[:120]
+        raise ValueError(f"{path}: unreadable {what} file, truncated or damaged ({type(exc).__name__}"
+                         f"{': ' + detail if detail else ''})") from None
