@@ -108,6 +108,8 @@ def check_new_file(path, force: bool = False, what: str = "output") -> Path:
         raise ValueError(f"{what} {path}: exists; pass --force to overwrite it")
     if path.parent.exists() and not path.parent.is_dir():
         raise ValueError(f"{what} {path}: {path.parent} is not a folder")
+    if not path.parent.exists():
+        raise ValueError(f"{what} {path}: the folder {path.parent} does not exist")
     return path
 
 
@@ -572,6 +574,10 @@ def _add_training_commands(subparsers) -> None:
 def _cmd_main(args) -> int:
     from . import main_job
 
+    if args.episodes is not None and args.episodes < 1:
+        raise ValueError(f"--episodes must be a positive integer, got {args.episodes}")
+    if args.seed is not None and not (0 <= args.seed < 2 ** 32):
+        raise ValueError(f"--seed must be an integer in [0, 2^32), got {args.seed}")
     cmp = main_job.main_job(args.episodes, args.out, figures_dir=args.figures, seed=args.seed,
                             from_run=args.from_run, config=args.config, resume=args.resume,
                             overwrite=args.overwrite)
@@ -822,11 +828,20 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     try:
         result = args.func(args)
+    except UnicodeEncodeError as exc:
+        if _is_stdout_encoding(exc.encoding):
+            bad = exc.object[exc.start:exc.end]
+            print(f"error: the standard output (encoding {sys.stdout.encoding}) cannot print {ascii(bad)} "
+                  f"(U+{ord(bad[0]):04X}) of the result; set PYTHONIOENCODING=utf-8 or redirect it to a file "
+                  f"with that encoding", file=sys.stderr)
+        else:
+            print(f"error: UnicodeEncodeError: {_one_line(exc)}", file=sys.stderr)
+        return 2
     except ValueError as exc:  # bad input: one clear line, no traceback
         print(f"error: {_one_line(exc)}", file=sys.stderr)
         return 2
     except OSError as exc:  # unreadable, missing, a folder where a file belongs, ...
-        what = exc.strerror or type(exc).__name__
+        what = exc.strerror or _one_line(exc) or type(exc).__name__
         names = " -> ".join(str(f) for f in (exc.filename, exc.filename2) if f is not None)
         print(f"error: {names + ': ' if names else ''}{what}", file=sys.stderr)
         return 2
@@ -835,6 +850,15 @@ def main(argv=None) -> int:
         print(f"error: {type(exc).__name__}: {_one_line(exc)}", file=sys.stderr)
         return 2
     return int(result or 0)
+
+
+def _is_stdout_encoding(encoding) -> bool:
+    import codecs
+
+    try:
+        return codecs.lookup(encoding).name == codecs.lookup(sys.stdout.encoding or "utf-8").name
+    except (LookupError, TypeError):
+        return False
 
 
 def _one_line(exc) -> str:

@@ -42,7 +42,6 @@ so the result does not depend on the scheduling.  The policy is saved as a folde
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import io
 import json
 import math
@@ -58,7 +57,7 @@ import torch
 from torch import nn
 
 from . import baselines, generator, optimal
-from .fileio import atomic_write_bytes, atomic_write_text
+from .fileio import atomic_write_bytes, atomic_write_text, load_torch, sha256_file
 from .general import (SEARCH_VIEWS, Course, DriveState, ObsConfig, Policy, PolicyConfig, drive, drive_searched,
                       obs_dim, observe)
 from .physics import TrainParams
@@ -493,7 +492,7 @@ def train_general(cfg: GeneralTrainConfig, out_dir=None, progress: bool = True) 
 # --- saving and loading ----------------------------------------------------------------------------
 
 def _sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
+    return sha256_file(path, what="policy")          # in chunks, bounded (a link to an endless file is refused)
 
 
 def _commit() -> str | None:
@@ -527,11 +526,17 @@ def load_policy(path=None) -> Policy:
     """Load a policy folder (default: the shipped ``models/general``); checks the weights' sha256."""
     d = Path(path) if path is not None else SHIPPED_POLICY_DIR
     try:
-        cfg = PolicyConfig.from_dict(json.loads((d / "config.json").read_text()))
+        try:
+            cfg = PolicyConfig.from_dict(json.loads((d / "config.json").read_text()))
+        except (ValueError, KeyError, TypeError) as exc:           # a bad value: name the file and the field
+            if isinstance(exc, json.JSONDecodeError):
+                raise
+            raise ValueError(f"{d / 'config.json'}: {type(exc).__name__ + ' ' if isinstance(exc, KeyError) else ''}"
+                             f"{exc}") from None
         info = json.loads((d / "training.json").read_text())
         if _sha256(d / "policy.pt") != info.get("sha256_policy_pt"):
             raise ValueError(f"{d / 'policy.pt'}: sha256 does not match training.json (file changed or damaged)")
-        sd = torch.load(d / "policy.pt", weights_only=True)
+        sd = load_torch(d / "policy.pt", "policy")
         pol = Policy(cfg)
         pol.net.load_state_dict(sd)
     except ValueError:

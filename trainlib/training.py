@@ -49,7 +49,7 @@ import numpy as np
 import torch
 
 from . import optimal
-from .fileio import atomic_write_text, atomic_writer
+from .fileio import atomic_write_text, atomic_writer, load_torch, sha256_file
 from tqdm.auto import tqdm
 
 from .dqn import (NStepAccumulator, QNetwork, ReplayBuffer, epsilon_greedy, greedy_action, halflife_decay, learn_step,
@@ -208,11 +208,12 @@ class TrainConfig:
         params = d.pop("params", {})
         if isinstance(d.get("selection_masses"), list):
             d["selection_masses"] = tuple(d["selection_masses"])
-        env = EnvConfig.from_dict(env, source)
         try:
+            env = EnvConfig.from_dict(env, source)
             return cls(env=env, params=TrainParams.from_dict(params), **d)
         except (TypeError, ValueError) as exc:
-            raise ValueError(f"{source}: {exc}") from exc
+            msg = str(exc)
+            raise ValueError(msg if msg.startswith(f"{source}:") else f"{source}: {msg}") from exc
 
 
 def check_config_keys(d: dict, source: str, extra: tuple = ()) -> None:
@@ -369,11 +370,7 @@ def route_changes(recorded: dict, route: Route) -> list[str]:
 
 
 def _sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
+    return sha256_file(path, what="run file")        # in chunks, bounded
 
 
 def atomic_torch_save(obj, path) -> Path:
@@ -850,11 +847,7 @@ def load_run(run_dir, route: Route | None = None) -> TrainedRun:
     env = make_env(route, cfg.env, cfg.params, boundaries_m=b)
     n_obs = int(env.observation_space.shape[0])
     policy = QNetwork(n_obs, env.action_space.n, cfg.hidden, cfg.dropout, dueling=cfg.dueling)
-    try:
-        state = torch.load(run_dir / "model.pt", weights_only=True)
-    except Exception as exc:          # empty, truncated or foreign file: torch raises EOFError, RuntimeError, ...
-        raise ValueError(f"{run_dir / 'model.pt'}: unreadable model file ({type(exc).__name__}: "
-                         f"{' '.join(str(exc).split())[:120]})") from None
+    state = load_torch(run_dir / "model.pt", "model")      # empty, truncated or foreign: one line
     try:
         policy.load_state_dict(state)
     except (RuntimeError, TypeError, AttributeError) as exc:
