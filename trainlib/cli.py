@@ -146,6 +146,8 @@ def route_summary(route) -> dict:
 
 def cmd_route(args) -> int:
     """``route``: the smoothed route on its grid."""
+    if args.ttobench is not None or args.train is not None:
+        return _route_ttobench(args)
     r = _load(args)
     if args.json:
         out = {"name": r.name, "length_m": r.length_m, "sigma_m": r.sigma_m, "ds_m": r.ds_m,
@@ -214,6 +216,7 @@ def _add_route_commands(subparsers) -> None:
     add_route_args(p)
     p.add_argument("--json", action="store_true",
                    help='print {"x_m", "elevation_m", "speed_limit_mps", "name", "length_m", ...}')
+    _add_route_ttobench_args(p)
     p.set_defaults(func=cmd_route)
 
     p = subparsers.add_parser("simulate", help="simulate a constant-power trip (thesis 3.2, Fig. 14)",
@@ -776,12 +779,240 @@ def _add_study_commands(subparsers) -> None:
 
 
 # ---------------------------------------------------------------------------
+# journey, route --ttobench (issue 30: real journeys with stops, braking and timing points)
+# ---------------------------------------------------------------------------
+
+TTOBENCH_TRACKS_DIR = Path(__file__).resolve().parent.parent / "data" / "ttobench" / "tracks"
+"""Where ``journey --journey FILE`` without ``--track`` looks for the track the journey names."""
+
+
+def _write_output_text(path, text: str) -> Path:
+    """An output file, written atomically (trainlib.fileio)."""
+    from .fileio import atomic_write_text
+
+    return atomic_write_text(path, text)
+
+
+def _write_figure(fig, path) -> Path:
+    """A figure written atomically in the format its suffix names (PNG without one), then closed."""
+    import io
+
+    import matplotlib.pyplot as plt
+
+    from .fileio import atomic_write_bytes
+
+    path = Path(path)
+    buf = io.BytesIO()
+    fig.savefig(buf, format=path.suffix[1:].lower() or "png", dpi=120, bbox_inches="tight")
+    plt.close(fig)
+    return atomic_write_bytes(path, buf.getvalue())
+
+
+def _add_route_ttobench_args(p) -> None:
+    """``route``'s ``--ttobench FILE`` / ``--train SPEC`` / ``--force``."""
+    p.add_argument("--ttobench", metavar="FILE", default=None,
+                   help="write the route (or with --train the train) as a TTOBench JSON file, for other solvers")
+    p.add_argument("--train", metavar="SPEC", default=None,
+                   help="with --ttobench: write this train instead of the route ('freight' = the thesis's train, "
+                        "or a TTOBench train file)")
+    p.add_argument("--force", action="store_true", help="overwrite an existing --ttobench file")
+
+
+def _route_ttobench(args) -> int:
+    """``route --ttobench FILE [--train SPEC]``: the route or a train as a TTOBench document."""
+    from .journeys.export import route_to_ttobench, ttobench_json_text
+
+    if args.ttobench is None:
+        raise ValueError("--train goes with --ttobench FILE (it writes the train as a TTOBench train)")
+    if args.json:
+        raise ValueError("--json and --ttobench: give one of them (--ttobench writes a file)")
+    if args.train is not None and args.route is not None:
+        raise ValueError("--train with --route: write the train and the route in two calls")
+    out = check_new_file(args.ttobench, args.force, "--ttobench")
+    if args.train is not None:
+        from .journeys import load_train, train_to_ttobench
+
+        train = load_train(args.train)
+        doc, what = train_to_ttobench(train), f"train {train.name}"
+    else:
+        r = _load(args)
+        doc = route_to_ttobench(r)
+        what = (f"track {doc['metadata']['id']}: {len(doc['stops']['values'])} stops, "
+                f"{len(doc['speed limits']['values'])} speed limits, {len(doc['gradients']['values'])} gradients")
+    _write_output_text(out, ttobench_json_text(doc))
+    print(f"wrote {what} to {out}")
+    return 0
+
+
+def _speed_arg(value, what: str) -> float:
+    if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+        raise ValueError(f"{what} must be a speed >= 0 m/s, got {value!r}")
+    return float(value)
+
+
+def _track_id(route_or_raw) -> str:
+    raw = getattr(route_or_raw, "raw", route_or_raw)
+    meta = raw.meta.get("metadata") if raw.meta.get("format") == "ttobench" else None
+    return str((meta or {}).get("id") or raw.name)
+
+
+def journey_problem(args):
+    """The course, train, journey and trip bounds a ``journey`` command poses (``ValueError`` naming the
+    option for bad input): returns a dict with ``course`` (the part of the track the trip runs),
+    ``train``, ``journey``, ``v_start_mps``, ``v_end_mps``, ``track`` (its id) and ``min_time``
+    (:func:`trainlib.journeys.physics.minimum_running_time` of the trip, stopping where the journey stops)."""
+    from .journeys import course_from_route, load_train
+    from .journeys.journey import journey_between_stops, read_ttobench_journey
+    from .journeys.physics import minimum_running_time
+    from .readers import read_route
+
+    v0 = _speed_arg(args.start_speed_mps, "--start-speed-mps")
+    v1 = _speed_arg(args.end_speed_mps, "--end-speed-mps")
+    if not (math.isfinite(args.dwell_s) and args.dwell_s >= 0):
+        raise ValueError(f"--dwell-s must be a number of seconds >= 0, got {args.dwell_s!r}")
+    if args.dwell_s > 0 and not args.stop_at_stations:
+        raise ValueError("--dwell-s goes with --stop-at-stations (the time standing at each intermediate stop)")
+    if args.journey is not None and (args.from_stop is not None or args.to_stop is not None or args.stop_at_stations):
+        raise ValueError("--journey FILE sets the stops and windows: leave out --from-stop/--to-stop/--stop-at-stations")
+    if args.journey is not None and args.t_max is not None:
+        raise ValueError("--t-max and --journey: the journey file sets the times; give one of them")
+    journey = read_ttobench_journey(args.journey) if args.journey is not None else None
+    named = (journey.track or None) if journey is not None else None
+    track_path = args.track
+    if track_path is None and named is not None:
+        track_path = TTOBENCH_TRACKS_DIR / f"{named}.json"
+        if not track_path.is_file():
+            raise ValueError(f"{args.journey}: field 'metadata.associated track': {named!r} is not in "
+                             f"{TTOBENCH_TRACKS_DIR}; give its file with --track")
+    route = default_route() if track_path is None else read_route(track_path)
+    track = _track_id(route)
+    if named is not None and named != track:
+        raise ValueError(f"{args.journey}: field 'metadata.associated track': the journey runs on {named!r}, "
+                         f"the track given is {track!r}")
+    train = load_train(args.train)
+    course = course_from_route(route, extra_nodes_m=[] if journey is None else [pt.position_m for pt in journey.points])
+    stops = course.stops_m
+    if journey is not None:
+        a, b = journey.start_m, journey.end_m
+        if not (course.position_m[0] - 1e-6 <= a < b <= course.position_m[-1] + 1e-6):
+            raise ValueError(f"{args.journey}: the journey runs {a:g}-{b:g} m, outside the track {track} "
+                             f"(0-{course.position_m[-1]:g} m)")
+        stopping = list(journey.stops_m)
+    else:
+        if args.t_max is None:
+            raise ValueError("give --t-max T (seconds for the trip) or --journey FILE")
+        if len(stops) < 2:
+            raise ValueError(f"{track}: the track has {len(stops)} stop(s); a trip needs two")
+        i = 0 if args.from_stop is None else args.from_stop
+        j = len(stops) - 1 if args.to_stop is None else args.to_stop
+        for opt, k in (("--from-stop", i), ("--to-stop", j)):
+            if not 0 <= k < len(stops):
+                raise ValueError(f"{opt} {k}: {track} has stops 0..{len(stops) - 1} (at "
+                                 f"{', '.join(f'{s:g}' for s in stops)} m)")
+        if j <= i:
+            raise ValueError(f"--to-stop {j} must come after --from-stop {i}")
+        if not (math.isfinite(args.t_max) and args.t_max > 0):
+            raise ValueError(f"--t-max must be a positive number of seconds, got {args.t_max!r}")
+        journey = journey_between_stops(stops, i, j, args.t_max, stop_at_intermediate=args.stop_at_stations,
+                                        dwell_s=args.dwell_s, name=f"{track} stop {i} to stop {j}")
+        a, b = stops[i], stops[j]
+        stopping = list(stops[i:j + 1]) if args.stop_at_stations else [a, b]
+    trip = course.sub(a, b)
+    vmax = min(float(trip.limit_mps[0]), train.max_speed_mps), min(float(trip.limit_mps[-1]), train.max_speed_mps)
+    for opt, v, lim, where in (("--start-speed-mps", v0, vmax[0], a), ("--end-speed-mps", v1, vmax[1], b)):
+        if v > lim:
+            raise ValueError(f"{opt} {v:g} exceeds the limit {lim:.4g} m/s at {where:g} m (track and train)")
+    inner = tuple(s for s in stopping if a < s < b)
+    min_time = minimum_running_time(trip, train, v_start_mps=v0, v_end_mps=v1, stops_m=inner, regen=args.regen)
+    if args.t_max is not None:
+        need = min_time.arrival_s + args.dwell_s * (len(inner) if args.stop_at_stations else 0)
+        if args.t_max < need:
+            raise ValueError(f"--t-max {args.t_max:g} s is below the minimum running time {need:.1f} s of "
+                             f"{train.name} from {a:g} m to {b:g} m" + (" (dwell included)" if inner else ""))
+    return {"course": trip, "train": train, "journey": journey, "v_start_mps": v0, "v_end_mps": v1,
+            "track": track, "min_time": min_time}
+
+
+def _cmd_journey(args) -> int:
+    """``journey``: the least-energy driving of a real journey (stops, braking, regeneration, windows)."""
+    import pandas as pd
+
+    from .journeys.advice import driver_advice
+
+    if args.csv:
+        check_new_file(args.csv, args.force, "--csv")
+    if args.plot:
+        check_new_file(args.plot, args.force, "--plot")
+    prob = journey_problem(args)
+    from .journeys.optimum import solve_journey
+    res = solve_journey(prob["course"], prob["train"], prob["journey"], v_start_mps=prob["v_start_mps"],
+                        v_end_mps=prob["v_end_mps"], regen=args.regen, progress=not args.json)
+    advice = driver_advice(res.trajectory, prob["train"].max_traction_power_w)
+    out = dict(res.summary())
+    out.update({"min_running_time_s": prob["min_time"].arrival_s, "train": prob["train"].name,
+                "track": prob["track"], "regen": bool(args.regen), "advice_rows": int(len(advice))})
+    if args.csv:
+        out["csv"] = str(_write_output_text(args.csv, advice.to_csv(index=False)))
+    if args.plot:
+        from .plots.journey import plot_journey
+
+        fig = plot_journey(res, journey=prob["journey"], min_time=prob["min_time"])
+        out["plot"] = str(_write_figure(fig, args.plot))
+    if args.json:
+        print_json(out)
+        return 0
+    print(f"{prob['journey'].name or prob['track']}: {prob['train'].name} on {prob['track']}, "
+          f"{prob['course'].position_m[0] / 1000:.3f} .. {prob['course'].position_m[-1] / 1000:.3f} km"
+          f"{'' if args.regen else ', regeneration off'}")
+    print(f"  energy   {out['energy_kwh']:.2f} kWh from the supply ({out['energy_wheel_kwh']:.2f} kWh traction at "
+          f"the wheel, {out['regen_kwh']:.2f} kWh regenerated, {out['braking_kwh']:.2f} kWh pneumatic braking, "
+          f"{out['aux_kwh']:.2f} kWh auxiliaries); lower bound {out['lower_bound_kwh']:.2f} kWh")
+    print(f"  arrival  {out['arrival_s']:.1f} s ({'on time' if out['on_time'] else 'NOT on time'}); minimum "
+          f"running time {out['min_running_time_s']:.1f} s; solved in {out['seconds']:.2f} s")
+    legs = pd.DataFrame(out["legs"])
+    with pd.option_context("display.max_columns", None, "display.width", 200, "display.max_rows", 500):
+        print("\nlegs\n" + legs.to_string(index=False, float_format=lambda x: f"{x:.1f}"))
+        print("\ndriver advice\n" + advice[["start_km", "end_km", "advice", "speed_end_kmh", "time_end_s",
+                                            "energy_kwh"]].to_string(index=False, float_format=lambda x: f"{x:.2f}"))
+    for key in ("csv", "plot"):
+        if key in out:
+            print(f"{key} {out[key]}")
+    return 0
+
+
+def _add_journey_command(subparsers) -> None:
+    p = subparsers.add_parser("journey", help="least-energy driving of a real journey: stops, braking, "
+                                              "regeneration, timing points (TTOBench)",
+                              description=_cmd_journey.__doc__)
+    p.add_argument("--track", metavar="FILE", default=None,
+                   help="TTOBench track or any route file (default: the journey's associated track in "
+                        "data/ttobench/tracks, else the default route)")
+    p.add_argument("--train", metavar="FILE", default="freight",
+                   help="TTOBench train file or 'freight' (the thesis's train; default)")
+    p.add_argument("--from-stop", type=int, default=None, help="index of the first stop of the trip (default 0)")
+    p.add_argument("--to-stop", type=int, default=None, help="index of the last stop of the trip (default: the last)")
+    p.add_argument("--stop-at-stations", action="store_true", help="stop at every stop between the two")
+    p.add_argument("--dwell-s", type=float, default=0.0, help="with --stop-at-stations: standing time at each (s)")
+    p.add_argument("--t-max", type=float, default=None, help="arrive by this many seconds after departure")
+    p.add_argument("--journey", metavar="FILE", default=None, help="TTOBench journey file (timing points, stops)")
+    p.add_argument("--start-speed-mps", type=float, default=0.0, help="speed at the start (default 0: standstill)")
+    p.add_argument("--end-speed-mps", type=float, default=0.0, help="speed at the end (default 0: standstill)")
+    p.add_argument("--regen", action=argparse.BooleanOptionalAction, default=True,
+                   help="regenerative braking where the train has it (default on)")
+    p.add_argument("--json", action="store_true", help="print one JSON line (energy_kwh, legs, ...)")
+    p.add_argument("--csv", metavar="FILE", default=None, help="write the driver advice table (CSV)")
+    p.add_argument("--plot", metavar="FILE", default=None, help="write the speed profile figure (PNG)")
+    p.add_argument("--force", action="store_true", help="overwrite existing --csv/--plot files")
+    p.set_defaults(func=_cmd_journey)
+
+
+# ---------------------------------------------------------------------------
 # parser, output, main
 # ---------------------------------------------------------------------------
 
 _COMMANDS = (_add_route_commands, _add_calibrate_command, _add_segment_command, _add_baselines_command,
              _add_optimum_command, _add_training_commands, _add_main_command, _add_general_commands,
-             _add_study_commands)
+             _add_study_commands, _add_journey_command)
 """The subcommand groups, in the order they appear in --help."""
 
 
