@@ -188,6 +188,41 @@ def _ttobench_back(raw: RawRoute, name: str | None) -> dict:
     return doc
 
 
+def track_part(doc: dict, start_m: float, end_m: float, name: str | None = None) -> dict:
+    """The part [start_m, end_m] of a TTOBench track document, re-based to start at 0: its stops inside
+    (the two ends become stops), the speed limits and gradients in force over it, the altitude at its
+    start (the integral of the gradients), curvatures and tunnels left out. A part of the default
+    route's document is the thesis model's track over that part: the same 50 m grid when it starts on
+    a multiple of 50 m, the same slopes and limits."""
+    start, end = float(start_m), float(end_m)
+    stops = [float(s) for s in doc["stops"]["values"]]
+    if not (stops[0] <= start < end <= stops[-1]):
+        raise ValueError(f"track_part: [{start}, {end}] m is not inside the track [{stops[0]}, {stops[-1]}] m")
+
+    def cut(values):
+        pos = [float(p) for p, _ in values]
+        first = max(i for i, p in enumerate(pos) if p <= start)
+        out = [[0.0, float(values[first][1])]]
+        out += [[p - start, float(v)] for p, v in values[first + 1:] if start < p < end]
+        return out
+
+    grad = [[float(p), float(v)] for p, v in doc.get("gradients", {"values": [[0.0, 0.0]]})["values"]]
+    pos = np.array([p for p, _ in grad] + [stops[-1]])
+    h = float(doc.get("altitude", {}).get("value", 0.0)) + np.concatenate(
+        [[0.0], np.cumsum(np.array([v for _, v in grad]) * np.diff(pos) / 1000.0)])
+    meta = dict(doc.get("metadata", {}))
+    meta["id"] = name or f"{meta.get('id', 'track')} {start:g}-{end:g} m"
+    meta["description"] = (f"{meta.get('description', '')} The part {start:g}-{end:g} m of it, positions "
+                           f"re-based to start at 0 (trainlib.journeys.export.track_part).").strip()
+    out = {"metadata": meta,
+           "altitude": {"unit": "m", "value": float(np.interp(start, pos, h))},
+           "stops": {"unit": "m", "values": [0.0] + [s - start for s in stops if start < s < end] + [end - start]},
+           "speed limits": {"units": dict(doc["speed limits"]["units"]), "values": cut(doc["speed limits"]["values"])}}
+    if "gradients" in doc:
+        out["gradients"] = {"units": dict(doc["gradients"]["units"]), "values": cut(doc["gradients"]["values"])}
+    return out
+
+
 def ttobench_json_text(doc: dict) -> str:
     """A TTOBench document as JSON text (indented, floats in their shortest round-trip form, a final
     newline); a non-finite number is an error naming its key (TTOBench writes the curvatures' straight
@@ -206,4 +241,4 @@ def ttobench_json_text(doc: dict) -> str:
     return json.dumps(doc, indent=1, ensure_ascii=False) + "\n"
 
 
-__all__ = ["route_to_ttobench", "ttobench_json_text", "exact_permil", "merge_piecewise"]
+__all__ = ["route_to_ttobench", "track_part", "ttobench_json_text", "exact_permil", "merge_piecewise"]

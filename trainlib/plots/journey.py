@@ -16,6 +16,9 @@
 height and speed given up) and where it goes (traction losses, resistance, pneumatic braking,
 regeneration losses, regeneration returned to the supply, auxiliaries, height and speed gained),
 with the net energy drawn from the supply written above.
+
+:func:`plot_speed_profiles` draws several runs of one route over each other (the thesis model's
+optimum beside the journey optimum).
 """
 from __future__ import annotations
 
@@ -127,6 +130,45 @@ def plot_journey(result, ax=None, *, journey=None, min_time=None, title: str | N
     return fig
 
 
+def _profile(obj):
+    """(x_m, v_mps, limit per step or None, energy_kwh, arrival_s) of a JourneyResult, Trajectory or physics.Trip."""
+    if hasattr(obj, "v_mps"):                                             # trainlib.physics.Trip (thesis model)
+        return (np.asarray(obj.x_m, float), np.asarray(obj.v_mps, float), np.asarray(obj.speed_limit_mps, float),
+                obj.energy_kwh, obj.arrival_s)
+    tab = _trajectory(obj).table
+    return (tab["position_m"].to_numpy(float), tab["speed_mps"].to_numpy(float),
+            tab["limit_mps"].to_numpy(float)[:-1], obj.energy_kwh, obj.arrival_s)
+
+
+def plot_speed_profiles(results: dict, ax=None, title: str | None = None):
+    """Speed over distance of several runs of one route (name -> JourneyResult, Trajectory or the thesis
+    model's :class:`trainlib.physics.Trip`), each labelled with its energy and arrival, under the first
+    run's speed limit. Returns the Figure."""
+    if not results:
+        raise ValueError("plot_speed_profiles: no results to draw")
+    if ax is None:
+        fig, ax = pyplot().subplots(figsize=(12, 4.5))
+    else:
+        fig = ax.figure
+    colors = (BLUE, "tab:green", RED, "tab:purple", "tab:brown", "0.4")
+    for i, ((name, obj), color) in enumerate(zip(results.items(), colors)):
+        x, v, lim, e, t = _profile(obj)
+        if i == 0 and lim is not None:
+            ok = np.isfinite(lim)
+            ax.fill_between(x[:-1][ok] / 1000.0, 0.0, lim[ok] * 3.6, step="post", color=ORANGE, alpha=0.15, lw=0,
+                            label="speed limit")
+        ax.plot(x / 1000.0, v * 3.6, color=color, lw=1.1, label=f"{name}: {e:.1f} kWh, arrival {t:.0f} s")
+    ax.set_xlabel("distance [km]")
+    ax.set_ylabel("speed [km/h]")
+    ax.set_ylim(0.0, None)
+    ax.legend(fontsize=8, frameon=False, loc="lower center", ncol=2)
+    ax.grid(alpha=0.25)
+    if title:
+        ax.set_title(title)
+    fig.tight_layout()
+    return fig
+
+
 _IN = (("traction_supply_kwh", "traction drawn", BLUE, None),
        ("aux_kwh", "auxiliaries", "tab:cyan", None),
        ("height_speed_released_kwh", "height and speed released", "0.75", None))
@@ -187,4 +229,4 @@ def plot_energy_breakdown(results: dict, ax=None, breakdowns: dict | None = None
     return fig
 
 
-__all__ = ["plot_journey", "plot_energy_breakdown"]
+__all__ = ["plot_journey", "plot_energy_breakdown", "plot_speed_profiles"]

@@ -1,0 +1,289 @@
+"""Journeys' interface (issue 30, items 5-6): TTOBench export and its round trip, the driver advice
+table, the energy breakdown, the figures, and the ``journey`` / ``route --ttobench`` commands end to end."""
+from __future__ import annotations
+
+import glob
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from trainlib.cli import main as cli
+from trainlib.journeys import course_from_route, freight_train, load_train, read_ttobench_train
+from trainlib.journeys.advice import COLUMNS, driver_advice, energy_breakdown
+from trainlib.journeys.export import exact_permil, route_to_ttobench, ttobench_json_text
+from trainlib.journeys.physics import trajectory_from_speeds
+from trainlib.readers import default_route, read_ttobench_track
+
+REPO = Path(__file__).resolve().parents[1]
+TRACKS = sorted(glob.glob(str(REPO / "data" / "ttobench" / "tracks" / "*.json")))
+STGALLEN = REPO / "data" / "ttobench" / "tracks" / "CH_StGallen_Wil.json"
+JOURNEY_01 = REPO / "data" / "ttobench" / "journeys" / "CH_StGallen_Wil_Journey_01.json"
+FLIRT = REPO / "data" / "ttobench" / "trains" / "CH_Stadler_FLIRT_TPF.json"
+
+
+def one_line_error(capsys, argv, *parts) -> str:
+    """Run the command in-process: exit 2, one stderr line starting with 'error:' that holds every part."""
+    rc = cli(argv)
+    err = capsys.readouterr().err.strip()
+    assert rc == 2, err
+    assert "Traceback" not in err and len(err.splitlines()) == 1, err
+    assert err.startswith("error:"), err
+    for p in parts:
+        assert str(p) in err, (p, err)
+    return err
+
+
+def write_doc(doc: dict, path: Path) -> Path:
+    path.write_text(ttobench_json_text(doc))
+    return path
+
+
+@pytest.fixture(scope="module")
+def route():
+    return default_route()
+
+
+# ---------------------------------------------------------------------------------------------
+# export: route -> TTOBench track -> the same course
+
+
+def test_default_route_written_as_ttobench_gives_the_thesis_models_course(route, tmp_path):
+    doc = route_to_ttobench(route)
+    assert doc["metadata"]["created by"] == "trainlib" and "trainlib" in doc["metadata"]["description"]
+    assert doc["stops"]["values"][0] == 0.0 and doc["stops"]["values"][-1] == route.length_m
+    inner = [s for s in route.stops_m if 1e-3 < s < route.length_m - 1e-3]
+    assert doc["stops"]["values"][1:-1] == inner                      # the stations, unchanged
+    raw = read_ttobench_track(write_doc(doc, tmp_path / "default.json"))
+    assert raw.length_m == route.length_m
+    a, b = course_from_route(route), course_from_route(raw)
+    # same nodes and per-step limits to the bit; grades: the file's are the grid's slopes exactly, the
+    # route's course takes a step that a station splits as (h(b) - h(a)) / (b - a) of interpolated heights,
+    # which loses ~1e-15 to cancellation over a 10 m step; to the bit on every other step
+    assert np.array_equal(a.position_m, b.position_m)
+    assert np.array_equal(a.limit_mps, b.limit_mps)
+    np.testing.assert_allclose(b.grade, a.grade, rtol=0, atol=1e-14)
+    whole = np.isin(a.position_m[:-1], route.x_m) & np.isin(a.position_m[1:], route.x_m)
+    assert np.array_equal(b.grade[whole], a.grade[whole])
+    np.testing.assert_allclose(b.height_m, a.height_m, rtol=0, atol=1e-9)
+    assert b.stops_m == a.stops_m
+    # the file's gradients are the route's 50 m slopes exactly (permil / 1000 gives the float back)
+    g = np.array(doc["gradients"]["values"])
+    assert np.array_equal(g[:, 0], route.x_m[:-1]) and np.array_equal(g[:, 1] / 1000.0, route.slope)
+    # the speed limits: the lowest limit overlapping each grid step, changes only
+    lim = np.array(doc["speed limits"]["values"])
+    per_step = lim[np.searchsorted(lim[:, 0], route.x_m[:-1], side="right") - 1, 1]
+    assert np.array_equal(per_step / 3.6, route.step_speed_limit_mps) or \
+        np.allclose(per_step / 3.6, route.step_speed_limit_mps, rtol=1e-15)
+    assert np.all(np.diff(lim[:, 1]) != 0)
+
+
+@pytest.mark.parametrize("path", TRACKS, ids=[Path(p).stem for p in TRACKS])
+def test_ttobench_tracks_written_back_equal_their_source(path, tmp_path):
+    src = json.loads(Path(path).read_text())
+    doc = route_to_ttobench(read_ttobench_track(path))
+    for key in ("stops", "speed limits", "gradients"):
+        assert doc[key]["values"] == src[key]["values"], key
+        assert doc[key].get("units", doc[key].get("unit")) == src[key].get("units", src[key].get("unit"))
+    assert doc["altitude"]["value"] == src["altitude"]["value"]
+    for key in ("curvatures", "tunnels", "ETCS braking data"):
+        assert doc.get(key) == src.get(key)
+    assert doc["metadata"]["id"] == src["metadata"]["id"] and doc["metadata"]["license"] == src["metadata"]["license"]
+    again = route_to_ttobench(read_ttobench_track(write_doc(doc, tmp_path / "t.json")))
+    assert {k: again[k] for k in ("stops", "speed limits", "gradients")} == \
+        {k: doc[k] for k in ("stops", "speed limits", "gradients")}
+
+
+def test_exact_permil_gives_the_slope_back_where_a_float_can():
+    g = np.random.default_rng(7).normal(0.0, 0.01, 20_000)
+    p = exact_permil(g)
+    exact = p / 1000.0 == g
+    assert np.all(np.abs(p - 1000.0 * g) <= 4 * np.spacing(np.abs(1000.0 * g)))
+    # where it cannot, no float within 4 ulps of 1000 g divides back to g (checked by brute force)
+    for k in np.flatnonzero(~exact)[:50]:
+        q = 1000.0 * g[k]
+        cands = [q]
+        for d in (-np.inf, np.inf):
+            c = q
+            for _ in range(4):
+                c = np.nextafter(c, d)
+                cands.append(c)
+        assert not any(c / 1000.0 == g[k] for c in cands)
+    assert exact.mean() > 0.95
+
+
+def test_ttobench_json_refuses_non_finite_numbers():
+    with pytest.raises(ValueError, match=r"gradients.values\[0\]\[1\]"):
+        ttobench_json_text({"gradients": {"values": [[0.0, math.nan]]}})
+
+
+# ---------------------------------------------------------------------------------------------
+# the driver advice table and the energy breakdown, on a trajectory with traction, coasting,
+# regenerative and pneumatic braking and a stop with dwell
+
+
+def _profile(course, a_mps2, v_cruise, b_mps2, stop_m=None):
+    """Node speeds: accelerate at a, cruise, brake at b to each stop (and to the end)."""
+    s = course.position_m
+    ends = [s[0]] + ([stop_m] if stop_m is not None else []) + [s[-1]]
+    v = np.full(s.shape, float(v_cruise))
+    for lo, hi in zip(ends[:-1], ends[1:]):
+        inside = (s >= lo) & (s <= hi)
+        v[inside] = np.minimum.reduce([v[inside], np.sqrt(2 * a_mps2 * (s[inside] - lo)),
+                                       np.sqrt(2 * b_mps2 * (hi - s[inside]))])
+    return v
+
+
+@pytest.fixture(scope="module")
+def flirt_run():
+    """FLIRT on St. Gallen-Wil's first 12 km, stopping 60 s at 6 km; the braking hard enough at the end
+    (0.9 m/s^2) that the pneumatic brake helps the regenerative one at speed."""
+    course = course_from_route(read_ttobench_track(STGALLEN)).sub(0.0, 12_000.0)
+    train = read_ttobench_train(FLIRT)
+    stop = float(course.position_m[np.argmin(np.abs(course.position_m - 6000.0))])
+    v = np.minimum(_profile(course, 0.5, 25.0, 0.9, stop), np.minimum(course.limit_mps.min(), 30.0))
+    v[0] = v[-1] = 0.0
+    traj = trajectory_from_speeds(course, train, v, dwell_s={stop: 60.0})
+    return course, train, traj, stop
+
+
+def test_advice_covers_the_trip_and_adds_up(flirt_run):
+    course, train, traj, stop = flirt_run
+    tab = traj.table
+    adv = driver_advice(traj, train.max_traction_power_w)
+    assert list(adv.columns) == list(COLUMNS)
+    assert {"traction", "brake", "stand"} <= set(adv["regime"])
+    assert 3 < len(adv) < len(tab) / 4                                # sections, not steps
+    # no gaps: each section starts where the last ended, from the first node to the last
+    assert adv["start_km"].iloc[0] == tab["position_m"].iloc[0] / 1000
+    assert adv["end_km"].iloc[-1] == tab["position_m"].iloc[-1] / 1000
+    assert np.array_equal(adv["start_km"].to_numpy()[1:], adv["end_km"].to_numpy()[:-1])
+    assert np.array_equal(adv["time_start_s"].to_numpy()[1:], adv["time_end_s"].to_numpy()[:-1])
+    # energies sum to the trip's
+    for col, total in (("energy_kwh", traj.energy_kwh), ("wheel_kwh", traj.energy_wheel_kwh),
+                       ("regen_kwh", traj.regen_kwh), ("pneumatic_kwh", traj.braking_kwh)):
+        assert adv[col].sum() == pytest.approx(total, rel=1e-12, abs=1e-12), col
+    # end speeds and times are the trajectory's at the section ends
+    assert adv["time_end_s"].iloc[-1] == traj.arrival_s and adv["speed_end_kmh"].iloc[-1] == 0.0
+    for _, row in adv.iterrows():
+        hit = tab[(tab["position_m"] / 1000 == row["end_km"]) & (tab["time_s"] == row["time_end_s"])]
+        assert len(hit) == 1 and hit["speed_mps"].iloc[0] * 3.6 == pytest.approx(row["speed_end_kmh"], rel=1e-15)
+    # the stop: one 'stand' row of the dwell, at the stop, at standstill
+    st = adv[adv["regime"] == "stand"]
+    assert len(st) == 1 and st["start_km"].iloc[0] == st["end_km"].iloc[0] == stop / 1000
+    assert st["time_end_s"].iloc[0] - st["time_start_s"].iloc[0] == pytest.approx(60.0)
+    assert st["speed_start_kmh"].iloc[0] == 0.0 and st["energy_kwh"].iloc[0] == pytest.approx(60.0 * train.aux_power_w / 3.6e6)
+    # consecutive rows differ in regime, or are traction levels more than the step (10 % of P_max) apart
+    step_kw = 0.1 * train.max_traction_power_w / 1000
+    t_sec = tab["time_s"].to_numpy()
+    for (_, a), (_, b) in zip(adv.iloc[:-1].iterrows(), adv.iloc[1:].iterrows()):
+        if a["regime"] != b["regime"]:
+            continue
+        assert a["regime"] == "traction"
+        k = int(np.flatnonzero((tab["position_m"].to_numpy() / 1000 == b["start_km"]) & (t_sec == b["time_start_s"]))[0])
+        p_first = tab["traction_force_n"].iloc[k] * (tab["position_m"].iloc[k + 1] - tab["position_m"].iloc[k]) / \
+            (t_sec[k + 1] - t_sec[k]) / 1000
+        assert abs(p_first - a["power_kw"]) > step_kw
+    # braking rows: regen + pneumatic power, each its work over the section's time
+    br = adv[adv["regime"] == "brake"]
+    assert np.allclose(br["power_kw"], -(br["regen_kw"] + br["pneumatic_kw"]))
+    span_h = (br["time_end_s"] - br["time_start_s"]) / 3600
+    assert np.allclose(br["regen_kw"] * span_h, br["regen_kwh"], rtol=1e-12)
+    assert (br["pneumatic_kwh"] > 0).any() and (br["regen_kwh"] > 0).all()
+
+
+def test_advice_step_sets_the_number_of_traction_rows(flirt_run):
+    _, train, traj, _ = flirt_run
+    n = [int((driver_advice(traj, train.max_traction_power_w, step_fraction=f)["regime"] == "traction").sum())
+         for f in (0.02, 0.1, 0.5)]
+    assert n[0] >= n[1] >= n[2] >= 2
+    with pytest.raises(ValueError, match="step_fraction"):
+        driver_advice(traj, step_fraction=0.0)
+
+
+def test_energy_breakdown_balances_and_matches_the_efficiencies(flirt_run):
+    _, train, traj, _ = flirt_run
+    e = energy_breakdown(traj)
+    assert e["supply_kwh"] == pytest.approx(traj.energy_kwh, rel=1e-12)
+    assert e["traction_losses_kwh"] == pytest.approx(traj.energy_wheel_kwh * (1 / train.eta_traction - 1), rel=1e-9)
+    assert e["regen_losses_kwh"] == pytest.approx(traj.regen_kwh * (1 - train.eta_regen), rel=1e-9)
+    assert e["regen_returned_kwh"] == pytest.approx(traj.regen_kwh * train.eta_regen, rel=1e-9)
+    # the wheel balance (S5): traction = potential + kinetic (0: stop to stop) + resistance + braking
+    assert e["height_speed_kwh"] == pytest.approx(e["potential_kwh"], rel=1e-6, abs=1e-9)
+    into = e["traction_supply_kwh"] + e["aux_kwh"] + max(-e["height_speed_kwh"], 0)
+    out = (e["traction_losses_kwh"] + e["resistance_kwh"] + e["pneumatic_kwh"] + e["regen_losses_kwh"]
+           + e["regen_returned_kwh"] + e["aux_kwh"] + max(e["height_speed_kwh"], 0))
+    assert into == pytest.approx(out, rel=1e-12)
+
+
+def test_figures_draw(flirt_run):
+    from trainlib.plots import pyplot
+    from trainlib.plots.journey import plot_energy_breakdown, plot_journey
+
+    course, train, traj, stop = flirt_run
+    fig = plot_journey(traj, min_time=traj)
+    labels = {t.get_text() for t in fig.axes[0].get_legend().get_texts()}
+    assert {"regenerative braking", "pneumatic braking", "speed", "speed limit"} <= labels
+    assert len(fig.axes) == 2
+    fig2 = plot_energy_breakdown({"FLIRT": traj, "no regen": traj})
+    assert len(fig2.axes[0].patches) == 2 * (3 + 7)
+    pyplot().close("all")
+
+
+# ---------------------------------------------------------------------------------------------
+# route --ttobench
+
+
+def test_route_ttobench_writes_the_route_and_the_train(tmp_path, capsys, route):
+    track, train = tmp_path / "route.json", tmp_path / "freight.json"
+    assert cli(["route", "--ttobench", str(track)]) == 0
+    assert "wrote track" in capsys.readouterr().out
+    doc = json.loads(track.read_text())
+    assert doc == json.loads(ttobench_json_text(route_to_ttobench(route)))
+    assert cli(["route", "--train", "freight", "--ttobench", str(train)]) == 0
+    back = read_ttobench_train(train)
+    ref = freight_train()
+    for f in ("mass_kg", "rho", "max_traction_power_w", "max_traction_force_n", "max_regen_power_w",
+              "max_pneumatic_force_n", "max_decel_mps2", "max_speed_mps", "r0_n", "r1_n_per_mps", "r2_n_per_mps2",
+              "eta_traction", "eta_regen"):
+        assert getattr(back, f) == pytest.approx(getattr(ref, f), rel=1e-12), f
+    # never overwritten unless asked; --force replaces
+    one_line_error(capsys, ["route", "--ttobench", str(track)], track, "--force")
+    one_line_error(capsys, ["route", "--train", "freight", "--ttobench", str(train)], train, "--force")
+    assert cli(["route", "--route", str(STGALLEN), "--ttobench", str(track), "--force"]) == 0
+    assert json.loads(track.read_text())["gradients"] == json.loads(STGALLEN.read_text())["gradients"]
+    one_line_error(capsys, ["route", "--train", "freight"], "--ttobench")
+    one_line_error(capsys, ["route", "--train", str(tmp_path / "nope.json"), "--ttobench", str(tmp_path / "x.json")],
+                   "nope.json")
+
+
+# ---------------------------------------------------------------------------------------------
+# journey: bad input
+
+
+@pytest.mark.parametrize("args, parts", [
+    (["--to-stop", "12", "--t-max", "15000"], ["--to-stop 12", "stops 0..9"]),
+    (["--from-stop", "3", "--to-stop", "2", "--t-max", "15000"], ["--to-stop 2", "--from-stop 3"]),
+    (["--to-stop", "1", "--t-max", "100"], ["--t-max 100", "minimum running time"]),
+    (["--journey", str(JOURNEY_01), "--track", str(REPO / "data/ttobench/tracks/CH_Fribourg_Bern.json")],
+     ["associated track", "CH_StGallen_Wil", "CH_Fribourg_Bern"]),
+    (["--journey", str(JOURNEY_01), "--t-max", "3"], ["--t-max", "--journey"]),
+    (["--to-stop", "1", "--t-max", "2000", "--start-speed-mps", "-1"], ["--start-speed-mps"]),
+    (["--to-stop", "1", "--t-max", "2000", "--start-speed-mps", "30"], ["--start-speed-mps 30", "limit"]),
+    (["--to-stop", "1", "--t-max", "2000", "--end-speed-mps", "nan"], ["--end-speed-mps"]),
+    (["--to-stop", "1", "--t-max", "2000", "--dwell-s", "5"], ["--dwell-s", "--stop-at-stations"]),
+    (["--to-stop", "1"], ["--t-max", "--journey"]),
+    (["--to-stop", "1", "--t-max", "2000", "--train", "nosuch.json"], ["nosuch.json"]),
+])
+def test_journey_command_bad_input_is_one_line(capsys, args, parts):
+    one_line_error(capsys, ["journey", *args], *parts)
+
+
+def test_journey_command_refuses_an_existing_output_before_solving(tmp_path, capsys):
+    csv = tmp_path / "a.csv"
+    csv.write_text("keep")
+    one_line_error(capsys, ["journey", "--to-stop", "1", "--t-max", "1500", "--csv", str(csv)], csv, "--force")
+    assert csv.read_text() == "keep"
