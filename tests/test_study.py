@@ -5,6 +5,7 @@ or a variant of it written into the test's folder, so a trial takes about a seco
 """
 from __future__ import annotations
 
+import dataclasses
 import glob
 import json
 import math
@@ -21,6 +22,8 @@ from pathlib import Path
 import numpy as np
 import optuna
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as hst
 from optuna.trial import TrialState
 
 from trainlib import optimal, study as st
@@ -244,7 +247,7 @@ def test_two_workers_journal_storage(tmp_path):
     summary = st.run_study(spec, workers=2, root=tmp_path, progress=False)
     print(f"\ntwo workers, journal file, 5 trials: {time.perf_counter() - t0:.1f} s wall")
     study = journal_study(tmp_path, "pair")
-    check_bookkeeping(study, 5, 1)
+    check_bookkeeping(study, 5, 0)
     pids = {t.user_attrs["worker"].rsplit(":", 2)[1] for t in study.get_trials()}
     assert len(pids) == 2 and str(os.getpid()) not in pids                # two worker processes ran trials
     assert summary["finished"] == st.counted_trials(study.get_trials())["finished"]
@@ -342,10 +345,12 @@ def _pg_bin() -> Path | None:
     return Path(sorted(glob.glob("/usr/lib/postgresql/*/bin/pg_ctl"))[-1]).parent
 
 
-@pytest.mark.slow
-@pytest.mark.skipif(_pg_bin() is None, reason="PostgreSQL server binaries (initdb, pg_ctl) not found: install "
-                    "them to run this test (Debian: apt-get install postgresql; .ci/run does this in CI)")
-def test_two_workers_postgresql(tmp_path):
+@pytest.fixture(scope="module")
+def pg_url():
+    """A throwaway PostgreSQL cluster on a free port (trust authentication); its URL as a user types it."""
+    if _pg_bin() is None:
+        pytest.skip("PostgreSQL server binaries (initdb, pg_ctl) not found: install them to run this test "
+                    "(Debian: apt-get install postgresql; .ci/run does this in CI)")
     pytest.importorskip("psycopg2", reason="pip install psycopg2-binary (the test extra) to run this test")
     bin_dir = _pg_bin()
     tmp = Path(tempfile.mkdtemp(prefix="trainlib-pg-"))
@@ -363,19 +368,146 @@ def test_two_workers_postgresql(tmp_path):
         subprocess.run(run_as + [str(bin_dir / "pg_ctl"), "-D", str(data), "-o",
                                  f"-p {port} -k {tmp} -c listen_addresses=127.0.0.1", "-l", str(tmp / "pg.log"),
                                  "-w", "start"], check=True, capture_output=True)
-        url = f"postgresql://postgres@127.0.0.1:{port}/postgres"             # as a user types it
-        spec = st.load_study_file(write_study(tmp_path, "pg", trials=4))
-        summary = st.run_study(spec, workers=2, storage=url, root=tmp_path, progress=False)
-        study = optuna.load_study(study_name="pg", storage=st.make_storage(url, tmp_path / "pg"))
-        check_bookkeeping(study, 4, 1)
-        pids = {t.user_attrs["worker"].rsplit(":", 2)[1] for t in study.get_trials()}
-        assert len(pids) == 2
-        assert not (tmp_path / "pg" / "journal.log").exists()             # the database held the study
-        assert summary["finished"] >= 4
-        spec_back, _ = st.load_spec_from_study("pg", url, tmp_path)      # what study-report reads
-        assert spec_back.identity_sha() == spec.identity_sha()
-        assert len(st.trials_table(study)) == len(study.get_trials())
+        yield f"postgresql://postgres@127.0.0.1:{port}/postgres"
     finally:
         subprocess.run(run_as + [str(bin_dir / "pg_ctl"), "-D", str(data), "stop", "-m", "immediate"],
                        capture_output=True)
         shutil.rmtree(tmp, ignore_errors=True)
+
+
+@pytest.mark.slow
+def test_two_workers_postgresql(tmp_path, pg_url):
+    url = pg_url
+    spec = st.load_study_file(write_study(tmp_path, "pg", trials=4))
+    summary = st.run_study(spec, workers=2, storage=url, root=tmp_path, progress=False)
+    study = optuna.load_study(study_name="pg", storage=st.make_storage(url, tmp_path / "pg"))
+    check_bookkeeping(study, 4, 0)
+    pids = {t.user_attrs["worker"].rsplit(":", 2)[1] for t in study.get_trials()}
+    assert len(pids) == 2
+    assert not (tmp_path / "pg" / "journal.log").exists()             # the database held the study
+    assert summary["finished"] == 4
+    spec_back, _ = st.load_spec_from_study("pg", url, tmp_path)      # what study-report reads
+    assert spec_back.identity_sha() == spec.identity_sha()
+    assert len(st.trials_table(study)) == len(study.get_trials())
+
+
+# ---------------------------------------------------------------------------
+# the trial budget holds exactly under many workers (issue 29, fault 6)
+# ---------------------------------------------------------------------------
+
+def _draw_only(trial):
+    """A trivial objective: the trial draws a parameter and trains nothing (the bookkeeping is what is tested)."""
+    return trial.suggest_float("x", 0.0, 1.0)
+
+
+def _die_once(trial):
+    """Trial 0's first attempt kills its worker mid-trial (a dead worker); every other attempt is trivial."""
+    if trial.number == 0:
+        os._exit(3)
+    return _draw_only(trial)
+
+
+def _budget_worker(spec_dict, url, root, budget, objective, barrier=None):
+    spec = st.StudySpec.from_dict(spec_dict)
+    study, storage = st.connect(spec, url, root)
+    lock = st.budget_lock(url, st.study_dir(spec.name, root), spec.name)
+    if barrier is not None:
+        barrier.wait()                                # every worker claims its first trial at the same moment
+    st.claim_and_run(study, storage, spec, budget, lock, objective)
+
+
+def run_budget(spec, budget: int, workers: int, root, url=None, objective=_draw_only):
+    """``workers`` forked processes claim and run trivial trials of ``spec`` against one budget, then one more
+    run here continues the study (as ``study`` with the same name does); returns its trials."""
+    import multiprocessing as mp
+
+    st.open_study(spec, url, root)
+    ctx = mp.get_context("fork")                      # no torch in the children: a fork is safe and fast
+    barrier = ctx.Barrier(workers)
+    procs = [ctx.Process(target=_budget_worker, args=(spec.to_dict(), url, str(root), budget, objective, barrier))
+             for _ in range(workers)]
+    for p in procs:
+        p.start()
+    for p in procs:
+        p.join(timeout=120)
+    assert all(p.exitcode in (0, 3) for p in procs), [p.exitcode for p in procs]
+    _budget_worker(spec.to_dict(), url, str(root), budget, _draw_only)
+    return optuna.load_study(study_name=spec.name, storage=st.make_storage(url, st.study_dir(spec.name, root)))
+
+
+def check_budget(study, budget: int, died: bool) -> None:
+    trials = study.get_trials()
+    counts = st.counted_trials(trials)
+    assert [t.number for t in trials] == list(range(len(trials)))                     # none lost or duplicated
+    assert counts["finished"] == counts["complete"] == budget                          # exactly the budget
+    assert counts["running"] == counts["waiting"] == 0
+    assert counts["retried"] == int(died) and len(trials) == budget + int(died)
+    assert sum("failed_trial" not in t.system_attrs for t in trials) == budget         # one chain per unit
+
+
+@settings(max_examples=6, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(budget=hst.integers(1, 4), workers=hst.integers(1, 10), died=hst.booleans())
+def test_trial_budget_is_exact_for_any_number_of_workers_journal(tmp_path_factory, budget, workers, died):
+    root = tmp_path_factory.mktemp("budget")
+    spec = st.load_study_file(SMOKE)
+    study = run_budget(spec, budget, workers, root, objective=_die_once if died else _draw_only)
+    check_budget(study, budget, died)
+
+
+@pytest.mark.slow
+def test_trial_budget_is_exact_with_many_workers_postgresql(tmp_path, pg_url):
+    spec = dataclasses.replace(st.load_study_file(SMOKE), name="budget_pg")
+    study = run_budget(spec, 3, 12, tmp_path, url=pg_url, objective=_die_once)
+    check_budget(study, 3, True)
+
+
+@pytest.mark.slow
+def test_study_command_two_trials_many_workers(tmp_path, capsys):
+    """The reported case: `study --trials 2 --workers W` with W far above 2 ran 3 trials."""
+    workers = min(16, st.max_workers())
+    path = write_study(tmp_path, "many", trials=2, episodes=4, pruner={"kind": "none"})
+    assert cli_main(["study", str(path), "--workers", str(workers), "--dir", str(tmp_path / "s"), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["trials"] == 2
+    check_bookkeeping(journal_study(tmp_path / "s", "many"), 2, 0)
+    assert len(journal_study(tmp_path / "s", "many").get_trials()) == 2
+    too_many = str(st.max_workers() + 1)                                  # the documented bound, one line
+    assert cli_main(["study", str(path), "--workers", too_many, "--dir", str(tmp_path / "t")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and f"--workers {too_many}" in err and not (tmp_path / "t").exists()
+
+
+# ---------------------------------------------------------------------------
+# study names stay inside the study folder (issue 29, fault 5)
+# ---------------------------------------------------------------------------
+
+def tree(folder: Path) -> list:
+    return sorted(str(p.relative_to(folder)) for p in folder.rglob("*"))
+
+
+@pytest.mark.parametrize("name", ["..", ".", "/ABS", "a/b", "../x", "a\\b", ""])
+def test_study_names_cannot_leave_the_study_folder(tmp_path, capsys, name):
+    name = str(tmp_path / "abs") if name == "/ABS" else name
+    studies, figs = tmp_path / "out" / "studies", tmp_path / "out" / "figures"
+    studies.mkdir(parents=True)
+    before = tree(tmp_path)
+    for argv in (["study", str(SMOKE), "--name", name, "--dir", str(studies)],
+                 ["study", str(REPO / "configs" / "final_shielded.toml"), "--seeds", "0", "--name", name,
+                  "--dir", str(studies)],
+                 ["study-report", name, "--dir", str(studies), "--figures", str(figs)]):
+        assert cli_main(argv) == 2, argv
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and "study name" in err and "Traceback" not in err, err
+    assert tree(tmp_path) == before                                        # nothing written anywhere
+
+
+def test_study_folder_linked_outside_is_refused(tmp_path, capsys):
+    studies, outside = tmp_path / "studies", tmp_path / "outside"
+    studies.mkdir()
+    outside.mkdir()
+    (studies / "evil").symlink_to(outside)
+    for argv in (["study", str(SMOKE), "--name", "evil", "--dir", str(studies)],
+                 ["study-report", "evil", "--dir", str(studies), "--figures", str(tmp_path / "fig")]):
+        assert cli_main(argv) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and "outside" in err
+    assert list(outside.iterdir()) == [] and not (tmp_path / "fig").exists()
