@@ -757,10 +757,12 @@ def _add_study_commands(subparsers) -> None:
                                           "study trains it once per seed.")
     p.add_argument("config", help="study file (configs/studies/*.toml), or a training config with --seeds")
     p.add_argument("--trials", type=int, default=None, help="finished trials the study should hold (default: the file's)")
-    p.add_argument("--workers", type=int, default=1, help="worker processes on this machine")
+    p.add_argument("--workers", type=int, default=1, help="worker processes on this machine (at most 4 per CPU; the "
+                                                           "trial budget holds exactly with any number)")
     p.add_argument("--storage", default=None, help="database URL (postgresql://USER@HOST:PORT/DB); "
                                                   "default: journal file runs/studies/NAME/journal.log")
-    p.add_argument("--name", default=None, help="study name (default: the file's name key or stem)")
+    p.add_argument("--name", default=None, help="study name, a folder name: letters, digits, '_', '-', '.' (default: "
+                                                "the file's name key or stem)")
     p.add_argument("--seeds", type=int, nargs="+", default=None, help="seed study of a training config")
     p.add_argument("--episodes", type=int, default=None, help="with --seeds: override the config's episodes")
     p.add_argument("--dir", default=None, help="root of the study folders (default runs/studies)")
