@@ -1,7 +1,6 @@
 """Route-general policies side by side on the *validation* instances of a training config (issue 12).
 
-    python bench/validation.py POLICY_DIR [POLICY_DIR ...] [--config configs/general.toml] [--workers 2] [--ensemble]
-                               [--search]
+    python bench/validation.py POLICY_DIR [POLICY_DIR ...] [--config configs/general.toml] [--workers 2] [--search]
 
 How a policy is chosen without looking at the test suite: every candidate drives the same
 validation instances (route seeds from :data:`trainlib.generator.VALIDATION_SEEDS`, drawn from the
@@ -9,8 +8,7 @@ config's training distribution by :func:`trainlib.general_training.validation_in
 trained on and never part of ``bench/generalisation.py``'s suite), each against its exact optimum
 (``trainlib.optimal``, default settings, as in the suite).  Prints a table per policy; the last line
 is JSON: {policy: {"mean_gap_pct", "median_gap_pct", "p95_gap_pct", "max_gap_pct", "on_time_share"}}.
-``--ensemble`` adds one more row, ``ensemble(A+B+...)``: the given policies driving together, each
-decision the level of highest mean softmax of their networks (:class:`Ensemble`).  ``--search``
+``--search``
 adds, per policy, ``NAME +search``: the policy driven as ``python -m trainlib drive`` drives it, with
 what it is told of slack, mass and grades searched before departure, the trip improved by rollout and polished
 (:func:`trainlib.general.drive_searched`).
@@ -29,22 +27,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from trainlib import general_training as gt  # noqa: E402
-from trainlib.general import Course, drive, drive_searched, log_mean_softmax  # noqa: E402
-
-
-class Ensemble:
-    """Policies that see the same observation, voting by the mean of their softmax over the levels;
-    drives like a :class:`trainlib.general.Policy` (``act`` and ``config``)."""
-
-    def __init__(self, policies):
-        seen = {json.dumps(p.config.obs.to_dict(), sort_keys=True) for p in policies}
-        if len(seen) != 1:
-            raise ValueError("--ensemble: the policies see different observations")
-        self.members = [p.frozen() if hasattr(p, "frozen") else p for p in policies]
-        self.config = policies[0].config
-
-    def act(self, obs) -> int:
-        return int(np.argmax(log_mean_softmax(np.stack([member.scores(obs) for member in self.members]))))
+from trainlib.general import Course, drive, drive_searched  # noqa: E402
 
 
 def main(argv=None) -> int:
@@ -53,15 +36,12 @@ def main(argv=None) -> int:
     ap.add_argument("--config", default=str(REPO / "configs" / "general.toml"))
     ap.add_argument("--instances", type=int, default=None, help="validation instances (default: the config's)")
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--ensemble", action="store_true", help="also the policies driving together (mean softmax)")
     ap.add_argument("--search", action="store_true",
                     help="also each policy with what it is told searched before departure (as drive does)")
     args = ap.parse_args(argv)
     cfg = gt.load_config(args.config)
     n = args.instances or cfg.validation_instances
     policies = {p: gt.load_policy(p) for p in args.policies}
-    if args.ensemble:
-        policies["ensemble(" + "+".join(args.policies) + ")"] = Ensemble(list(policies.values()))
     if args.workers > 1:
         import multiprocessing as mp
 

@@ -212,31 +212,6 @@ def test_learn_step_double_uses_the_double_target():
     assert loss_v == pytest.approx(abs(want_vanilla) - 0.5)           # |delta| = 3 > 1: linear
 
 
-def test_grad_clip_limits_the_sgd_step_to_the_clip_norm():
-    torch.manual_seed(2)
-    obs = torch.randn(8, 3)
-    batch = (obs, torch.randint(0, 9, (8,)), 50.0 * torch.ones(8), obs, torch.ones(8))   # big TD errors
-    grads, steps = {}, {}
-    for clip in (None, 0.01):
-        torch.manual_seed(5)
-        pol, tgt = QNetwork(3), QNetwork(3)
-        p0 = [p.detach().clone() for p in pol.parameters()]
-        # the unclipped gradient, computed independently with autograd
-        q = pol(obs).gather(1, batch[1][:, None]).squeeze(1)
-        loss = torch.nn.functional.huber_loss(q, batch[2], delta=1.0)
-        g = torch.autograd.grad(loss, list(pol.parameters()))
-        grads[clip] = torch.sqrt(sum((gi ** 2).sum() for gi in g)).item()
-        learn_step(pol, tgt, torch.optim.SGD(pol.parameters(), lr=1.0), batch, 0.99, grad_clip=clip)
-        d = [p.detach() - q0 for p, q0 in zip(pol.parameters(), p0)]
-        steps[clip] = torch.sqrt(sum((di ** 2).sum() for di in d)).item()
-        if clip is not None:
-            for di, gi in zip(d, g):                          # the step is the rescaled gradient
-                assert torch.allclose(di, -gi * (clip / grads[clip]), atol=1e-6)
-    assert grads[None] > 0.01
-    assert steps[None] == pytest.approx(grads[None], rel=1e-5)        # SGD lr 1: step = gradient
-    assert steps[0.01] == pytest.approx(0.01, rel=1e-4)
-
-
 def test_replay_buffer_with_discounts_samples_and_round_trips():
     buf = ReplayBuffer(4, 1, discounts=True)
     for i in range(6):
@@ -252,18 +227,3 @@ def test_replay_buffer_with_discounts_samples_and_round_trips():
     assert len(ReplayBuffer(4, 1).sample(np.random.default_rng(0), 0)) == 5     # thesis buffer: 5 tensors
 
 
-def test_dueling_head_is_value_plus_centred_advantage():
-    torch.manual_seed(3)
-    net = QNetwork(5, 9, 16, dueling=True)
-    x = torch.randn(7, 5)
-    q = net(x)
-    # independent forward pass through the layers with numpy
-    w = {k: v.detach().numpy().astype(float) for k, v in net.state_dict().items()}
-    h = np.maximum(0.0, x.numpy() @ w["net.0.weight"].T + w["net.0.bias"])
-    h = np.maximum(0.0, h @ w["net.3.weight"].T + w["net.3.bias"])
-    v = h @ w["value.weight"].T + w["value.bias"]
-    a = h @ w["advantage.weight"].T + w["advantage.bias"]
-    assert q.shape == (7, 9)
-    assert np.allclose(q.detach().numpy(), v + a - a.mean(axis=1, keepdims=True), atol=1e-5)
-    assert np.allclose(q.detach().numpy().mean(axis=1), v[:, 0], atol=1e-5)     # mean_a Q = V
-    assert not hasattr(QNetwork(5), "value")                                        # thesis network unchanged

@@ -97,8 +97,7 @@ def test_observation_never_reveals_the_route():
     b = np.array([0, 4000, 12_000, 20_000, 26_000, 30_000, 34_000, 40_000, 46_000, 52_000, 60_000.0])
     ca = general.Course(ra, 5000.0, P.mass_kg, P, boundaries_m=b)
     cb = general.Course(rb, 5000.0, P.mass_kg, P, boundaries_m=b)
-    for cfg in (general.ObsConfig(), general.ObsConfig(windows_km=WINDOWS_KM),
-                general.ObsConfig(windows_km=WINDOWS_KM, constant_levels=True)):
+    for cfg in (general.ObsConfig(), general.ObsConfig(windows_km=WINDOWS_KM)):
         oa, _ = general.observe(ca, 3, 15.0, 1200.0, cfg)
         ob, _ = general.observe(cb, 3, 15.0, 1200.0, cfg)
         assert oa.shape == (general.obs_dim(9, cfg),)
@@ -136,45 +135,6 @@ def test_distance_windows_hold_share_mean_slope_and_lowest_limit_of_the_route_ah
     cfg = general.PolicyConfig(obs=general.ObsConfig(windows_km=WINDOWS_KM))
     assert general.PolicyConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
     assert "windows_km" not in general.PolicyConfig().to_dict()["obs"]  # older policy configs are unchanged
-
-
-def test_constant_level_tables_hold_each_level_to_the_end(course):
-    """Against exact simulation of every level held from a boundary to the end of the route: equal on
-    the last segment at a grid speed (no interpolation there), within the table's interpolation error elsewhere; full
-    power is the shield's own table, bit for bit."""
-    grid, T, E = course.constant_level_tables
-    assert T.shape == E.shape == (9, course.n + 1, general.FULL_POWER_GRID)
-    np.testing.assert_array_equal(T[-1], course.full_power_table[1])
-    assert np.all(T[:, -1] == 0.0) and np.all(E[:, -1] == 0.0)
-    st = course.steps
-    for j in (0, course.n // 2, course.n - 1):
-        start = int(course.edges[j])
-        for v in (grid[5], 13.3, 21.0):
-            t_k, e_k = course.constant_level_after(j, v)
-            for k in range(9):
-                w = course.levels_w[k]
-                f = simulate_steps_final(np.array([v]), np.full((1, st.n_steps - start), w), st.ds_m[start:], st.dh_m[start:],
-                                         course.vmax[start:], course.mass_kg, P.mu, P.cd, P.area_m2, P.v_floor_mps,
-                                         P.g_mps2, P.rho_kgm3)
-                if j == course.n - 1 and v == grid[5]:                  # (the one-lane kernel rounds apart by an ulp)
-                    assert t_k[k] == pytest.approx(f.t_s[0], rel=1e-12) and e_k[k] == pytest.approx(f.energy_j[0], rel=1e-12)
-                elif f.v_min_mps[0] > 5.0:                              # a level that keeps the train moving
-                    assert t_k[k] == pytest.approx(f.t_s[0], rel=2e-3)
-                    assert e_k[k] == pytest.approx(f.energy_j[0], rel=2e-3, abs=1e3)
-    # the observation block: per level the slack of the remaining time over that level's trip, and its energy
-    cfg = general.ObsConfig(constant_levels=True)
-    i, v, t = 2, 15.0, 900.0
-    obs, pv = general.observe(course, i, v, t, cfg)
-    assert obs.shape == (general.obs_dim(9, cfg),) == (general.obs_dim(9, general.ObsConfig()) + 18,)
-    np.testing.assert_array_equal(obs[:-18], general.observe(course, i, v, t, general.ObsConfig())[0])
-    t_k, e_k = course.constant_level_after(i, v)
-    t_full = pv["t_s"][-1] + pv["t_full_after_s"][-1]
-    np.testing.assert_allclose(obs[-18:-9], np.clip((course.t_max_s - t) / t_k - 1.0, -1.0, cfg.slack_clip), rtol=1e-6)
-    np.testing.assert_allclose(obs[-9:], np.minimum(e_k / (course.p_max_w * t_full), general.CONSTANT_ENERGY_CLIP),
-                               rtol=1e-6)
-    assert "constant_levels" not in general.ObsConfig().to_dict()     # older policy configs are unchanged
-    pc = general.PolicyConfig(obs=cfg)
-    assert general.PolicyConfig.from_dict(json.loads(json.dumps(pc.to_dict()))) == pc
 
 
 def test_preview_fast_path_matches_the_plain_kernel_call(course):
@@ -232,53 +192,6 @@ def test_expert_plan_from_a_mid_route_state_equals_solving_that_rest_alone(cours
     assert res["arrival_s"] - st.t_s == pytest.approx(ref.arrival_s, abs=1e-6)
     assert res["energy_kwh"] == pytest.approx(ref.energy_kwh, rel=1e-9)
     assert ex.plan(general.DriveState(c.n - 1, 0.1, c.t_max_s, 0.0)) is None   # no time left: infeasible
-
-
-def test_expert_regrets_are_the_brute_force_lagrangian_cost_of_each_level():
-    """AggreVaTe labels: a level's regret is min over all completions of E + lambda T with that level
-    first, less the same with the expert's level (every 9^4 schedule enumerated), in % of the trip."""
-    r = generator.generate_route(7, generator.GeneratorConfig(length_km=(20.0, 20.0)))
-    b = np.linspace(0.0, r.length_m, 5)
-    c = general.Course(r, generator.full_power_time_s(r, P) * 1.3, P.mass_kg, P, boundaries_m=b)
-    ex = gt.Expert(c)
-    start = general.DriveState(0, P.v_floor_mps, 0.0, 0.0)
-    for st in (start, general.DriveState(1, 15.0, 0.3 * c.t_max_s, 2.0e8)):
-        plan = ex.solve(st)
-        route, bb = c.rest(st.i)
-        e_j, t_s = optimal.schedule_outcomes(route, bb, P, st.v_mps, c.mass_kg)
-        first = optimal._schedule_levels(np.arange(e_j.size), bb.size - 1, P.n_levels)[:, 0]
-        cost = e_j + plan.lambda_w * t_s
-        q = np.array([cost[first == a].min() for a in range(P.n_levels)])
-        label = int(plan.levels[0])
-        exact = 100.0 * (q - q[label]) / plan.trip_energy_j
-        _, pv = general.observe(c, st.i, st.v_mps, st.t_s, general.ObsConfig())
-        got = plan.regret_pct(0, pv, label)
-        assert plan.lambda_w > 0 and got[label] == 0.0
-        assert np.ptp(exact) > 5.0                                      # the levels differ by several %
-        np.testing.assert_allclose(got, np.maximum(exact, 0.0), atol=0.05)  # speed-grid interpolation of V
-    _, _, R = gt._label_continuation(c, start, plan := ex.solve(start), general.ObsConfig())
-    assert len(R) == c.n and all(row[a] == 0.0 and (row >= 0).all() for row, a in zip(R, plan.levels))
-
-
-def test_regret_term_moves_probability_away_from_the_costly_level():
-    """Two identical states labelled 0 and 8: cross-entropy alone splits the probability; with the
-    regret term (level 8 costs 10 %, level 0 costs 0.1 %) the fit prefers level 0."""
-    import torch
-
-    X = np.zeros((64, 4), np.float32)
-    y = np.array([0, 8] * 32)
-    R = np.zeros((64, 9), np.float32)
-    R[y == 0, 8] = 10.0
-    R[y == 8, 0] = 0.1
-    probs = {}
-    for w in (0.0, 0.5):
-        torch.manual_seed(0)
-        net = torch.nn.Linear(4, 9)
-        gt.fit(net, X, y, 200, 64, 0.05, torch.Generator().manual_seed(0), R, w)
-        with torch.no_grad():
-            probs[w] = torch.softmax(net(torch.as_tensor(X[:1])), 1)[0].numpy()
-    assert abs(probs[0.0][0] - probs[0.0][8]) < 0.05
-    assert probs[0.5][0] > probs[0.5][8] + 0.3
 
 
 def _policy_dir(tmp_path_factory):
@@ -458,26 +371,6 @@ def test_vector_env_steps_like_the_single_envs():
     assert ends > 0                                           # the same-step autoreset was exercised
 
 
-def test_weight_averaging_is_one_more_candidate_beside_unchanged_rounds(tmp_path):
-    """average_rounds: the rounds are the same as without it (same seed), the mean of the last rounds'
-    weights is scored on the validation instances, and the policy kept is the best of all candidates."""
-    kw = dict(name="tiny", rounds=2, first_instances=3, instances_per_round=2, validation_instances=2, epochs=3,
-              workers=1, policy=general.PolicyConfig(hidden=32),
-              distribution=generator.InstanceDistribution(generator=generator.GeneratorConfig(length_km=(20.0, 40.0))))
-    plain = gt.train_general(gt.GeneralTrainConfig(**kw), progress=False)
-    cfg = gt.GeneralTrainConfig(**kw, average_rounds=2)
-    avg = gt.train_general(cfg, progress=False)
-    assert avg["history"][:-1] == [{**h, "wall_s": a["wall_s"]} for h, a in zip(plain["history"], avg["history"])]
-    last = avg["history"][-1]
-    assert last["round"] == "average 1-2"
-    scores = [h["val_mean_gap_pct"] for h in avg["history"]]
-    assert avg["selected_val_mean_gap_pct"] == min(scores)
-    courses = [general.Course.from_instance(gt.validation_instance(cfg, k), P) for k in range(2)]
-    optima = gt.validation_optima(cfg, 2, progress=False)
-    kept = gt.gap_summary(gt.gaps_pct(avg["policy"], courses, optima))["mean_gap_pct"]
-    assert kept == pytest.approx(min(scores), rel=1e-12)
-
-
 @pytest.mark.parametrize("schedule", ["constant", "cosine"])
 def test_fit_steps_at_the_scheduled_learning_rates(monkeypatch, schedule):
     """lr_schedule: every Adam step of a fit runs at lr (constant) or on SGDR's half cosine
@@ -526,37 +419,23 @@ def test_the_shipped_training_config_loads_and_bad_distribution_keys_name_file_a
     assert cfg.distribution.p_wide == 0.5 and cfg.distribution.wide.line_limits_kmh == (90.0, 100.0, 120.0, 140.0)
     assert cfg.distribution.generator == generator.GeneratorConfig()       # the other half: the defaults
     assert gt.GeneralTrainConfig.from_dict(cfg.to_dict()) == cfg            # training.json round-trips
-    variant = gt.load_config(gt.REPO_DIR / "configs" / "general_regret.toml")   # the README's cost-aware variant
-    assert variant.regret_weight > 0 and variant.distribution == cfg.distribution and variant.seed == cfg.seed
-    constant = gt.load_config(gt.REPO_DIR / "configs" / "general_constant.toml")   # the look-to-the-end variant
-    assert constant.policy.obs.constant_levels                                        # differs in that block only
-    assert dataclasses.replace(constant.policy.obs, constant_levels=False) == cfg.policy.obs
-    assert dataclasses.replace(constant, name=cfg.name, policy=cfg.policy) == cfg
-    cosine = gt.load_config(gt.REPO_DIR / "configs" / "general_cosine.toml")      # the warm-restart variant
-    assert cosine.lr_schedule == "cosine" and cfg.lr_schedule == "constant"
-    assert dataclasses.replace(cosine, name=cfg.name, lr_schedule=cfg.lr_schedule) == cfg
-    ensemble = gt.load_config(gt.REPO_DIR / "configs" / "general_ensemble.toml")  # 4 networks, cosine rate
-    assert ensemble.policy.members == 4 and ensemble.policy.hidden == 160
-    assert dataclasses.replace(ensemble, name=cosine.name, policy=cfg.policy) == cosine
-    hilly = gt.load_config(gt.REPO_DIR / "configs" / "general_hilly.toml")        # + short hilly lines
+    hilly = gt.load_config(gt.REPO_DIR / "configs" / "general_hilly.toml")        # + short hilly lines, 4 networks
     assert hilly.distribution.p_hilly == 0.3 and hilly.distribution.hilly.max_slope == 0.04
     assert hilly.distribution.wide == cfg.distribution.wide and hilly.distribution.generator == cfg.distribution.generator
-    assert dataclasses.replace(hilly, name=ensemble.name, distribution=ensemble.distribution) == ensemble
+    assert hilly.policy.members == 4 and hilly.policy.hidden == 160 and hilly.policy.obs == cfg.policy.obs
+    assert dataclasses.replace(hilly, name=cfg.name, lr_schedule="constant", policy=cfg.policy,
+                               distribution=cfg.distribution) == cfg       # what it states, nothing else
     assert gt.GeneralTrainConfig.from_dict(hilly.to_dict()) == hilly
     lines = gt.load_config(gt.REPO_DIR / "configs" / "general_hilly_lines.toml")  # the hilly family alone
     assert dataclasses.replace(lines, name=hilly.name, validation_instances=60, distribution=dataclasses
                                .replace(lines.distribution, p_wide=0.35, p_hilly=0.3)) == hilly
     assert {gt.validation_instance(lines, k).route.raw.meta["generator"]["max_slope"] for k in range(10)} == {0.04}
-    more = gt.load_config(gt.REPO_DIR / "configs" / "general_hilly_more.toml")    # hilly lines on top
+    more = gt.load_config(gt.REPO_DIR / "configs" / "general_hilly_more.toml")    # hilly lines on top (shipped)
     assert (more.first_instances, more.instances_per_round) == (600, 300)
     assert (1 - more.distribution.p_hilly) * (more.first_instances + more.rounds * more.instances_per_round) == \
-        ensemble.first_instances + ensemble.rounds * ensemble.instances_per_round    # as many default + wide
+        hilly.first_instances + hilly.rounds * hilly.instances_per_round        # as many default + wide
     assert dataclasses.replace(more, name=hilly.name, first_instances=480, instances_per_round=240, distribution=dataclasses
                                .replace(more.distribution, p_wide=0.35, p_hilly=0.3)) == hilly
-    trend = gt.load_config(gt.REPO_DIR / "configs" / "general_hilly_trend.toml")  # + a grade trend on the wide family
-    assert trend.distribution.wide.trend_slope == 0.01
-    assert dataclasses.replace(trend, name=more.name, distribution=dataclasses.replace(
-        trend.distribution, wide=dataclasses.replace(trend.distribution.wide, trend_slope=0.0))) == more
     descents = gt.load_config(gt.REPO_DIR / "configs" / "general_descent_lines.toml")  # a measuring set
     assert descents.validation_instances == 40 and descents.seed == cfg.seed
     drawn = [gt.validation_instance(descents, k).route for k in range(6)]
@@ -569,13 +448,26 @@ def test_the_shipped_training_config_loads_and_bad_distribution_keys_name_file_a
              "[distribution.wide]\nzone_gap_km = -1.0\n": "zone_gap_km",
              "[distribution.wide]\ntrend_slope = 0.5\n": "trend_slope",
              "regret_weight = -0.1\n": "regret_weight", "average_rounds = 1.5\n": "average_rounds",
-             "lr_schedule = \"step\"\n": "lr_schedule", "[policy]\nmembers = 0\n": "members"}
+             "lr_schedule = \"step\"\n": "lr_schedule", "[policy]\nmembers = 0\n": "members",
+             "base = \"bad.toml\"\n": "cycle", "base = \"base.toml\"\n": "base.toml"}
+    (tmp_path / "base.toml").write_text("[policy.obs]\nhorizons = 3\n")        # a bad key in the base
     for text, message in cases.items():
         path = tmp_path / "bad.toml"
         path.write_text(text)
         assert cli.main(["train-general", str(path), "--out", str(tmp_path / "out")]) == 2
         err = capsys.readouterr().err.strip()
         assert err.startswith("error: ") and str(path) in err and message in err and "\n" not in err, err
+    # a file states what it changes: tables merge key by key over its base's; retired options load at their no-op value
+    (tmp_path / "base.toml").write_text("name = \"b\"\nepochs = 7\n[policy.obs]\nhorizon = 3\n[distribution.wide]\n"
+                                        "max_slope = 0.02\nzones = [0, 4]\n")
+    (tmp_path / "child.toml").write_text("base = \"base.toml\"\nregret_weight = 0.0\naverage_rounds = 0\n[policy.obs]\n"
+                                         "slack_clip = 2.0\n[distribution.wide]\nzones = [1, 2]\n")
+    base, child = gt.load_config(tmp_path / "base.toml"), gt.load_config(tmp_path / "child.toml")
+    assert (base.name, child.name, child.epochs, child.policy.obs.horizon) == ("b", "general", 7, 3)
+    assert child == dataclasses.replace(base, name="general", policy=dataclasses.replace(
+        base.policy, obs=dataclasses.replace(base.policy.obs, slack_clip=2.0)), distribution=dataclasses.replace(
+        base.distribution, wide=dataclasses.replace(base.distribution.wide, zones=(1, 2))))
+    assert base.distribution.wide.max_slope == child.distribution.wide.max_slope == 0.02
 
 
 def test_validation_bench_scores_policies_on_the_configs_validation_instances(good_policy, tmp_path, capsys):
@@ -586,10 +478,8 @@ def test_validation_bench_scores_policies_on_the_configs_validation_instances(go
 
     cfg_path = tmp_path / "val.toml"
     cfg_path.write_text("validation_instances = 2\n[distribution.generator]\nlength_km = [20.0, 25.0]\n")
-    assert validation.main([str(good_policy), "--config", str(cfg_path), "--workers", "1", "--ensemble"]) == 0
-    rows = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    out = rows[str(good_policy)]
-    assert rows[f"ensemble({good_policy})"] == out                  # an ensemble of one drives as its member
+    assert validation.main([str(good_policy), "--config", str(cfg_path), "--workers", "1"]) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])[str(good_policy)]
     cfg = gt.load_config(cfg_path)
     pol = gt.load_policy(good_policy)
     gaps = []
@@ -601,32 +491,6 @@ def test_validation_bench_scores_policies_on_the_configs_validation_instances(go
         gaps.append(100.0 * (trip["energy_kwh"] - opt.energy_kwh) / max(opt.energy_kwh, 1.0))
     assert out["median_gap_pct"] == pytest.approx(float(np.median(gaps)), rel=1e-9)
     assert out["max_gap_pct"] == pytest.approx(max(gaps), rel=1e-9) and out["on_time_share"] == 1.0
-
-
-def test_ensemble_votes_by_mean_softmax_not_by_summed_scores():
-    """bench/validation.py's Ensemble: member A gives probabilities (0.5, 0.5, ~0), B (~0, 0.2, 0.8).
-    Their mean (0.25, 0.35, 0.4) picks level 2; summed log-scores would pick level 1, each member
-    alone 0 (or 1) and 2."""
-    sys.path.insert(0, str(gt.REPO_DIR / "bench"))
-    import validation
-
-    class Member:
-        config = general.PolicyConfig()
-
-        def __init__(self, probs):
-            self.log_p = np.log(np.asarray(probs) + 1e-12)
-
-        def scores(self, obs):
-            return self.log_p + obs[0]                                   # a shift changes no softmax
-
-    ens = validation.Ensemble([Member([0.5, 0.5, 0.0]), Member([0.0, 0.2, 0.8])])
-    assert ens.act(np.array([3.0])) == 2
-    assert int(np.argmax(ens.members[0].scores(np.zeros(1)) + ens.members[1].scores(np.zeros(1)))) == 1
-    other = general.PolicyConfig(obs=general.ObsConfig(horizon=2))
-    odd = Member([1.0, 0.0, 0.0])
-    odd.config = other
-    with pytest.raises(ValueError, match="different observations"):
-        validation.Ensemble([Member([0.5, 0.5, 0.0]), odd])
 
 
 def test_ensemble_net_decides_by_the_mean_of_its_members_softmax():

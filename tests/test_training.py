@@ -123,6 +123,10 @@ def test_every_config_resolves_to_its_frozen_copy():
     frozen = json.loads((REPO / "tests/data/resolved_configs.json").read_text())
     files = sorted(p.name for p in (REPO / "configs").glob("*.toml") if not p.name.startswith("general"))
     assert files == sorted(k for k in frozen if not k.startswith("studies/"))
+    from trainlib.training import RETIRED_KEYS
+
+    for k, d in frozen.items():                   # options of that time at their thesis value, since retired
+        assert all(d.pop(key) == off for key, off in RETIRED_KEYS.items()), k
     for name in files:
         got = json.loads(json.dumps(load_config(REPO / "configs" / name).to_dict(), default=float))
         assert got == frozen[name], name
@@ -151,7 +155,7 @@ def test_each_experiment_states_its_changes_against_its_base():
     chain = {}
     for p in sorted((REPO / "configs").glob("*.toml")):
         raw = tomllib.loads(p.read_text())
-        if p.name == "general.toml" or "base" not in raw:
+        if p.name.startswith("general") or "base" not in raw:      # the route-general family: test_general
             continue
         chain[p.stem] = raw["base"]
         stated = {k for k in raw if k not in ("base", "env", "params", "description")}
@@ -237,32 +241,35 @@ reward = "energy"
     assert "missing config.json" in capsys.readouterr().err
 
 
-BEYOND = dict(double_dqn=True, dueling=True, n_step=3, grad_clip=5.0, reward_scale=2.0, eps_min=0.05, lr_min=5e-5)
+BEYOND = dict(double_dqn=True, n_step=3)
 
 
 def test_thesis_defaults_keep_every_beyond_thesis_option_off():
     cfg = TrainConfig()
-    assert (cfg.double_dqn, cfg.dueling, cfg.n_step, cfg.grad_clip, cfg.reward_scale, cfg.eps_min, cfg.lr_min) == \
-        (False, False, 1, None, 1.0, 0.0, 0.0)
-    assert cfg.env.time_slack is False
+    assert (cfg.double_dqn, cfg.n_step, cfg.env.time_slack) == (False, 1, False)
     for name in ("final.toml", "baseline.toml"):
         c = load_config(REPO / "configs" / name)
-        assert (c.double_dqn, c.n_step, c.grad_clip, c.reward_scale, c.eps_min, c.lr_min, c.env.time_slack) == \
-            (False, 1, None, 1.0, 0.0, 0.0, False)
-    for bad in (dict(n_step=0), dict(grad_clip=0.0), dict(reward_scale=-1.0), dict(eps_min=2.0),
-                dict(lr_min=1.0), dict(double_dqn=1), dict(dueling="yes")):
+        assert (c.double_dqn, c.n_step, c.env.time_slack) == (False, 1, False)
+    for bad in (dict(n_step=0), dict(double_dqn=1)):
         with pytest.raises(ValueError, match=list(bad)[0]):
             tiny_config(**bad)
+    # options of earlier runs: their config.json still loads at the thesis value, any other value is refused
+    from trainlib.training import RETIRED_KEYS
+
+    assert TrainConfig.from_dict(dict(RETIRED_KEYS), "old.json") == TrainConfig()
+    for key, value in (("dueling", True), ("grad_clip", 5.0), ("reward_scale", 2.0), ("eps_min", 0.05), ("lr_min", 1e-5)):
+        with pytest.raises(ValueError, match=f"old.json: {key} is no longer an option"):
+            TrainConfig.from_dict({key: value}, "old.json")
 
 
-def test_beyond_thesis_options_floors_and_resume(tmp_path):
+def test_beyond_thesis_options_schedules_and_resume(tmp_path):
     cfg = tiny_config(episodes=20, eps_halflives=4.0, lr_halflives=2.0, dropout=0.0,
                       env=tiny_config().env.replace(time_slack=True), **BEYOND)
     full = train(cfg, tmp_path / "full", route=ROUTE, boundaries_m=B, progress=False, figures=False)
     h = read_history(tmp_path / "full/history.csv")
     k = h["episode"]
-    assert np.allclose(h["eps"], np.maximum(0.05, 2.0 ** (-k / 5.0)))          # Eq. (24) floored at eps_min
-    assert np.allclose(h["alpha"], np.maximum(5e-5, 1e-4 * 2.0 ** (-k / 10.0)))  # Eq. (30) floored at lr_min
+    assert np.allclose(h["eps"], 2.0 ** (-k / 5.0))                             # Eq. (24)
+    assert np.allclose(h["alpha"], 1e-4 * 2.0 ** (-k / 10.0))                   # Eq. (30)
     assert np.isfinite(h["loss"][3:]).all()
     assert full["obs_dim"] == 11
     train(cfg, tmp_path / "part", route=ROUTE, boundaries_m=B, progress=False, figures=False, stop_after=7)
@@ -273,12 +280,11 @@ def test_beyond_thesis_options_floors_and_resume(tmp_path):
 
 
 @pytest.mark.parametrize("n_step", [1, 3])
-def test_replay_buffer_holds_scaled_n_step_returns_of_the_episodes(tmp_path, n_step):
+def test_replay_buffer_holds_n_step_returns_of_the_episodes(tmp_path, n_step):
     """The buffer's rewards, re-derived from the logged episode rewards: with n-step returns each
-    reward r_t enters the transitions t-n+1..t with weights gamma^(t - t0); the scale multiplies all."""
-    gamma, scale, eps = 0.9, 3.0, 6
-    cfg = tiny_config(episodes=eps, buffer_size=64, gamma=gamma, n_step=n_step, reward_scale=scale,
-                      checkpoint_every=eps, dropout=0.0)
+    reward r_t enters the transitions t-n+1..t with weights gamma^(t - t0)."""
+    gamma, eps = 0.9, 6
+    cfg = tiny_config(episodes=eps, buffer_size=64, gamma=gamma, n_step=n_step, checkpoint_every=eps, dropout=0.0)
     train(cfg, tmp_path / "r", route=ROUTE, boundaries_m=B, progress=False, figures=False)
     ck = torch.load(tmp_path / "r/checkpoint.pt", weights_only=True)
     buf = ck["buffer"]
@@ -288,7 +294,7 @@ def test_replay_buffer_holds_scaled_n_step_returns_of_the_episodes(tmp_path, n_s
     rew = buf["rewards"].numpy()[: eps * n_seg].reshape(eps, n_seg).astype(float)
     # recover the per-segment rewards r_t of each episode from the n-step sums (back-substitution)
     w = np.array([[gamma ** (j - i) if 0 <= j - i < n_step else 0.0 for j in range(n_seg)] for i in range(n_seg)])
-    per_step = np.linalg.solve(w, rew.T).T / scale
+    per_step = np.linalg.solve(w, rew.T).T
     assert per_step.sum(axis=1) == pytest.approx(h["reward"], rel=1e-5, abs=1e-6)
     if n_step > 1:
         disc = buf["discounts"].numpy()[: eps * n_seg].reshape(eps, n_seg)

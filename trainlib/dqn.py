@@ -14,31 +14,18 @@ class QNetwork(nn.Module):
     """Fully connected Q-network: in -> 128 -> 128 -> 9 with ReLU (thesis 2.4, Fig. 6).
 
     ``dropout > 0`` puts a dropout layer between the two hidden layers (thesis 3.9;
-    used on the policy network only).  ``dueling=True`` (beyond the thesis; Wang et al. 2016)
-    replaces the output layer by a value head V(s) and an advantage head A(s, a):
-    ``Q = V + A - mean_a A``.
+    used on the policy network only).
     """
 
-    def __init__(self, n_obs: int, n_actions: int = 9, hidden: int = 128, dropout: float = 0.0,
-                 dueling: bool = False):
+    def __init__(self, n_obs: int, n_actions: int = 9, hidden: int = 128, dropout: float = 0.0):
         super().__init__()
-        self.dueling = bool(dueling)
         # the dropout layer is always present (identity at p = 0) so that policy and
         # target networks share parameter names and the target can be a plain copy
-        layers = [nn.Linear(n_obs, hidden), nn.ReLU(), nn.Dropout(dropout), nn.Linear(hidden, hidden), nn.ReLU()]
-        if self.dueling:
-            self.net = nn.Sequential(*layers)
-            self.value = nn.Linear(hidden, 1)
-            self.advantage = nn.Linear(hidden, n_actions)
-        else:
-            self.net = nn.Sequential(*layers, nn.Linear(hidden, n_actions))
+        self.net = nn.Sequential(nn.Linear(n_obs, hidden), nn.ReLU(), nn.Dropout(dropout), nn.Linear(hidden, hidden),
+                                 nn.ReLU(), nn.Linear(hidden, n_actions))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if not self.dueling:
-            return self.net(x)
-        h = self.net(x)
-        a = self.advantage(h)
-        return self.value(h) + a - a.mean(dim=1, keepdim=True)
+        return self.net(x)
 
 
 def halflife_decay(k, max_value: float, n_episodes: int, halflives: float):
@@ -171,12 +158,11 @@ def td_targets(target: QNetwork, batch, gamma: float, policy: QNetwork | None = 
 
 
 def learn_step(policy: QNetwork, target: QNetwork, optimizer: torch.optim.Optimizer, batch, gamma: float,
-               double: bool = False, grad_clip: float | None = None) -> float:
+               double: bool = False) -> float:
     """One gradient step on a replay batch; returns the loss (thesis Eqs. 26-29).
 
     ``delta = Q(s, a) - (r + gamma (1 - done) max_a' Q_target(s', a'))``; ``double=True`` uses the
-    Double-DQN target, a 6-tensor batch its n-step discounts (:func:`td_targets`);
-    ``grad_clip`` clips the global gradient L2 norm (``torch.nn.utils.clip_grad_norm_``).
+    Double-DQN target, a 6-tensor batch its n-step discounts (:func:`td_targets`).
     """
     obs, actions = batch[0], batch[1]
     td_target = td_targets(target, batch, gamma, policy if double else None)   # thesis Eq. (26)
@@ -185,8 +171,6 @@ def learn_step(policy: QNetwork, target: QNetwork, optimizer: torch.optim.Optimi
     loss = nn.functional.huber_loss(q, td_target, delta=1.0)
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
-    if grad_clip is not None:
-        nn.utils.clip_grad_norm_(policy.parameters(), grad_clip)
     optimizer.step()
     return loss.item()
 

@@ -8,9 +8,7 @@ agent sees only what a driver could know at a segment boundary, so one network d
 * the route ahead: the next ``horizon`` segments' lengths, mean and third slopes (thesis Fig. 8)
   and speed limits, and a summary of the rest (its share of the distance, mean slope, climb per km);
 * the preview of each power level (as ``EnvConfig.action_preview`` of the single-route model):
-  exit speed, segment energy, lowest speed, and the time slack that would remain after it;
-* optionally (:attr:`ObsConfig.constant_levels`), per level the time slack and energy of holding it
-  to the end of the route.
+  exit speed, segment energy, lowest speed, and the time slack that would remain after it.
 
 No route index, name or absolute position is in it: two routes that agree from the train's
 position on give the same observation (tested).  The shield of the per-route model is kept: a
@@ -62,8 +60,6 @@ DISTANCE_REF_M = 100_000.0
 """Remaining-distance scale of the observation."""
 FULL_POWER_GRID = 64
 """Speeds of the full-power time-to-go table (floor .. train maximum)."""
-CONSTANT_ENERGY_CLIP = 4.0
-"""The constant-level energies of the observation are clipped to this (a low level that crawls costs without end)."""
 SHIELD_MARGIN_S = 30.0
 """The shield trusts the table only with this many seconds to spare (table errors are ~0.1 s)."""
 
@@ -81,11 +77,6 @@ class ObsConfig:
     per window the share of it inside the route, its mean slope and its lowest speed cap.  They do
     not depend on the segmentation, so a route cut into many short segments is seen as far ahead as
     one cut into few.  Empty: no windows (the first shipped policy)."""
-    constant_levels: bool = False
-    """Add, per power level, what driving that level unchanged from the train to the end would give
-    (table estimates, :attr:`Course.constant_level_tables`): the time slack it leaves, and its energy
-    in units of full power over the fastest trip.  They look past the next segment to the end of any
-    route, e.g. that coasting alone now reaches the end on time.  False: not in the observation."""
 
     def __post_init__(self) -> None:
         w = tuple(float(v) for v in self.windows_km)
@@ -99,14 +90,12 @@ class ObsConfig:
             del d["windows_km"]
         else:
             d["windows_km"] = list(self.windows_km)
-        if not self.constant_levels:         # likewise for policies without the constant-level block
-            del d["constant_levels"]
         return d
 
 
 def obs_dim(n_levels: int, config: ObsConfig) -> int:
     """Length of the observation vector."""
-    return 5 + 7 * config.horizon + 3 + 3 * len(config.windows_km) + 4 * n_levels + 2 * n_levels * config.constant_levels
+    return 5 + 7 * config.horizon + 3 + 3 * len(config.windows_km) + 4 * n_levels
 
 
 class Course:
@@ -182,40 +171,6 @@ class Course:
             f = self.final(grid, np.full((grid.size, sl.stop - sl.start), self.p_max_w), sl)
             T[j] = f.t_s + np.interp(f.v_mps, grid, T[j + 1])
         return grid, T
-
-    @cached_property
-    def constant_level_tables(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(grid (G,), T (L, n+1, G), E (L, n+1, G)): time and energy of driving each power level
-        unchanged from each boundary to the end, entering at grid speeds.
-
-        The same backward recursion as :attr:`full_power_table`, for every level in one kernel batch
-        of L x G lanes per segment.  An estimate (speeds interpolated linearly between grid points;
-        where a level stalls the train, the time is the crawl at the floor speed): an observation
-        feature, never used by the shield.
-        """
-        p = self.params
-        grid = np.linspace(p.v_floor_mps, p.max_speed_mps, FULL_POWER_GRID)
-        G, L = grid.size, self.n_levels
-        T = np.zeros((L, self.n + 1, G))
-        E = np.zeros_like(T)
-        v0 = np.tile(grid, L)
-        lane_w = np.repeat(self.levels_w, G)[:, None]
-        for j in range(self.n - 1, -1, -1):
-            sl = slice(int(self.edges[j]), int(self.edges[j + 1]))
-            f = self.final(v0, np.broadcast_to(lane_w, (L * G, sl.stop - sl.start)), sl)
-            v, t, e = (a.reshape(L, G) for a in (f.v_mps, f.t_s, f.energy_j))
-            for k in range(L):
-                T[k, j] = t[k] + np.interp(v[k], grid, T[k, j + 1])
-                E[k, j] = e[k] + np.interp(v[k], grid, E[k, j + 1])
-        return grid, T, E
-
-    def constant_level_after(self, j: int, v_mps: float) -> tuple[np.ndarray, np.ndarray]:
-        """Table estimates (L,) of the time and energy of each level held from boundary j at speed v to the end."""
-        grid, T, E = self.constant_level_tables
-        x = min(max(float(v_mps), grid[0]), grid[-1])
-        h = min(int(np.searchsorted(grid, x, side="right")), grid.size - 1)
-        w = (x - grid[h - 1]) / (grid[h] - grid[h - 1])
-        return ((1.0 - w) * T[:, j, h - 1] + w * T[:, j, h]), ((1.0 - w) * E[:, j, h - 1] + w * E[:, j, h])
 
     def full_power_after_s(self, j: int, v_mps) -> np.ndarray:
         """Table estimate of the full-power time from boundary j at speeds ``v_mps`` to the end."""
@@ -435,10 +390,6 @@ def observation(course: Course, i: int, v_mps: float, t_s: float, pv: dict, conf
         ahead = ahead * grade_factors(config, grade_scale)
     parts = [head, ahead, pv["v_mps"] / V_REF_MPS, pv["energy_j"] / (c.p_max_w * seg_t_full),
              pv["v_min_mps"] / V_REF_MPS, np.clip(slack_after, lo, hi)]
-    if config.constant_levels:
-        t_k, e_k = c.constant_level_after(i, v_mps)
-        parts += [np.clip(t_left / np.maximum(t_k, 1.0) - 1.0, lo, hi),
-                  np.minimum(e_k / (c.p_max_w * max(t_full, 1.0)), CONSTANT_ENERGY_CLIP)]
     return np.concatenate(parts).astype(np.float32)
 
 
@@ -469,10 +420,6 @@ def observation_lanes(course: Course, i: int, v_mps: np.ndarray, t_s: np.ndarray
     ahead = np.broadcast_to(ahead, (K, ahead.size)) if grade_factor_rows is None else ahead * grade_factor_rows
     parts = [head, ahead, pv["v_mps"] / V_REF_MPS,
              pv["energy_j"] / (c.p_max_w * seg_t_full[:, None]), pv["v_min_mps"] / V_REF_MPS, np.clip(slack_after, lo, hi)]
-    if config.constant_levels:
-        tk, ek = (np.stack(a) for a in zip(*(c.constant_level_after(i, x) for x in v)))
-        parts += [np.clip(t_left[:, None] / np.maximum(tk, 1.0) - 1.0, lo, hi),
-                  np.minimum(ek / (c.p_max_w * np.maximum(t_full, 1.0)[:, None]), CONSTANT_ENERGY_CLIP)]
     return np.concatenate(parts, axis=1).astype(np.float32)
 
 
@@ -511,8 +458,6 @@ class EnsembleNet(torch.nn.Module):
     Pritzel and Blundell 2017): the output is the log of the mean of the members' softmax, so its
     largest entry is the level of highest mean probability.  Its ``state_dict`` holds the members' as
     ``members.K.*``."""
-
-    dueling = False
 
     def __init__(self, n_obs: int, n_actions: int, hidden: int, n_members: int):
         super().__init__()
@@ -577,8 +522,6 @@ class FrozenPolicy:
     def __init__(self, policy: Policy):
         self.members = []
         for net in policy.networks:
-            if net.dueling:
-                raise ValueError("FrozenPolicy: dueling heads are not supported")
             sd = {k: v.detach().numpy().astype(np.float32) for k, v in net.state_dict().items()}
             self.members.append([(sd[f"net.{j}.weight"].T.copy(), sd[f"net.{j}.bias"]) for j in (0, 3, 5)])
         self.config = policy.config
@@ -873,11 +816,11 @@ on validation instances against 1, and moves at any distance against 8 segments 
 
 
 def polish(policy, course: Course, trip: dict, state: DriveState | None = None,
-           window: int | None = None, rounds: int = POLISH_ROUNDS) -> tuple[dict, int]:
+           rounds: int = POLISH_ROUNDS) -> tuple[dict, int]:
     """``trip`` (an on-time :func:`drive` result from ``state``) polished by steepest descent over its
     levels, the policy no longer asked (:func:`trainlib.optimal.local_improve`, the exact solver's
     last step, on the rest of the course, :class:`_RestOfCourse`): one segment one level up or down,
-    or one down and another (at most ``window`` segments away; None: any) up, every move exactly
+    or one down and another anywhere up, every move exactly
     re-simulated, the cheapest on-time one taken until none saves energy.  Returns the trip (its
     levels driven by :func:`drive`: the shield never raises an on-time schedule's level) and the
     number of moves taken."""
@@ -887,8 +830,7 @@ def polish(policy, course: Course, trip: dict, state: DriveState | None = None,
         return trip, 0
     lv, moves = np.asarray(trip["levels"], dtype=np.int64), 0
     while moves < rounds:                     # one round a call (a cheaper move, or the same levels)
-        nxt = local_improve(_RestOfCourse(course, st, lv), lv, course.t_max_s, max_rounds=1,
-                            window=n if window is None else int(window))[0]
+        nxt = local_improve(_RestOfCourse(course, st, lv), lv, course.t_max_s, max_rounds=1, window=n)[0]
         if np.array_equal(nxt, lv):
             break
         lv, moves = nxt, moves + 1

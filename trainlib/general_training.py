@@ -15,24 +15,12 @@ the rest of the trip.  The policy learns to imitate it by DAgger (Ross, Gordon a
    distribution, which is what lets imitation recover from its own mistakes);
 4. after every round the network is fitted to all labels so far (cross-entropy, Adam at a constant
    rate or, with ``lr_schedule = "cosine"``, one falling to 0 within each fit: SGDR's warm restarts,
-   one per round; with ``regret_weight`` > 0 plus the expected extra cost of the levels it scores,
-   below; an ensemble, ``policy.members`` > 1, has each member fitted in turn to the same labels
+   one per round; an ensemble, ``policy.members`` > 1, has each member fitted in turn to the same labels
    with its own minibatch order, and drives the DAgger trips together) and evaluated on a fixed
    validation set of generated instances (seeds from
    :data:`trainlib.generator.VALIDATION_SEEDS`, never trained on, never the test suite); the
    weights with the lowest mean gap to the validation optima are kept (model selection on
-   validation data); with ``average_rounds`` the mean of the last rounds' weights is one more
-   candidate (stochastic weight averaging, Izmailov et al. 2018).
-
-*Cost-aware labels* (AggreVaTe, Ross and Bagnell 2014, "Reinforcement and imitation learning via
-interactive no-regret learning").  A plain label says only which level the expert drives; every
-other level counts as the same mistake, whether it costs 0.01 % or 50 % of the trip.  The expert's
-Lagrangian DP (:mod:`trainlib.optimal`, step 2) prices them all: at a labelled state, level a costs
-``Q(a) = dE(a) + lambda dt(a) + V(v'(a))`` (lambda the plan's price of time, V the cost-to-go of
-``E + lambda T`` from the next boundary), and its *regret* is ``Q(a) - Q(expert's level)`` (>= 0
-wherever the expert's level is the DP's choice), in percent of the trip's energy, clipped at
-``regret_clip_pct``.  The fit then adds ``regret_weight x sum_a softmax(scores)_a regret(a)``: the
-network pays for probability on a level in proportion to what that level would cost.
+   validation data).
 
 Instances are processed by ``workers`` processes; every instance's draws come from its own seed,
 so the result does not depend on the scheduling.  The policy is saved as a folder: ``policy.pt``
@@ -48,7 +36,6 @@ import math
 import subprocess
 import sys
 import time
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -97,13 +84,6 @@ class GeneralTrainConfig:
     """"constant", or "cosine": in every round's fit the rate falls from ``lr`` to 0 along a half cosine
     over the fit's steps (SGDR, Loshchilov and Hutter 2017, with a warm restart at each DAgger round),
     so the weights each round ends with have settled instead of carrying the last minibatches' noise."""
-    regret_weight: float = 0.0
-    """Weight of the expected-regret term of the fit (module doc, cost-aware labels); 0: cross-entropy only."""
-    regret_clip_pct: float = 20.0
-    """Regrets (percent of the trip's energy) are clipped to this, so one blunder cannot dominate a batch."""
-    average_rounds: int = 0
-    """After the last round, the mean of the last ``average_rounds`` rounds' weights (stochastic weight
-    averaging, Izmailov et al. 2018) is one more candidate of the validation choice; 0: none."""
     validation_instances: int = 24
     """Generated validation instances (VALIDATION_SEEDS) on which the rounds are compared."""
     workers: int = 2
@@ -121,12 +101,16 @@ class GeneralTrainConfig:
     @classmethod
     def from_dict(cls, d: dict, source: str = "config") -> "GeneralTrainConfig":
         d = dict(d)
+        for key, off in RETIRED_KEYS.items():   # the training.json of policies trained while they were options
+            if key in d and d.pop(key) != off and off is not None:
+                raise ValueError(f"{source}: {key} is no longer an option (git checkout 552e11b to train with it)")
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = set(d) - known
         if unknown:
             raise ValueError(f"{source}: unknown key(s) {sorted(unknown)}; known: {sorted(known)}")
         pol = d.pop("policy", {})
-        obs = ObsConfig(**pol.pop("obs", {})) if isinstance(pol, dict) else ObsConfig()
+        pol = dict(pol) if isinstance(pol, dict) else pol
+        obs = _from_table(ObsConfig, pol.pop("obs", {}), f"{source}: policy.obs") if isinstance(pol, dict) else ObsConfig()
         params = TrainParams.from_dict(pol.pop("params")) if isinstance(pol, dict) and "params" in pol else TrainParams()
         try:
             policy = PolicyConfig(hidden=int(pol.get("hidden", 256)), obs=obs, params=params,
@@ -146,19 +130,19 @@ class GeneralTrainConfig:
                                **families)
         cfg = cls(**d, policy=policy, **({"distribution": dist} if dist is not None else {}))
         for name in ("rounds", "first_instances", "instances_per_round", "states_per_trip", "epochs",
-                     "batch_size", "validation_instances", "workers", "average_rounds"):
+                     "batch_size", "validation_instances", "workers"):
             v = getattr(cfg, name)
-            if not (isinstance(v, int) and not isinstance(v, bool) and v >= (0 if name in ("rounds", "average_rounds") else 1)):
+            if not (isinstance(v, int) and not isinstance(v, bool) and v >= (0 if name == "rounds" else 1)):
                 raise ValueError(f"{source}: {name} must be a positive integer, got {v!r}")
         if not (isinstance(cfg.lr, (int, float)) and math.isfinite(cfg.lr) and cfg.lr > 0):
             raise ValueError(f"{source}: lr must be a positive number, got {cfg.lr!r}")
         if cfg.lr_schedule not in LR_SCHEDULES:
             raise ValueError(f"{source}: lr_schedule must be one of {list(LR_SCHEDULES)}, got {cfg.lr_schedule!r}")
-        for name in ("regret_weight", "regret_clip_pct"):
-            v = getattr(cfg, name)
-            if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v >= 0):
-                raise ValueError(f"{source}: {name} must be a number >= 0, got {v!r}")
         return cfg
+
+
+RETIRED_KEYS = {"regret_weight": 0.0, "regret_clip_pct": None, "average_rounds": 0}
+"""Options of earlier trainings (docs/history.md) a config may still hold at their no-op value (None: any)."""
 
 
 LR_SCHEDULES = ("constant", "cosine")
@@ -184,12 +168,39 @@ def _from_table(cls, d: dict, where: str, **given):
         raise ValueError(f"{where}: {exc}") from None
 
 
+def _merge_tables(base: dict, d: dict) -> dict:
+    """``d`` over ``base``, tables (``[policy.obs]``, ``[distribution.wide]``, ...) key by key."""
+    out = dict(base)
+    for key, value in d.items():
+        out[key] = _merge_tables(out[key], value) if isinstance(value, dict) and isinstance(out.get(key), dict) else value
+    return out
+
+
+def _check_keys(d: dict, source: str, extra: tuple = (), cls=GeneralTrainConfig, where: str = "") -> None:
+    """Unknown keys of one file of a ``base`` chain, named with that file (values: on the merged mapping)."""
+    known = {f.name for f in dataclasses.fields(cls)} | set(extra) | (set(RETIRED_KEYS) if cls is GeneralTrainConfig else set())
+    if set(d) - known:
+        raise ValueError(f"{source}: {where[:-1] + ': ' if where else ''}unknown key(s) {sorted(set(d) - known)}; "
+                         f"known: {sorted(known)}")
+    for key, value in d.items():
+        if isinstance(value, dict) and key in _TABLES.get(cls, {}):
+            _check_keys(value, source, (), _TABLES[cls][key], f"{where}{key}.")
+
+
+_TABLES = {GeneralTrainConfig: {"policy": PolicyConfig, "distribution": generator.InstanceDistribution},
+           PolicyConfig: {"obs": ObsConfig, "params": TrainParams},
+           generator.InstanceDistribution: {k: generator.GeneratorConfig for k in ("generator", "wide", "hilly")}}
+"""The tables of a training config file and the dataclass each holds."""
+
+
 def load_config(path) -> GeneralTrainConfig:
+    """A training config file; ``base = "general.toml"`` (relative to it) makes it state only what it
+    changes (tables merged key by key, :func:`trainlib.training.read_config_file`; ``name`` is not
+    inherited)."""
+    from .training import read_config_file
+
     path = Path(path)
-    try:
-        d = tomllib.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
-        raise ValueError(f"{path}: cannot read the config: {exc}") from None
+    d = read_config_file(path, check=_check_keys, merge=_merge_tables)
     return GeneralTrainConfig.from_dict(d, str(path))
 
 
@@ -206,11 +217,6 @@ class Expert:
     def plan(self, state: DriveState) -> np.ndarray | None:
         """Least-energy level indices for segments state.i .. n-1 from ``state``; None if not even full
         power is on time from there."""
-        found = self.solve(state)
-        return None if found is None else found.levels
-
-    def solve(self, state: DriveState) -> "ExpertPlan | None":
-        """:meth:`plan` with the prices of its Lagrangian DP (for the levels' regrets); None if infeasible."""
         c = self.course
         i = state.i
         if c.is_standing_start(i, state.v_mps, state.t_s):
@@ -223,45 +229,19 @@ class Expert:
                                 mass_kg=c.mass_kg, config=self.config, problem=prob, search=False, progress=False)
         except ValueError:
             return None
-        lv = np.asarray(c.params.power_levels_kw)
-        lam = float(res.meta["lambda_w"])
-        return ExpertPlan(np.searchsorted(lv, res.levels_kw), lam, prob.backward([lam])[:, 0], prob,
-                          state.energy_j + res.energy_kwh * 3.6e6)
+        return np.searchsorted(np.asarray(c.params.power_levels_kw), res.levels_kw)
 
 
-@dataclass(frozen=True)
-class ExpertPlan:
-    """The expert's levels from a state, and the prices that rank every other level (module doc)."""
-
-    levels: np.ndarray
-    """Level indices for the segments from the state on."""
-    lambda_w: float
-    """The plan's price of time (W = J/s): the Lagrange multiplier of the arrival constraint."""
-    cost_to_go_j: np.ndarray
-    """(segments + 1, G): the DP's cost-to-go of E + lambda T from each boundary on, at the grid speeds."""
-    problem: optimal.Problem
-    """The rest of the trip as the solver saw it (its speed grid interpolates ``cost_to_go_j``)."""
-    trip_energy_j: float
-    """Energy of the whole trip: spent before the state plus the plan's (the regrets' scale)."""
-
-    def regret_pct(self, k: int, pv: dict, level: int) -> np.ndarray:
-        """Per level, the DP's extra cost Q(a) - Q(level) on the plan's k-th segment (entered with the
-        preview ``pv``), in percent of the trip's energy (floor 1 kWh), negative values as 0."""
-        q = pv["energy_j"] + self.lambda_w * pv["t_s"] + self.problem.interp(self.cost_to_go_j[k + 1], pv["v_mps"])
-        return 100.0 * np.maximum(q - q[level], 0.0) / max(self.trip_energy_j, GAP_FLOOR_KWH * 3.6e6)
-
-
-def _label_continuation(course: Course, state: DriveState, plan: ExpertPlan, obs_cfg: ObsConfig):
-    """Observations, expert levels and the levels' regrets (%) along the expert's continuation from ``state``."""
-    X, y, R = [], [], []
+def _label_continuation(course: Course, state: DriveState, levels: np.ndarray, obs_cfg: ObsConfig):
+    """Observations and expert levels along the expert's continuation ``levels`` from ``state``."""
+    X, y = [], []
     i, v, t = state.i, state.v_mps, state.t_s
-    for k, a in enumerate(plan.levels):
+    for a in levels:
         obs, pv = observe(course, i, v, t, obs_cfg)
         X.append(obs)
         y.append(int(a))
-        R.append(plan.regret_pct(k, pv, int(a)))
         v, t, i = float(pv["v_mps"][a]), t + float(pv["t_s"][a]), i + 1
-    return X, y, R
+    return X, y
 
 
 def _instance(seed: int, dist: generator.InstanceDistribution, params: TrainParams, seeds: range):
@@ -279,12 +259,12 @@ def collect(task: tuple) -> dict:
     course = Course.from_instance(inst, params)
     expert = Expert(course)
     start = DriveState(0, params.v_floor_mps, 0.0, 0.0)
-    X, y, R, n_env_steps, n_expert = [], [], [], 0, 0
+    X, y, n_env_steps, n_expert = [], [], 0, 0
     if state_dict is None:                                     # round 0: the expert's own trip
-        plan = expert.solve(start)
+        plan = expert.plan(start)
         n_expert += 1
         if plan is not None:
-            X, y, R = _label_continuation(course, start, plan, cfg.policy.obs)
+            X, y = _label_continuation(course, start, plan, cfg.policy.obs)
     else:
         pol = Policy(cfg.policy)
         pol.net.load_state_dict(state_dict)
@@ -295,16 +275,13 @@ def collect(task: tuple) -> dict:
         for i in picks:
             prev = rows[i - 1] if i > 0 else None
             st = start if prev is None else DriveState(int(i), prev["speed_mps"], prev["time_s"], prev["energy_j"])
-            plan = expert.solve(st)
+            plan = expert.plan(st)
             n_expert += 1
             if plan is not None:
-                xi, yi, ri = _label_continuation(course, st, plan, cfg.policy.obs)
+                xi, yi = _label_continuation(course, st, plan, cfg.policy.obs)
                 X += xi
                 y += yi
-                R += ri
-    L = params.n_levels
     return {"X": np.asarray(X, np.float32).reshape(-1, _obs_len(cfg)), "y": np.asarray(y, np.int64),
-            "regret_pct": np.minimum(np.asarray(R, np.float32).reshape(-1, L), cfg.regret_clip_pct),
             "env_steps": n_env_steps + len(y), "expert_calls": n_expert}
 
 
@@ -368,16 +345,12 @@ def gap_summary(gaps) -> dict:
 # --- training ----------------------------------------------------------------------------------------
 
 def fit(net: nn.Module, X: np.ndarray, y: np.ndarray, epochs: int, batch_size: int, lr: float,
-        gen: torch.Generator, regret_pct: np.ndarray | None = None, regret_weight: float = 0.0,
-        lr_schedule: str = "constant") -> float:
-    """Fit of the level scores to the expert's levels: cross-entropy, plus ``regret_weight`` times the
-    expected regret ``sum_a softmax(scores)_a regret_pct[a]`` when given (module doc), at the rate
-    ``lr`` or, with ``lr_schedule = "cosine"``, :func:`cosine_lr` over the fit's steps; returns the
+        gen: torch.Generator, lr_schedule: str = "constant") -> float:
+    """Fit of the level scores to the expert's levels by cross-entropy, at the rate ``lr`` or, with ``lr_schedule = "cosine"``, :func:`cosine_lr` over the fit's steps; returns the
     last epoch's mean loss."""
     net.train()
     opt = torch.optim.Adam(net.parameters(), lr=lr)
     Xt, yt = torch.as_tensor(X), torch.as_tensor(y)
-    Rt = torch.as_tensor(regret_pct) if regret_pct is not None and regret_weight > 0 else None
     loss_fn = nn.CrossEntropyLoss()
     last = math.nan
     n_steps, step = epochs * -(-Xt.shape[0] // batch_size), 0
@@ -390,10 +363,7 @@ def fit(net: nn.Module, X: np.ndarray, y: np.ndarray, epochs: int, batch_size: i
                 for group in opt.param_groups:
                     group["lr"] = cosine_lr(lr, step, n_steps)
                 step += 1
-            scores = net(Xt[idx])
-            loss = loss_fn(scores, yt[idx])
-            if Rt is not None:
-                loss = loss + regret_weight * (torch.softmax(scores, dim=1) * Rt[idx]).sum(dim=1).mean()
+            loss = loss_fn(net(Xt[idx]), yt[idx])
             opt.zero_grad()
             loss.backward()
             opt.step()
@@ -435,8 +405,7 @@ def train_general(cfg: GeneralTrainConfig, out_dir=None, progress: bool = True) 
 
         X = np.zeros((0, _obs_len(cfg)), np.float32)
         y = np.zeros(0, np.int64)
-        R = np.zeros((0, cfg.policy.params.n_levels), np.float32)
-        history, best, recent = [], (math.inf, None, -1), []
+        history, best = [], (math.inf, None, -1)
         env_steps = expert_calls = 0
         rounds = tqdm(range(cfg.rounds + 1), desc=cfg.name, disable=not progress)
         for r in rounds:
@@ -447,11 +416,10 @@ def train_general(cfg: GeneralTrainConfig, out_dir=None, progress: bool = True) 
             for res in _map(pool, collect, tasks, f"round {r}", progress):
                 X = np.concatenate([X, res["X"]])
                 y = np.concatenate([y, res["y"]])
-                R = np.concatenate([R, res["regret_pct"]])
                 env_steps += res["env_steps"]
                 expert_calls += res["expert_calls"]
-            loss = float(np.mean([fit(net, X, y, cfg.epochs, cfg.batch_size, cfg.lr, gen, R, cfg.regret_weight,
-                                      cfg.lr_schedule) for net in policy.networks]))      # members one by one
+            loss = float(np.mean([fit(net, X, y, cfg.epochs, cfg.batch_size, cfg.lr, gen, cfg.lr_schedule)
+                                  for net in policy.networks]))                            # members one by one
             g = gaps_pct(policy, val_courses, val_opt)
             val = gap_summary(g)
             mean_gap = val["mean_gap_pct"]
@@ -461,17 +429,6 @@ def train_general(cfg: GeneralTrainConfig, out_dir=None, progress: bool = True) 
             rounds.set_postfix(labels=y.size, loss=f"{loss:.3f}", val_gap=f"{mean_gap:.2f}%", refresh=False)
             if mean_gap < best[0]:
                 best = (mean_gap, {k: v.clone() for k, v in policy.net.state_dict().items()}, r)
-            if cfg.average_rounds:
-                recent = (recent + [{k: v.clone() for k, v in policy.net.state_dict().items()}])[-cfg.average_rounds:]
-        if cfg.average_rounds >= 2 and len(recent) == cfg.average_rounds:
-            avg = {k: torch.stack([sd[k] for sd in recent]).mean(dim=0) for k in recent[0]}
-            policy.net.load_state_dict(avg)
-            val = gap_summary(gaps_pct(policy, val_courses, val_opt))
-            first = cfg.rounds + 1 - cfg.average_rounds
-            history.append({"round": f"average {first}-{cfg.rounds}", **{f"val_{k}": v for k, v in val.items()},
-                            "wall_s": round(time.perf_counter() - t_wall, 1)})
-            if val["mean_gap_pct"] < best[0]:
-                best = (val["mean_gap_pct"], avg, f"average {first}-{cfg.rounds}")
     finally:
         if pool is not None:
             pool.close()

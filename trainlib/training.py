@@ -119,16 +119,6 @@ class TrainConfig:
     """Double-DQN target: the policy net picks argmax_a' Q(s', a'), the target net values it (van Hasselt 2016); thesis: False."""
     n_step: int = 1
     """n of n-step returns stored in the replay buffer, bootstrapped with gamma^n (Sutton & Barto 7.1); thesis: 1."""
-    grad_clip: float | None = None
-    """Clip the global L2 norm of the gradient to this value before each Adam step; thesis: None (no clipping)."""
-    reward_scale: float = 1.0
-    """Factor applied to every reward stored in the replay buffer (history and evaluation stay unscaled); thesis: 1."""
-    eps_min: float = 0.0
-    """Floor of the exploration rate: eps_k = max(eps_min, Eq. 24); thesis: 0 (no floor)."""
-    dueling: bool = False
-    """Dueling network head Q = V + A - mean A (Wang et al. 2016) on policy and target; thesis: False."""
-    lr_min: float = 0.0
-    """Floor of the learning rate: alpha_k = max(lr_min, Eq. 30); thesis: 0 (no floor)."""
     selection_masses: tuple = ()
     """Mass factors evaluated besides the nominal mass at every evaluation; Eq. (32) then ranks the mean reward over all; thesis: () (nominal only)."""
     env: EnvConfig = field(default_factory=EnvConfig)
@@ -137,8 +127,7 @@ class TrainConfig:
     """Train parameters (thesis 3.3)."""
 
     def __post_init__(self) -> None:
-        for name in ("gamma", "eps_max", "eps_halflives", "lr_max", "lr_halflives", "tau", "dropout",
-                     "reward_scale", "eps_min", "lr_min"):
+        for name in ("gamma", "eps_max", "eps_halflives", "lr_max", "lr_halflives", "tau", "dropout"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
                 raise ValueError(f"TrainConfig.{name} must be a finite number, got {v!r}")
@@ -168,18 +157,8 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.tau must lie in (0, 1], got {self.tau!r}")
         if not (0 <= self.dropout < 1):
             raise ValueError(f"TrainConfig.dropout must lie in [0, 1), got {self.dropout!r}")
-        if not isinstance(self.dueling, bool):
-            raise ValueError(f"TrainConfig.dueling must be true or false, got {self.dueling!r}")
         if not isinstance(self.double_dqn, bool):
             raise ValueError(f"TrainConfig.double_dqn must be true or false, got {self.double_dqn!r}")
-        if self.grad_clip is not None and not (isinstance(self.grad_clip, (int, float)) and self.grad_clip > 0):
-            raise ValueError(f"TrainConfig.grad_clip must be a positive number or None, got {self.grad_clip!r}")
-        if not (isinstance(self.reward_scale, (int, float)) and math.isfinite(self.reward_scale) and self.reward_scale > 0):
-            raise ValueError(f"TrainConfig.reward_scale must be a positive number, got {self.reward_scale!r}")
-        if not (0 <= self.eps_min <= self.eps_max):
-            raise ValueError(f"TrainConfig.eps_min must lie in [0, eps_max], got {self.eps_min!r}")
-        if not (0 <= self.lr_min <= self.lr_max):
-            raise ValueError(f"TrainConfig.lr_min must lie in [0, lr_max], got {self.lr_min!r}")
         if not (isinstance(self.selection_masses, tuple)
                 and all(isinstance(f, (int, float)) and not isinstance(f, bool) and 0.5 <= f <= 2.0
                         for f in self.selection_masses)):
@@ -202,8 +181,11 @@ class TrainConfig:
     @classmethod
     def from_dict(cls, d: dict, source: str = "config") -> "TrainConfig":
         """Build from a (TOML or JSON) mapping; an unknown key raises ValueError naming source and key."""
-        check_config_keys(d, source)
         d = dict(d)
+        for key, off in RETIRED_KEYS.items():        # the config.json of runs trained while they were options
+            if key in d and d.pop(key) != off:
+                raise ValueError(f"{source}: {key} is no longer an option (git checkout 552e11b to train with it)")
+        check_config_keys(d, source)
         env = d.pop("env", {})
         params = d.pop("params", {})
         if isinstance(d.get("selection_masses"), list):
@@ -216,9 +198,13 @@ class TrainConfig:
             raise ValueError(msg if msg.startswith(f"{source}:") else f"{source}: {msg}") from exc
 
 
+RETIRED_KEYS = {"dueling": False, "grad_clip": None, "reward_scale": 1.0, "eps_min": 0.0, "lr_min": 0.0}
+"""Learner options of earlier runs (docs/history.md) a file may still hold at their thesis value."""
+
+
 def check_config_keys(d: dict, source: str, extra: tuple = ()) -> None:
     """Refuse an unknown key of an experiment mapping (top level, ``[env]``, ``[params]``), naming source and key."""
-    known = {f.name for f in dataclasses.fields(TrainConfig)}
+    known = {f.name for f in dataclasses.fields(TrainConfig)} | set(RETIRED_KEYS)
     for key in d:
         if key not in known and key not in extra:
             raise ValueError(f"{source}: unknown key {key!r} (known: {sorted(known)})")
@@ -252,17 +238,28 @@ MERGED_TABLES = ("env", "params")
 """Tables a file merges key by key into its base's; any other key (``route`` too) replaces the base's value."""
 
 
-def read_config_file(path, _chain: tuple = ()) -> dict:
+def merge_experiment(merged: dict, d: dict) -> dict:
+    """A file's keys over its base's: ``[env]``/``[params]`` key by key, any other key replaced."""
+    for key, value in d.items():
+        if key in MERGED_TABLES and isinstance(value, dict) and isinstance(merged.get(key), dict):
+            merged[key] = {**merged[key], **value}
+        else:
+            merged[key] = value
+    return merged
+
+
+def read_config_file(path, _chain: tuple = (), check=check_config_keys, merge=merge_experiment) -> dict:
     """The mapping of an experiment file with its ``base`` chain applied (``name`` not set).
 
     ``base = "final.toml"`` (relative to the file) makes the file state only what it changes:
-    its keys replace the base's, its ``[env]``/``[params]`` keys the base's keys of those tables.
-    Chains are allowed, cycles refused.  A relative ``route``/``route_srtm_dir`` is resolved
-    against the file that states it.  Every problem is a ``ValueError`` naming the file.
+    ``merge(base's mapping, file's)`` (default :func:`merge_experiment`).  Chains are allowed,
+    cycles refused.  A relative ``route``/``route_srtm_dir`` is resolved against the file that
+    states it.  Every problem is a ``ValueError`` naming the file (``check(d, source, extra)``
+    refuses unknown keys).
     """
     path = Path(path)
     d = _read_toml(path)
-    check_config_keys(d, str(path), extra=("base",))
+    check(d, str(path), extra=("base",))
     for key in ("route", "route_srtm_dir"):
         value = d.get(key)
         if isinstance(value, str) and not (key == "route" and value == "default"):
@@ -279,16 +276,11 @@ def read_config_file(path, _chain: tuple = ()) -> dict:
         names = " -> ".join(p.name for p in chain + (base_path.resolve(),))
         raise ValueError(f"{path}: base chain is a cycle ({names})")
     try:
-        merged = read_config_file(base_path, chain)
+        merged = read_config_file(base_path, chain, check, merge)
     except ValueError as exc:
         raise ValueError(f"{path}: base {base!r}: {exc}") from None
     merged.pop("name", None)                         # a name belongs to its file
-    for key, value in d.items():
-        if key in MERGED_TABLES and isinstance(value, dict) and isinstance(merged.get(key), dict):
-            merged[key] = {**merged[key], **value}
-        else:
-            merged[key] = value
-    return merged
+    return merge(merged, d)
 
 
 def load_config(path) -> TrainConfig:
@@ -490,10 +482,9 @@ def history_row(k: int, reward: float, losses: list, eps: float, alpha: float, n
 
 
 def schedules(cfg: TrainConfig, k: int) -> tuple[float, float]:
-    """eps_k (Eqs. 24-25) and alpha_k (Eqs. 30-31) of episode k, with the optional floors (0: the thesis)."""
-    eps = float(halflife_decay(k, cfg.eps_max, cfg.episodes, cfg.eps_halflives))
-    alpha = float(halflife_decay(k, cfg.lr_max, cfg.episodes, cfg.lr_halflives))
-    return max(eps, cfg.eps_min), max(alpha, cfg.lr_min)
+    """eps_k (Eqs. 24-25) and alpha_k (Eqs. 30-31) of episode k."""
+    return (float(halflife_decay(k, cfg.eps_max, cfg.episodes, cfg.eps_halflives)),
+            float(halflife_decay(k, cfg.lr_max, cfg.episodes, cfg.lr_halflives)))
 
 
 class Stopwatch:
@@ -636,8 +627,8 @@ def _train_locked(cfg: TrainConfig, out: Path, route: Route, boundaries_m, resum
 
     # --- agent: networks, optimiser, replay memory (thesis 2.4) --------------------------------------
     n_obs, n_act = int(env.observation_space.shape[0]), int(env.action_space.n)
-    policy = QNetwork(n_obs, n_act, cfg.hidden, cfg.dropout, dueling=cfg.dueling)
-    target = QNetwork(n_obs, n_act, cfg.hidden, 0.0, dueling=cfg.dueling)
+    policy = QNetwork(n_obs, n_act, cfg.hidden, cfg.dropout)
+    target = QNetwork(n_obs, n_act, cfg.hidden, 0.0)
     target.load_state_dict(policy.state_dict())
     target.eval()
     optimizer = torch.optim.Adam(policy.parameters(), lr=cfg.lr_max, fused=True)   # fused: ~15 % faster on CPU
@@ -667,11 +658,10 @@ def _train_locked(cfg: TrainConfig, out: Path, route: Route, boundaries_m, resum
             clock.lap("act_s")
             next_obs, reward, done, _, info = env.step(action)
             clock.lap("physics_s")
-            r_stored = reward * cfg.reward_scale if cfg.reward_scale != 1.0 else reward
-            store_transition(buffer, nstep, obs, action, r_stored, next_obs, done)
+            store_transition(buffer, nstep, obs, action, reward, next_obs, done)
             if buffer.size >= cfg.batch_size:                                        # Eqs. (26)-(29)
                 losses.append(learn_step(policy, target, optimizer, buffer.sample(rng, cfg.batch_size), cfg.gamma,
-                                         double=cfg.double_dqn, grad_clip=cfg.grad_clip))
+                                         double=cfg.double_dqn))
                 if cfg.target_update == "soft":
                     soft_update(target, policy, cfg.tau)                              # Eq. (23)
             clock.lap("learn_s")
@@ -846,7 +836,7 @@ def load_run(run_dir, route: Route | None = None) -> TrainedRun:
                          f"{n_seg}")
     env = make_env(route, cfg.env, cfg.params, boundaries_m=b)
     n_obs = int(env.observation_space.shape[0])
-    policy = QNetwork(n_obs, env.action_space.n, cfg.hidden, cfg.dropout, dueling=cfg.dueling)
+    policy = QNetwork(n_obs, env.action_space.n, cfg.hidden, cfg.dropout)
     state = load_torch(run_dir / "model.pt", "model")      # empty, truncated or foreign: one line
     try:
         policy.load_state_dict(state)
