@@ -12,3 +12,4 @@ from .course import Course, course_from_route
 from .physics import (LIMIT_TOL, Trajectory, envelope_speeds, minimum_running_time, net_force_n, simulate_controls,
                       simulate_controls_reference, simulate_speeds, step_exit_speed, trajectory_from_speeds)
 from .journey import Journey, TimingPoint, journey_between_stops, read_ttobench_journey
+from .optimum import JourneyConfig, JourneyResult, solve_journey
