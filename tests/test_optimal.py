@@ -36,11 +36,11 @@ def test_matches_brute_force_9_levels(hill):
     table = schedule_outcomes(hill, b, params)                 # every schedule simulated once
     for t_max in _targets(hill, b, params):
         levels, e_bf, t_bf = brute_force(hill, b, params, t_max, outcomes=table)
-        res = solve(hill, b, params, t_max, problem=problem, progress=False)
+        res = solve(hill, b, params, t_max, problem=problem, progress=False, allow_stall=True)  # as brute_force
         assert res.arrival_s <= t_max
         assert res.energy_kwh == pytest.approx(e_bf, rel=1e-9, abs=1e-9)
         # the default (merging) settings find the same optimum on these instances
-        dflt = solve(hill, b, params, t_max, progress=False)
+        dflt = solve(hill, b, params, t_max, progress=False, allow_stall=True)
         assert dflt.energy_kwh == pytest.approx(e_bf, rel=1e-6)
         assert dflt.arrival_s <= t_max
         # the reported numbers are a full re-simulation of the returned schedule
@@ -62,11 +62,12 @@ def test_matches_brute_force_moving_start_and_window():
     table = schedule_outcomes(r, b, params, v0_mps=v0)
     for t_max in _targets(r, b, params, 4, v0):
         _, e_bf, _ = brute_force(r, b, params, t_max, v0_mps=v0, outcomes=table)
-        res = solve(r, b, params, t_max, v0_mps=v0, problem=problem, progress=False)
+        res = solve(r, b, params, t_max, v0_mps=v0, problem=problem, progress=False, allow_stall=True)
         assert res.energy_kwh == pytest.approx(e_bf, rel=1e-9)
         # the goal window [0.9 t_max, t_max] of the thesis
         _, e_w, t_w = brute_force(r, b, params, t_max, v0_mps=v0, t_min_s=0.97 * t_max, outcomes=table)
-        rw = solve(r, b, params, t_max, v0_mps=v0, t_min_s=0.97 * t_max, config=EXACT, progress=False)
+        rw = solve(r, b, params, t_max, v0_mps=v0, t_min_s=0.97 * t_max, config=EXACT, progress=False,
+                   allow_stall=True)
         assert 0.97 * t_max <= rw.arrival_s <= t_max
         assert rw.energy_kwh == pytest.approx(e_w, rel=1e-9)
 
@@ -75,7 +76,7 @@ def test_tradeoff_curve_exact_on_small_instance(hill):
     params = TrainParams()
     b = np.linspace(0, hill.length_m, 5)
     curve = tradeoff_curve(hill, b, params, t_max_s=2500.0, n_points=6, config=EXACT, search=True,
-                           progress=False)
+                           progress=False, allow_stall=True)            # brute_force counts stalls too
     e = np.array(curve["energy_kwh"])
     assert np.all(np.diff(e) <= 1e-9 * e[1:])               # later targets never cost more
     assert curve["target_s"][-1] == pytest.approx(1.2 * 2500.0)

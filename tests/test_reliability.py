@@ -333,3 +333,77 @@ def test_c_an_output_in_a_missing_folder_is_named(tmp_path, capsys):
     out = tmp_path / "nodir" / "sub" / "out.png"
     assert cli_main(["simulate", "--plot", str(out)]) == 2
     assert capsys.readouterr().err == f"error: --plot {out}: the folder {out.parent} does not exist\n"
+
+
+# ---------------------------------------------------------------------------
+# D. a stall at the 0.1 m/s floor is no trip
+# ---------------------------------------------------------------------------
+
+def _hill_route():
+    import numpy as np
+
+    from trainlib.route import RawRoute, SpeedZone, build_route
+
+    x = np.arange(0, 12001, 100.0)
+    h = 100 + 25 * np.sin(2 * np.pi * x / 8000) + 5 * np.sin(2 * np.pi * x / 3000)
+    return build_route(RawRoute("hill", "test", x, h, zones=(SpeedZone(5000, 7000, 50.0),)), sigma_m=300)
+
+
+def test_d_the_optimum_is_the_least_energy_schedule_that_does_not_stall():
+    """Brute force over all 9^4 schedules, each fully simulated: with a loose target the least-energy schedule
+    stalls; solve returns the least-energy one that does not (and the stall only with allow_stall=True)."""
+    import numpy as np
+
+    from trainlib.optimal import SolverConfig, _schedule_levels, schedule_outcomes, solve
+    from trainlib.physics import TrainParams, simulate
+
+    route, params = _hill_route(), TrainParams()
+    b = np.linspace(0, route.length_m, 5)
+    energy_j, t_s = schedule_outcomes(route, b, params)
+    steps = route.steps(b)
+    lv = _schedule_levels(np.arange(energy_j.size), 4, params.n_levels)
+    v = simulate(params.v_floor_mps, params.power_levels_w[lv][:, steps.segment_index], steps.ds_m, steps.dh_m,
+                 np.minimum(steps.vmax_mps, params.max_speed_mps), params).v_mps[:, 1:]
+    floor_m = ((v <= params.v_floor_mps * (1 + 1e-12)) * steps.ds_m).sum(axis=1)
+    exact = SolverConfig(bucket_speed_mps=0.0, bucket_time_s=0.0, prune_slack_rel=1e-3)
+    checked = 0
+    for t_max in (3000.0, 1e5, 1e7):
+        ok = t_s <= t_max
+        e_moving = energy_j[ok & (floor_m == 0)].min() / 3.6e6
+        e_any = energy_j[ok].min() / 3.6e6
+        res = solve(route, b, params, t_max, config=exact, progress=False)
+        assert res.energy_kwh == pytest.approx(e_moving, rel=1e-9) and res.meta["floor_m"] == 0.0
+        assert res.trip.floor_m == 0.0 and res.arrival_s <= t_max
+        stall = solve(route, b, params, t_max, config=exact, progress=False, allow_stall=True)
+        assert stall.energy_kwh == pytest.approx(e_any, rel=1e-9)
+        checked += e_any < e_moving
+        if e_any < e_moving:
+            assert stall.meta["floor_m"] > 0 and stall.trip.floor_m == stall.meta["floor_m"]
+    assert checked >= 2                          # the loose targets do make the plain least energy stall
+
+
+def test_d_baselines_do_not_count_a_stall_as_on_time(capsys):
+    from trainlib import baselines
+    from trainlib.physics import TrainParams
+
+    route, params = _hill_route(), TrainParams()
+    best = baselines.best_constant_on_time(route, params, 1e7, fine_kw=5.0)
+    zero = best["levels"][0]
+    assert zero["on_time"] and zero["floor_m"] > 0 and baselines.stalls(zero)
+    assert best["lowest_level"]["power_kw"] > 0 and best["lowest_level"]["floor_m"] == 0
+    # the lowest 5-kW step that does not stall, checked against each lower step's full trip
+    lo = best["lowest_fine"]["power_kw"]
+    assert baselines.constant_power(route, lo, params, 1e7)["floor_m"] == 0
+    assert baselines.constant_power(route, lo - 5.0, params, 1e7)["floor_m"] > 0
+    assert best["stalling_below_kw"] == lo
+
+
+def test_d_the_cli_flags_a_stall_in_one_line(capsys):
+    assert cli_main(["simulate", "--power-kw", "0", "--t-max", "2e6"]) == 0
+    out = capsys.readouterr().out
+    assert sum("stalls" in line for line in out.splitlines()) == 1
+    assert cli_main(["baselines", "--t-max", "2e6", "--json"]) == 0
+    import json
+
+    res = json.loads(capsys.readouterr().out)
+    assert res["lowest_level_on_time"]["power_kw"] > 0 and res["constant_levels"][0]["floor_m"] > 0

@@ -28,11 +28,36 @@ import numpy as np
 from .physics import KMH, TrainParams, simulate, simulate_trip
 
 
-def _summary(power_kw, arrival_s, energy_j, t_max_s, v_min=None) -> dict:
+def _summary(power_kw, arrival_s, energy_j, t_max_s, v_min=None, floor_m=None) -> dict:
     out = {"power_kw": float(power_kw), "arrival_s": float(arrival_s), "energy_kwh": float(energy_j) / 3.6e6,
            "late_s": float(arrival_s - t_max_s), "on_time": bool(arrival_s <= t_max_s)}
     if v_min is not None:
         out["min_speed_mps"] = float(v_min)
+    if floor_m is not None:
+        out["floor_m"] = float(floor_m)
+    return out
+
+
+def stalls(summary: dict) -> bool:
+    """Whether a trip summary's train stalls: some distance at the speed floor (``floor_m`` > 0).
+
+    The floor (0.1 m/s) is the thesis's numerical device against a zero speed; a schedule that reaches it
+    stands on the line, and is no way to drive even when it "arrives" by t_max."""
+    return summary.get("floor_m", 0.0) > 0.0
+
+
+def _floor_m(route, power_w, params: TrainParams, v0_mps, mass_kg) -> np.ndarray:
+    """Distance at the speed floor (m) of constant-power trips for each power in ``power_w`` (B,)."""
+    steps = route.steps()
+    vmax = np.minimum(steps.vmax_mps, params.max_speed_mps)
+    m = params.mass_kg if mass_kg is None else mass_kg
+    v0 = params.v_floor_mps if v0_mps is None else v0_mps
+    p = np.asarray(power_w, float)
+    out = np.empty(p.size)
+    for s in range(0, p.size, 16):
+        pw = np.repeat(p[s:s + 16, None], steps.n_steps, axis=1)
+        v = simulate(v0, pw, steps.ds_m, steps.dh_m, vmax, params, mass_kg=m).v_mps[:, 1:]
+        out[s:s + 16] = ((v <= params.v_floor_mps * (1.0 + 1e-12)) * steps.ds_m).sum(axis=1)
     return out
 
 
@@ -59,15 +84,16 @@ def constant_power(route, power_kw: float, params: TrainParams | None = None, t_
     if not (np.isfinite(power_kw) and power_kw >= 0):
         raise ValueError(f"constant_power: power_kw must be >= 0, got {power_kw}")
     trip = simulate_trip(route, power_kw * 1000.0, params, v0_mps, t_max_s, mass_kg=mass_kg)
-    return _summary(power_kw, trip.arrival_s, trip.energy_j[-1], t_max_s, trip.v_min_mps)
+    return _summary(power_kw, trip.arrival_s, trip.energy_j[-1], t_max_s, trip.v_min_mps, trip.floor_m)
 
 
 def constant_levels(route, params: TrainParams | None = None, t_max_s: float = 15000.0,
                     mass_kg: float | None = None, v0_mps: float | None = None) -> list[dict]:
-    """:func:`constant_power` at every power level of ``params`` (one batch)."""
+    """:func:`constant_power` at every power level of ``params`` (one batch), each with its ``floor_m``."""
     params = params or TrainParams()
     t, e, vmin = _constant_batch(route, params.power_levels_w, params, v0_mps, mass_kg)
-    return [_summary(p, ti, ei, t_max_s, vi) for p, ti, ei, vi in zip(params.power_levels_kw, t, e, vmin)]
+    fl = _floor_m(route, params.power_levels_w, params, v0_mps, mass_kg)
+    return [_summary(p, ti, ei, t_max_s, vi, f) for p, ti, ei, vi, f in zip(params.power_levels_kw, t, e, vmin, fl)]
 
 
 def best_constant_on_time(route, params: TrainParams | None = None, t_max_s: float = 15000.0,
@@ -79,13 +105,15 @@ def best_constant_on_time(route, params: TrainParams | None = None, t_max_s: flo
     "crossing_kw": power where the arrival equals t_max (bisection to ``tol_kw``) | None,
     "monotone": bool, "fine_kw": step}``.  ``monotone`` reports whether the arrival time is
     non-increasing over the whole fine grid (a ``ValueError`` is raised if it is not, since then
-    "the lowest power on time" would not be a threshold).
+    "the lowest power on time" would not be a threshold).  A power whose trip stalls (:func:`stalls`) is
+    not "on time" here: the lowest level and power are the lowest that arrive by t_max without stalling
+    (``stalling_below_kw``: the power below which every on-time trip stalls, None if none does).
     """
     params = params or TrainParams()
     if not (np.isfinite(fine_kw) and fine_kw > 0):
         raise ValueError(f"best_constant_on_time: fine_kw must be positive, got {fine_kw}")
     levels = constant_levels(route, params, t_max_s, mass_kg, v0_mps)
-    on = [s for s in levels if s["on_time"]]
+    on = [s for s in levels if s["on_time"] and not stalls(s)]
     p_max = params.power_levels_kw[-1]
     grid = np.arange(0.0, p_max + 0.5 * fine_kw, fine_kw)
     grid = grid[grid > 0]
@@ -97,15 +125,25 @@ def best_constant_on_time(route, params: TrainParams | None = None, t_max_s: flo
                          "no power threshold exists")
     ok = np.flatnonzero(t <= t_max_s)
     out = {"levels": levels, "lowest_level": on[0] if on else None, "fine_kw": float(fine_kw),
-           "monotone": monotone, "lowest_fine": None, "crossing_kw": None}
+           "monotone": monotone, "lowest_fine": None, "crossing_kw": None, "stalling_below_kw": None}
+    stall_j = None
+    if ok.size and _floor_m(route, [grid[ok[0]] * 1000.0], params, v0_mps, mass_kg)[0] > 0:
+        moving = ok[_floor_m(route, grid[ok] * 1000.0, params, v0_mps, mass_kg) == 0]
+        stall_j = int(ok[0])
+        out["stalling_below_kw"] = float(grid[moving[0]]) if moving.size else float(grid[ok[-1]])
+        ok = moving
     if ok.size:
         j = int(ok[0])
-        out["lowest_fine"] = _summary(grid[j], t[j], e[j], t_max_s, vmin[j])
+        out["lowest_fine"] = _summary(grid[j], t[j], e[j], t_max_s, vmin[j], 0.0 if stall_j is not None else None)
         lo, hi = (grid[j - 1] if j > 0 else 0.0), grid[j]
         while hi - lo > tol_kw:                     # arrival decreases with power (checked above)
             mid = 0.5 * (lo + hi)
             tm = _constant_batch(route, [mid * 1000.0], params, v0_mps, mass_kg)[0][0]
-            lo, hi = (lo, mid) if tm <= t_max_s else (mid, hi)
+            if stall_j is not None:                 # the crossing of "on time without stalling"
+                ok_mid = tm <= t_max_s and _floor_m(route, [mid * 1000.0], params, v0_mps, mass_kg)[0] == 0
+            else:
+                ok_mid = tm <= t_max_s
+            lo, hi = (lo, mid) if ok_mid else (mid, hi)
         out["crossing_kw"] = float(hi)
         out["crossing"] = constant_power(route, hi, params, t_max_s, mass_kg, v0_mps)
     return out
@@ -160,7 +198,8 @@ def punctual_heuristic(route, boundaries_m, params: TrainParams | None = None, t
     levels_kw = np.asarray(params.power_levels_kw)[chosen]
     trip = simulate_trip(route, levels_kw * 1000.0, params, v0_mps, t_max_s, boundaries_m=steps.boundaries_m,
                          mass_kg=mass_kg)
-    out = _summary(float(np.mean(levels_kw)), trip.arrival_s, trip.energy_j[-1], t_max_s, trip.v_min_mps)
+    out = _summary(float(np.mean(levels_kw)), trip.arrival_s, trip.energy_j[-1], t_max_s, trip.v_min_mps,
+                   trip.floor_m)
     out.pop("power_kw")
     out.update(levels_kw=levels_kw.tolist(), expected_speed_mps=v_exp_all,
                seconds=time.perf_counter() - t0, n_segments=steps.n_segments)
@@ -168,4 +207,4 @@ def punctual_heuristic(route, boundaries_m, params: TrainParams | None = None, t
     return out
 
 
-__all__ = ["constant_power", "constant_levels", "best_constant_on_time", "punctual_heuristic", "KMH"]
+__all__ = ["constant_power", "constant_levels", "best_constant_on_time", "punctual_heuristic", "stalls", "KMH"]

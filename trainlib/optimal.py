@@ -225,8 +225,29 @@ class Problem:
         self.v_mono = monotone_speed_mps(self.params, float(np.hypot(self.steps.ds_m, self.steps.dh_m).max()),
                                          mass_kg=self.mass)
         self.grid = np.linspace(self.params.v_floor_mps, self.params.max_speed_mps, self.config.n_speed)
+        self.floor_tol = self.params.v_floor_mps * (1.0 + 1e-12)
+        """Speeds at or below this are the stall floor (a step that cannot move the train ends there)."""
         self._tables = None
         self.n_simulated = 0
+
+    def segment_stalls(self, i: int, v_start) -> np.ndarray:
+        """(N, L): whether segment i from each speed (N,) at each level stalls (a step ends at the floor).
+
+        From an entry above the floor the segment's lowest speed tells (:meth:`transition`); this method
+        simulates every step, for entries at the floor (a standing start), where the lowest speed is the
+        entry itself."""
+        sl = self.steps.segment(i)
+        v = np.asarray(v_start, float)
+        vv = np.repeat(v, self.n_levels)
+        pw = np.tile(self.levels_w, v.size)
+        k = sl.stop - sl.start
+        tr = simulate(vv, np.repeat(pw[:, None], k, axis=1), self.steps.ds_m[sl], self.steps.dh_m[sl],
+                      self.vmax[sl], self.params, mass_kg=self.mass)
+        return (tr.v_mps[:, 1:] <= self.floor_tol).any(axis=1).reshape(v.size, self.n_levels)
+
+    def stalls(self, levels_idx) -> bool:
+        """Whether the schedule's trip stalls: some step ends at the speed floor (:attr:`Trip.floor_m` > 0)."""
+        return self.simulate(levels_idx).floor_m > 0.0
 
     # --- exact segment transitions ------------------------------------------------------
     def transition(self, i: int, v_start, level_idx=None):
@@ -341,7 +362,8 @@ class Problem:
                              boundaries_m=self.boundaries_m, mass_kg=self.mass)
 
 
-def _lagrange(problem: Problem, t_max_s: float, t_min_s: float | None, t_check_s: float | None = None):
+def _lagrange(problem: Problem, t_max_s: float, t_min_s: float | None, t_check_s: float | None = None,
+              allow_stall: bool = True):
     """Lagrangian step (module doc step 2).
 
     The log-spaced lambda sweep and a bisection, both with the greedy policy on the tables (no
@@ -350,6 +372,7 @@ def _lagrange(problem: Problem, t_max_s: float, t_min_s: float | None, t_check_s
     in time is the incumbent.  Returns lambda, the bound tables V for a set of lambdas, the
     incumbent (levels, E_J, T_s) and the Lagrangian lower bound in J.  ``t_check_s`` (default
     t_max_s) is the latest arrival an incumbent may have (used to aim inside a goal window).
+    ``allow_stall=False``: a schedule that stalls (:meth:`Problem.stalls`) is no incumbent.
     """
     cfg = problem.config
     t_check_s = t_max_s if t_check_s is None else t_check_s
@@ -371,8 +394,11 @@ def _lagrange(problem: Problem, t_max_s: float, t_min_s: float | None, t_check_s
         ok &= fin.t_s >= t_min_s
     best = None
     if ok.any():
-        j = int(np.flatnonzero(ok)[np.argmin(fin.energy_j[ok])])
-        best = (lev[j], float(fin.energy_j[j]), float(fin.t_s[j]))
+        # the least energy first (the first of equals, as argmin); a stalling schedule is skipped
+        for j in np.flatnonzero(ok)[np.argsort(fin.energy_j[ok], kind="stable")]:
+            if allow_stall or not problem.stalls(lev[j]):
+                best = (lev[j], float(fin.energy_j[j]), float(fin.t_s[j]))
+                break
     lam_set = np.concatenate([lams, local])
     V_bound = np.concatenate([V_sweep, V_local], axis=1)                          # (n+1, Lam, G)
     lower = float(np.max(problem.interp(V_bound[0], problem.v0) - lam_set * t_max_s))
@@ -380,8 +406,10 @@ def _lagrange(problem: Problem, t_max_s: float, t_min_s: float | None, t_check_s
             "incumbent": best, "lower_j": lower, "candidates": int(lev.shape[0])}
 
 
-def _search(problem: Problem, t_max_s, t_min_s, lam, V, e_inc, lam_star=0.0, progress=True):
-    """Label-setting search (module doc step 3). Returns (levels_idx, E, T, stats) or None."""
+def _search(problem: Problem, t_max_s, t_min_s, lam, V, e_inc, lam_star=0.0, progress=True, allow_stall=True):
+    """Label-setting search (module doc step 3). Returns (levels_idx, E, T, stats) or None.
+
+    ``allow_stall=False``: a label whose segment stalls (a step ends at the speed floor) is dropped."""
     cfg = problem.config
     Tf = problem.t_fast()
     e_cut = e_inc * (1 + cfg.prune_slack_rel) if np.isfinite(e_inc) else np.inf
@@ -393,13 +421,21 @@ def _search(problem: Problem, t_max_s, t_min_s, lam, V, e_inc, lam_star=0.0, pro
     t_bucket = max(cfg.bucket_time_s, 1e-9) if t_min_s is not None else 0.0
     coarsen = 1.0
     for i in tqdm(range(problem.n), desc="optimum", disable=None if progress else True, leave=False):
-        nv, nt, ne, _ = problem.transition(i, v)
+        nv, nt, ne, vmin = problem.transition(i, v)
+        if not allow_stall:      # a stall: a step of the segment ends at the floor
+            stalled = (vmin <= problem.floor_tol) & (v > problem.floor_tol)[:, None]
+            at_floor = np.flatnonzero(v <= problem.floor_tol)         # a standing start: every step checked
+            if at_floor.size:
+                stalled[at_floor] = problem.segment_stalls(i, v[at_floor])
+            moving = ~stalled.ravel()
         nt = nt + t[:, None]
         ne = ne + e[:, None]
         par = np.repeat(np.arange(v.size), problem.n_levels)
         lev = np.tile(np.arange(problem.n_levels), v.size)
         nv, nt, ne = nv.ravel(), nt.ravel(), ne.ravel()
         keep = nt + problem.interp(Tf[i + 1], nv) <= t_max_s + cfg.feas_slack_s
+        if not allow_stall:
+            keep &= moving
         idx = np.flatnonzero(keep)
         if lam is not None and np.isfinite(e_cut) and idx.size:
             # convex-hull (Lagrangian) bound, the best over the lambda set, for each label
@@ -457,7 +493,7 @@ def _merge_buckets(idx, nv, nt, ne, dv, dt, lam_star):
 
 
 def local_improve(problem: Problem, levels_idx, t_max_s: float, t_min_s: float | None = None,
-                  max_rounds: int = 10, window: int = 8):
+                  max_rounds: int = 10, window: int = 8, accept=None):
     """Steepest-descent repair of a feasible schedule by exact full re-simulation.
 
     Moves: one segment one level up or down; one segment down and another (at most ``window``
@@ -465,7 +501,9 @@ def local_improve(problem: Problem, levels_idx, t_max_s: float, t_min_s: float |
     the largest energy saving is taken, until none saves energy.  Returns (levels, E_J, T_s, rounds).
     ``problem``: a :class:`Problem`, or anything with ``n``, ``n_levels`` and a ``simulate_many``
     giving the trips' ``energy_j`` and ``t_s`` (the route-general planner's polish drives it on the
-    rest of a course from a mid-route state, ``trainlib.general.polish``).
+    rest of a course from a mid-route state, ``trainlib.general.polish``).  ``accept``: None, or a test
+    ``levels -> bool`` a move's schedule must pass (the best move that passes is taken; :func:`solve`
+    refuses stalling schedules with it).
     """
     lv = np.asarray(levels_idx, dtype=np.int64).copy()
     n, L = problem.n, problem.n_levels
@@ -495,7 +533,10 @@ def local_improve(problem: Problem, levels_idx, t_max_s: float, t_min_s: float |
             ok &= f.t_s >= t_min_s
         if not ok.any():
             break
-        j = int(np.flatnonzero(ok)[np.argmin(f.energy_j[ok])])
+        order = np.flatnonzero(ok)[np.argsort(f.energy_j[ok], kind="stable")]     # argmin first
+        j = next((int(k) for k in order if accept is None or accept(cand[k])), None)
+        if j is None:
+            break
         lv, e_best, t_best = cand[j], float(f.energy_j[j]), float(f.t_s[j])
     return lv, e_best, t_best, rounds
 
@@ -503,8 +544,13 @@ def local_improve(problem: Problem, levels_idx, t_max_s: float, t_min_s: float |
 def solve(route, boundaries_m, params: TrainParams | None = None, t_max_s: float = 15000.0,
           v0_mps: float | None = None, t_min_s: float | None = None, mass_kg: float | None = None,
           config: SolverConfig | None = None, problem: Problem | None = None,
-          search: bool = True, improve: bool = True, progress: bool = True) -> OptimalResult:
+          search: bool = True, improve: bool = True, progress: bool = True,
+          allow_stall: bool = False) -> OptimalResult:
     """Least-energy schedule, one level per segment, arriving by ``t_max_s`` (module doc).
+
+    A schedule whose trip stalls (a step ends at the 0.1 m/s speed floor, the thesis's numerical device
+    against a zero speed: the train stands or crawls there) is no trip, and is never returned, unless
+    ``allow_stall=True``; the result's ``meta["floor_m"]`` is the distance at the floor (0 without it).
 
     ``search=False`` skips the label search (the best exactly feasible Lagrangian schedule,
     with the lower bound beside it); ``improve`` then runs :func:`local_improve` on the result.  Raises ``ValueError`` if not even full power
@@ -523,7 +569,7 @@ def solve(route, boundaries_m, params: TrainParams | None = None, t_max_s: float
         # arrives inside the window it is the window optimum too (a relaxation's optimum that is
         # feasible is optimal); only otherwise search the window itself
         plain = solve(route, boundaries_m, params, t_max_s, v0_mps, None, mass_kg, config, problem,
-                      search, improve, progress)
+                      search, improve, progress, allow_stall)
         if plain.arrival_s >= t_min_s:
             meta = dict(plain.meta, t_min_s=t_min_s, window_active=False)
             return OptimalResult(plain.levels_kw, plain.energy_kwh, plain.arrival_s, plain.boundaries_m,
@@ -532,11 +578,14 @@ def solve(route, boundaries_m, params: TrainParams | None = None, t_max_s: float
     fast = problem.simulate(np.full(problem.n, problem.n_levels - 1))
     if fast.arrival_s > t_max_s:
         raise ValueError(f"optimal.solve: even full power arrives at {fast.arrival_s:.1f} s > t_max_s={t_max_s}")
-    lag = _lagrange(problem, t_max_s, t_min_s)
+    if not allow_stall and fast.floor_m > 0:
+        raise ValueError(f"optimal.solve: even full power stalls ({fast.floor_m:.0f} m at the "
+                         f"{problem.params.v_floor_mps:g} m/s floor): the train cannot run this route")
+    lag = _lagrange(problem, t_max_s, t_min_s, allow_stall=allow_stall)
     inc = lag["incumbent"]
     if inc is None and t_min_s is not None:          # aim the Lagrangian step inside the window
         for target in np.linspace(t_min_s, t_max_s, 6)[1:-1][::-1]:
-            inc = _lagrange(problem, float(target), t_min_s, t_max_s)["incumbent"]
+            inc = _lagrange(problem, float(target), t_min_s, t_max_s, allow_stall)["incumbent"]
             if inc is not None:
                 break
     if inc is None and fast.arrival_s <= t_max_s and (t_min_s is None or fast.arrival_s >= t_min_s):
@@ -545,7 +594,7 @@ def solve(route, boundaries_m, params: TrainParams | None = None, t_max_s: float
     found = None
     if search:
         found = _search(problem, t_max_s, t_min_s, lag["lambdas"], lag["V"],
-                        inc[1] if inc else np.inf, lag["lambda"], progress)
+                        inc[1] if inc else np.inf, lag["lambda"], progress, allow_stall)
     if found is None:
         if inc is None:
             raise ValueError(f"optimal.solve: no schedule arrives within [{t_min_s}, {t_max_s}] s")
@@ -556,10 +605,15 @@ def solve(route, boundaries_m, params: TrainParams | None = None, t_max_s: float
     if improve:
         f = problem.simulate_many(sched)
         if f.t_s[0] <= t_max_s and (t_min_s is None or f.t_s[0] >= t_min_s):
-            sched, _, _, rounds = local_improve(problem, sched, t_max_s, t_min_s)
+            sched, _, _, rounds = local_improve(problem, sched, t_max_s, t_min_s,
+                                                accept=None if allow_stall else (lambda lv: not problem.stalls(lv)))
     trip = problem.simulate(sched)
     late = trip.arrival_s > t_max_s or (t_min_s is not None and trip.arrival_s < t_min_s)
-    if inc is not None and (trip.energy_j[-1] > inc[1] or late):
+    stalled = not allow_stall and trip.floor_m > 0
+    if stalled and inc is None:
+        raise ValueError(f"optimal.solve: every schedule found stalls at the {problem.params.v_floor_mps:g} m/s "
+                         f"floor (allow_stall=True to accept a stall as a trip)")
+    if inc is not None and (trip.energy_j[-1] > inc[1] or late or stalled):
         sched = inc[0]                                   # never worse than the feasible incumbent
         trip = problem.simulate(sched)
     trip = Trip(**{**trip.__dict__, "t_max_s": t_max_s})
@@ -568,7 +622,8 @@ def solve(route, boundaries_m, params: TrainParams | None = None, t_max_s: float
             "labels_max": max(counts) if counts else 0, "labels_total": int(sum(counts)),
             "improve_rounds": rounds, "coarsen_max": coarsen, "window_active": t_min_s is not None, "lambda_w": lag["lambda"], "incumbent_kwh": (inc[1] / 3.6e6) if inc else None,
             "lagrange_seconds": t_lag, "step_evaluations": int(problem.n_simulated - sims0),
-            "v_mono_mps": problem.v_mono, "config": problem.config.to_dict()}
+            "v_mono_mps": problem.v_mono, "config": problem.config.to_dict(), "floor_m": trip.floor_m,
+            "allow_stall": bool(allow_stall)}
     return OptimalResult(levels_kw=levels_kw, energy_kwh=trip.energy_kwh, arrival_s=trip.arrival_s,
                          boundaries_m=problem.boundaries_m, seconds=time.perf_counter() - t0, trip=trip,
                          lower_bound_kwh=lag["lower_j"] / 3.6e6, meta=meta)
@@ -606,7 +661,8 @@ def brute_force(route, boundaries_m, params: TrainParams | None = None, t_max_s:
                 chunk: int = 20000, outcomes: tuple[np.ndarray, np.ndarray] | None = None):
     """Enumerate every schedule (L^n) with the batch kernel; return (levels_kw, E_kWh, T_s) of the best.
 
-    For small instances only (the reference for the tests).  ``outcomes``: the instance's
+    For small instances only (the reference for the tests); every schedule counts, those that stall at the
+    speed floor too (compare with ``solve(..., allow_stall=True)``).  ``outcomes``: the instance's
     :func:`schedule_outcomes`, computed once for several targets.
     """
     params = params or TrainParams()
@@ -625,7 +681,7 @@ def brute_force(route, boundaries_m, params: TrainParams | None = None, t_max_s:
 def tradeoff_curve(route, boundaries_m, params: TrainParams | None = None, t_max_s: float = 15000.0,
                    n_points: int = 24, t_hi_factor: float = 1.2, v0_mps: float | None = None,
                    mass_kg: float | None = None, config: SolverConfig | None = None, search: bool = False,
-                   progress: bool = True) -> dict:
+                   progress: bool = True, allow_stall: bool = False) -> dict:
     """Least energy for arrival targets from the fastest trip (full power) to ``t_hi_factor * t_max``.
 
     Each point is :func:`solve` for that target (tables shared); ``search=False`` (default) keeps
@@ -640,7 +696,7 @@ def tradeoff_curve(route, boundaries_m, params: TrainParams | None = None, t_max
     out = {"target_s": [], "arrival_s": [], "energy_kwh": [], "lower_bound_kwh": [], "levels_kw": []}
     for T in tqdm(targets, desc="trade-off", disable=None if progress else True):
         r = solve(route, problem.boundaries_m, problem.params, float(T), problem=problem, search=search,
-                  progress=False)
+                  progress=False, allow_stall=allow_stall)
         out["target_s"].append(float(T))
         out["arrival_s"].append(r.arrival_s)
         out["energy_kwh"].append(r.energy_kwh)
