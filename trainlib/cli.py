@@ -196,6 +196,8 @@ def cmd_simulate(args) -> int:
            "max_speed_mps": round(float(trip.v_mps.max()), 4)}
     if args.plot:
         out["plot"] = str(args.plot)
+    if trip.floor_m > 0:                     # the train stands or crawls at the speed floor somewhere
+        out["floor_m"] = round(trip.floor_m, 1)
     if args.json:
         print_json(out)
         return 0
@@ -204,6 +206,8 @@ def cmd_simulate(args) -> int:
     print(f"  arrival {out['arrival_s']:.1f} s ({abs(out['late_s']):.1f} s {state} for t_max {args.t_max:g} s)")
     print(f"  energy  {out['energy_kwh']:.1f} kWh")
     print(f"  speed   {out['min_speed_mps'] * 3.6:.1f} .. {out['max_speed_mps'] * 3.6:.1f} km/h")
+    if trip.floor_m > 0:
+        print(f"  stalls  {trip.floor_m / 1000:.1f} km at the {params.v_floor_mps:g} m/s speed floor (not a trip)")
     if args.plot:
         print(f"  figure  {args.plot}")
     return 0
@@ -381,18 +385,26 @@ def _cmd_baselines(args) -> int:
     out = {"route": route.name, "t_max_s": args.t_max, "constant_levels": best["levels"],
            "lowest_level_on_time": best["lowest_level"], "lowest_fine_on_time": best["lowest_fine"],
            "crossing_kw": best["crossing_kw"], "fine_kw": best["fine_kw"], "monotone": best["monotone"],
+           "stalling_below_kw": best["stalling_below_kw"],
            "heuristic": {"segmentation": args.segmentation, **heur}}
     if args.json:
         print_json(out)
     else:
         for s in best["levels"]:
+            stall = (f" but stalls: {s['floor_m'] / 1000:.1f} km at the {params.v_floor_mps:g} m/s floor, not a trip"
+                     if s["on_time"] and baselines.stalls(s) else "")
             print(f"{s['power_kw']:6.0f} kW  arrival {s['arrival_s']:9.1f} s  {s['energy_kwh']:8.1f} kWh"
-                  f"  {'on time' if s['on_time'] else 'late'}")
+                  f"  {'on time' if s['on_time'] else 'late'}{stall}")
+        if best["stalling_below_kw"] is not None:
+            print(f"note: every constant power below {best['stalling_below_kw']:g} kW that arrives by t_max stalls "
+                  f"at the {params.v_floor_mps:g} m/s floor on the way; they are not counted as on time")
         if best["lowest_fine"] is None:
             print(f"lowest constant on time: none: no power up to {p_max:g} kW arrives by t_max {args.t_max:g} s")
         else:
             print(f"lowest constant on time: {best['lowest_fine']} (crossing {best['crossing_kw']} kW)")
-        print(f"heuristic: arrival {heur['arrival_s']:.1f} s, {heur['energy_kwh']:.1f} kWh")
+        print(f"heuristic: arrival {heur['arrival_s']:.1f} s, {heur['energy_kwh']:.1f} kWh"
+              + (f"; stalls: {heur['floor_m'] / 1000:.1f} km at the {params.v_floor_mps:g} m/s floor, not a trip"
+                 if baselines.stalls(heur) else ""))
     return 0
 
 
@@ -414,12 +426,14 @@ def _cmd_optimum(args) -> int:
     if args.plot:
         check_new_file(FIGURES_DIR / "optimal_trip.png", args.force, "--plot")
     res = optimal.solve(route, seg.boundaries_m, TrainParams(), args.t_max,
-                        t_min_s=(0.9 * args.t_max if args.window else None))
+                        t_min_s=(0.9 * args.t_max if args.window else None), allow_stall=args.allow_stall)
     out = {"energy_kwh": res.energy_kwh, "arrival_s": res.arrival_s, "levels_kw": res.levels_kw.tolist(),
            "boundaries_m": res.boundaries_m.tolist(), "seconds": res.seconds,
            "lower_bound_kwh": res.lower_bound_kwh, "segmentation": args.segmentation,
            "route": route.name, **{k: res.meta[k] for k in ("labels_max", "labels_total", "lambda_w",
                                                              "incumbent_kwh", "step_evaluations")}}
+    if args.allow_stall:
+        out["floor_m"] = res.meta["floor_m"]
     if args.plot:
         from .plots.optimal import plot_optimal_trip
 
@@ -431,6 +445,8 @@ def _cmd_optimum(args) -> int:
               f"{res.energy_kwh:.2f} kWh, arrival {res.arrival_s:.1f} s (t_max {args.t_max}), "
               f"lower bound {res.lower_bound_kwh:.2f} kWh, {res.seconds:.2f} s")
         print("levels kW:", " ".join(f"{x:.0f}" for x in res.levels_kw))
+        if res.meta["floor_m"] > 0:
+            print(f"stalls: {res.meta['floor_m'] / 1000:.1f} km at the speed floor (accepted by --allow-stall)")
     return 0
 
 
@@ -441,6 +457,8 @@ def _add_optimum_command(subparsers) -> None:
                    choices=("combined", "fixed", "equal", "slope", "speed"))
     p.add_argument("--t-max", type=float, default=15000.0)
     p.add_argument("--window", action="store_true", help="also arrive no earlier than 0.9 t_max")
+    p.add_argument("--allow-stall", action="store_true",
+                   help="accept a schedule that stalls at the 0.1 m/s speed floor as a trip (default: refused)")
     p.add_argument("--plot", action="store_true", help="write figures/optimal_trip.png")
     p.add_argument("--force", action="store_true", help="overwrite an existing --plot figure")
     p.add_argument("--json", action="store_true")

@@ -762,6 +762,15 @@ class Trip:
     t_max_s: float | None = None
     start_speed_mps: float = 0.1
     meta: dict = field(default_factory=dict)
+    v_floor_mps: float = 0.1
+    """The simulation's speed floor (``TrainParams.v_floor_mps``): a step that cannot move the train ends at it."""
+
+    @property
+    def floor_m(self) -> float:
+        """Distance over steps that end at the speed floor: the train stalls there (the floor is the thesis's
+        numerical device against a zero speed, not a way to drive; 0 for a trip that never stalls)."""
+        at_floor = self.v_mps[1:] <= self.v_floor_mps * (1.0 + 1e-12)
+        return float(np.diff(self.x_m)[at_floor].sum()) if at_floor.any() else 0.0
 
     @property
     def arrival_s(self) -> float:
@@ -789,6 +798,7 @@ class Trip:
             "end_speed_mps": round(float(self.v_mps[-1]), 4),
             "min_speed_mps": round(self.v_min_mps, 4),
             "length_m": float(self.x_m[-1] - self.x_m[0]),
+            "floor_m": round(self.floor_m, 3),
         }
         out.update(self.meta)
         return out
@@ -832,7 +842,7 @@ def simulate_trip(route, schedule_w, params: TrainParams | None = None, v0_mps: 
     res = simulate(v0, power, steps.ds_m, steps.dh_m, vmax, params, mass_kg=mass_kg)
     return Trip(x_m=steps.x_m, v_mps=res.v_mps[0], t_s=res.t_s[0], energy_j=res.energy_j[0],
                 power_w=power, speed_limit_mps=vmax, elevation_m=steps.elevation_m,
-                t_max_s=t_max_s, start_speed_mps=v0)
+                t_max_s=t_max_s, start_speed_mps=v0, v_floor_mps=params.v_floor_mps)
 
 
 def simulate_batch(route, schedules_w, params: TrainParams | None = None, v0_mps=None,
