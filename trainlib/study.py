@@ -82,6 +82,7 @@ class TrialFailed(Exception):
 
 
 def check_name(name) -> str:
+    """``name`` if it is a study name (:data:`NAME_RE`), else a one-line ValueError (study and study-report)."""
     if not (isinstance(name, str) and NAME_RE.fullmatch(name)):
         raise ValueError(f"study name {name!r}: use 1-100 letters, digits, '_', '-' or '.', the first a letter or "
                          f"digit (a folder name, not a path)")
@@ -126,7 +127,8 @@ class Knob:
         if self.kind == "categorical":
             return od.CategoricalDistribution(self.choices)
         cls = od.FloatDistribution if self.kind == "float" else od.IntDistribution
-        return cls(self.low, self.high, log=self.log, step=self.step or (None if self.kind == "float" else 1))
+        step = 1 if self.step is None and self.kind == "int" else self.step
+        return cls(self.low, self.high, log=self.log, step=step)
 
     def grid(self) -> list:
         """The values a grid visits (categorical choices or an int range without log)."""
@@ -182,8 +184,9 @@ class StudySpec:
                    knobs=tuple(Knob(**{**k, "choices": tuple(k["choices"])}) for k in d["knobs"]),
                    seeds=tuple(d["seeds"]), masses=tuple(d["masses"]), description=d.get("description", ""))
 
-    def grid_size(self) -> int:
-        return int(np.prod([len(k.grid()) for k in self.knobs]))
+    def grid(self) -> list[dict]:
+        """Every point of a grid study (knob name -> value), in product order."""
+        return [dict(zip([k.name for k in self.knobs], p)) for p in itertools.product(*(k.grid() for k in self.knobs))]
 
     def trial_config(self, params: dict, seed: int, name: str) -> TrainConfig:
         """The TrainConfig of one trial at one seed (raises ValueError on an impossible combination)."""
@@ -352,7 +355,7 @@ def load_study_file(path, *, name: str | None = None) -> StudySpec:
                      masses=tuple(float(m) for m in masses), pruner=pruner, sampler=sampler,
                      description=d.get("description", ""))
     try:
-        size = spec.grid_size() if sampler["kind"] == "grid" else None
+        size = len(spec.grid()) if sampler["kind"] == "grid" else None
     except ValueError as exc:
         raise StudyFileError(f"{src}: space: {exc}") from None
     trials = d.get("trials", size or 16)
@@ -390,7 +393,9 @@ def retry_callback(max_retry: int = MAX_RETRY):
     import optuna
 
     retry = getattr(optuna.storages, "RetryHeartbeatStaleTrialCallback", None) or optuna.storages.RetryFailedTrialCallback
-    retry = retry(max_retry=max_retry)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+        retry = retry(max_retry=max_retry)
 
     def callback(study, trial) -> None:
         trial = copy.deepcopy(trial)
@@ -605,8 +610,7 @@ def claim(study, storage, spec: StudySpec, budget: int) -> bool:
         return False
     if spec.sampler["kind"] == "grid" and not waiting:
         taken = [t.system_attrs.get("fixed_params", t.params) for t in trials if "failed_trial" not in t.system_attrs]
-        points = (dict(zip([k.name for k in spec.knobs], p)) for p in itertools.product(*(k.grid() for k in spec.knobs)))
-        study.enqueue_trial(next(p for p in points if p not in taken))
+        study.enqueue_trial(next(p for p in spec.grid() if p not in taken))
     return True
 
 
@@ -877,8 +881,8 @@ def run_study(spec: StudySpec, *, trials: int | None = None, workers: int = 1, s
     trials = spec.trials if trials is None else int(trials)
     if trials < 1:
         raise ValueError(f"--trials must be a positive integer, got {trials}")
-    if spec.sampler["kind"] == "grid" and trials > spec.grid_size():
-        raise ValueError(f"{spec.source}: --trials {trials} exceeds the grid's {spec.grid_size()} points")
+    if spec.sampler["kind"] == "grid" and trials > len(spec.grid()):
+        raise ValueError(f"{spec.source}: --trials {trials} exceeds the grid's {len(spec.grid())} points")
     if not 1 <= workers <= max_workers():
         raise ValueError(f"--workers {workers}: must be 1 to {max_workers()} here ({WORKERS_PER_CPU} per CPU, "
                          f"{os.cpu_count()} CPUs: each worker trains one trial at a time)")
