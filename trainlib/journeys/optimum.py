@@ -757,101 +757,114 @@ class _Block:
 
 
 def _solve_block(blk: _Block, cfg: JourneyConfig, lam_scale: float):
-    """Coordinate ascent on the window multipliers; the best feasible primal and the best dual."""
+    """Prices of time per group of sections, each group's price searched so that its last point meets
+    its window (Gauss-Seidel sweeps, groups split where an inner point's window is missed).
+
+    Returns (best, point multipliers mu, ok): ``best`` holds the least-energy DP solution met that
+    meets every window ("primal") and the best dual value ("dual") over every evaluation, with
+    g = V_0 - sum_j mu_j B_j (B_j the latest time where mu_j > 0, the earliest where mu_j < 0)."""
     m = len(blk.pts)
-    a = np.zeros(m)
-    b = np.zeros(m)
     tol = cfg.time_tol_s
     best = {"primal": None, "dual": -math.inf}
+    ends = [m - 1]                      # the last point of each group
+    lam = np.zeros(m)                   # price of time of the group ending at each point (0 elsewhere)
+
+    def point_mult():
+        mu = np.zeros(m)
+        for gi, j in enumerate(ends):
+            nxt = lam[ends[gi + 1]] if gi + 1 < len(ends) else 0.0
+            mu[j] = lam[j] - nxt
+        return mu
 
     def evaluate():
+        mu = point_mult()
+        a, b = np.maximum(mu, 0.0), np.maximum(-mu, 0.0)
         r = blk.run(a, b)
         if r is None:
             return None
-        best["dual"] = max(best["dual"], r["dual_j"])
+        if all((mu[j] <= 0 or math.isfinite(r["hi"][j])) and (mu[j] >= 0 or math.isfinite(r["lo"][j]))
+               for j in range(m)):
+            best["dual"] = max(best["dual"], r["dual_j"])
         if np.all(r["t_pts"] <= r["hi"] + tol) and np.all(r["t_pts"] >= r["lo"] - tol):
             if best["primal"] is None or r["energy_j"] < best["primal"]["energy_j"]:
                 best["primal"] = r
         return r
 
-    def search(j, which):
-        """Smallest multiplier a_j (b_j) at which point j is not late (early): the coordinate maximum of
-        the dual. Bracket by factors of 4, then regula falsi (Illinois) on log(multiplier) with bisection
-        steps mixed in, to hi / lo - 1 < lambda_rel_tol."""
-        vec = a if which == "a" else b
-
-        def f(val):                    # > 0: the bound is violated; <= 0: it holds
-            vec[j] = val
+    def search(j):
+        """Price of the group ending at point j so that t_j lies in its window (t_j falls as it rises)."""
+        def f(val):
+            lam[j] = val
             r = evaluate()
             if r is None:
-                return math.inf
-            t = r["t_pts"][j]
-            return (t - r["hi"][j] - tol) if which == "a" else (r["lo"][j] - tol - t)
+                return None
+            return r["t_pts"][j], r["lo"][j], r["hi"][j]
 
-        if f(0.0) <= 0:
-            return True
-        cur = vec[j]
-        hi = max(cur, lam_scale)
-        f_hi = f(hi)
-        lo, f_lo = 0.0, math.inf
-        n = 0
-        while f_hi > 0:
-            lo, f_lo = hi, f_hi
-            hi *= 4.0
-            n += 1
-            if n > 40:
-                return False
-            f_hi = f(hi)
-        if lo == 0.0:
-            lo = hi
-            while True:
-                lo /= 4.0
-                f_lo = f(lo)
-                if f_lo > 0:
-                    break
-                hi, f_hi = lo, f_lo
-                if lo < 1e-12 * lam_scale:
-                    vec[j] = lo
+        t, lo_b, hi_b = f(lam[j])
+        if lo_b - tol <= t <= hi_b + tol:
+            if lam[j] == 0.0 or not (j == m - 1 and len(ends) == 1) or t < hi_b - tol:
+                if not (j == m - 1 and len(ends) == 1 and t < hi_b - tol and lam[j] > 0):
                     return True
-        side = 0
+        late = t > hi_b + tol or (j == m - 1 and len(ends) == 1 and t < hi_b - tol and lam[j] > 0)
+        # bracket: x_ok meets the bound, x_bad does not
+        if late and t > hi_b + tol:
+            x_bad, x_ok, target = lam[j], None, hi_b
+        elif late:
+            x_ok, x_bad, target = lam[j], None, hi_b
+        else:
+            x_bad, x_ok, target = lam[j], None, lo_b
+        step = max(abs(lam[j]), lam_scale)
+        direction = 1.0 if (late and x_ok is None) else -1.0
+        for _ in range(60):
+            x = (x_bad if x_ok is None else x_ok) + direction * step
+            t, _, _ = f(x)
+            good = (t <= target + tol) if late else (t >= target - tol)
+            if good:
+                if x_ok is None:
+                    x_ok = x
+                else:
+                    x_ok = x
+                if x_bad is not None:
+                    break
+            else:
+                x_bad = x
+                if x_ok is not None:
+                    break
+            step *= 4.0
+        else:
+            return False
+        if x_ok is None or x_bad is None:
+            return False
         it = 0
-        while hi / lo - 1.0 > cfg.lambda_rel_tol and it < cfg.max_search_passes and f_hi < -1e-9:
+        while abs(x_ok - x_bad) > cfg.lambda_rel_tol * max(abs(x_ok), lam_scale * 1e-3) and it < cfg.max_search_passes:
             it += 1
-            xl, xh = math.log(lo), math.log(hi)
-            if it % 3 == 0 or not math.isfinite(f_lo):
-                x = 0.5 * (xl + xh)
+            mid = 0.5 * (x_ok + x_bad)
+            t, _, _ = f(mid)
+            if (t <= target + tol) if late else (t >= target - tol):
+                x_ok = mid
             else:
-                fl = f_lo * (0.5 if side == -1 else 1.0)
-                fh = f_hi * (0.5 if side == 1 else 1.0)
-                x = xl + (xh - xl) * fl / (fl - fh)
-                x = min(max(x, xl + 0.02 * (xh - xl)), xh - 0.02 * (xh - xl))
-            mid = math.exp(x)
-            fm = f(mid)
-            if fm <= 0:
-                hi, f_hi = mid, fm
-                side = 1 if side != 1 else 2
-            else:
-                lo, f_lo = mid, fm
-                side = -1 if side != -1 else -2
-        vec[j] = hi
+                x_bad = mid
+        lam[j] = x_ok
+        evaluate()
         return True
 
     if evaluate() is None:
         raise ValueError("no speed profile on the grid meets the limits and stops of this journey")
     for _ in range(max(1, cfg.window_sweeps)):
-        before = (a.copy(), b.copy())
-        for j in reversed(range(m)):
-            if math.isfinite(blk.pts[j].latest) and not search(j, "a"):
-                return best, a, b, False
-            if math.isfinite(blk.pts[j].earliest) and not search(j, "b"):
-                return best, a, b, False
-        if m == 1:
-            break
-        moved = np.max(np.abs(np.concatenate([a - before[0], b - before[1]])) /
-                       np.maximum(np.concatenate([a, b]), 1.0))
-        if moved < 10 * cfg.lambda_rel_tol and best["primal"] is not None:
-            break
-    return best, a, b, True
+        for j in list(ends):
+            if not search(j):
+                return best, point_mult(), False
+        r = blk.run(np.maximum(point_mult(), 0), np.maximum(-point_mult(), 0))
+        bad = [j for j in range(m) if j not in ends and
+               not (r["lo"][j] - tol <= r["t_pts"][j] <= r["hi"][j] + tol)]
+        if not bad:
+            if best["primal"] is not None:
+                break
+            continue
+        j = bad[0]                       # split the group at the first missed point
+        gi = next(i for i, e in enumerate(ends) if e > j)
+        lam[j] = lam[ends[gi]]
+        ends.insert(gi, j)
+    return best, point_mult(), True
 
 
 # ---------------------------------------------------------------------------------------------
@@ -994,6 +1007,17 @@ def solve_journey(course: Course, train: TrainModel, journey=None, *, t_max_s=No
         t_lim = pts[-1].latest
         if math.isfinite(t_lim) and t_lim < t_min - 1e-9 and all(not p.wait for p in pts[1:]):
             raise ValueError(f"t_max {t_lim:g} s is below the minimum running time {t_min:.3f} s")
+    # windows no run can meet: the envelope is the fastest between any two nodes
+    v_env = fastest.table["speed_mps"].to_numpy()
+    if v_env.size == course.position_m.size:
+        t_env = np.concatenate([[0.0], np.cumsum(2.0 * course.ds_m / (v_env[:-1] + v_env[1:]))])
+        for i, p in enumerate(pts):
+            for q in pts[i + 1:]:
+                need = t_env[q.k] - t_env[p.k]
+                if math.isfinite(p.earliest) and math.isfinite(q.latest) and p.earliest + need > q.latest + 1e-6:
+                    raise ValueError(f"the windows cannot be met: from {course.position_m[p.k]:.1f} m (earliest "
+                                     f"{p.earliest:g} s) to {course.position_m[q.k]:.1f} m (latest {q.latest:g} s) "
+                                     f"the fastest run takes {need:.1f} s")
     sp, cnt = _speed_table(course, train, cfg.dv_mps, v_start_mps, v_end_mps, stop_nodes, bounds)
     c = train_constants(train, use_regen)
     lam_scale = 0.2 * train.max_traction_power_w
@@ -1029,7 +1053,7 @@ def solve_journey(course: Course, train: TrainModel, journey=None, *, t_max_s=No
             sub_sp = sp[k0:k1 + 1].copy()
             blk = _Block(course.ds_m[sl].copy(), course.grade[sl].copy(), sub_sp, cnt[k0:k1 + 1].copy(), c,
                          rel, t_dep, offsets, interpolate=cfg.interpolate, near=cfg.grid_candidates)
-            best, a, b, ok = _solve_block(blk, cfg, lam_scale)
+            best, mu, ok = _solve_block(blk, cfg, lam_scale)
             meta["dp_passes"] += blk.passes
             if best["primal"] is None:
                 where = f" (block {bi} from {course.position_m[k0]:.1f} m)" if len(cuts) > 1 else ""
@@ -1039,7 +1063,7 @@ def solve_journey(course: Course, train: TrainModel, journey=None, *, t_max_s=No
             speed[k0:k1 + 1] = r["speed"]
             dp_energy += r["energy_j"]
             lower += best["dual"]
-            meta["multipliers_w"].append({"latest": a.tolist(), "earliest": b.tolist()})
+            meta["multipliers_w"].append(mu.tolist())
             arr = float(r["t_pts"][-1])
             if nxt is not None:
                 if math.isfinite(nxt.earliest) and arr + min_dwell > nxt.earliest:
