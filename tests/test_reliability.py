@@ -407,3 +407,91 @@ def test_d_the_cli_flags_a_stall_in_one_line(capsys):
 
     res = json.loads(capsys.readouterr().out)
     assert res["lowest_level_on_time"]["power_kw"] > 0 and res["constant_levels"][0]["floor_m"] > 0
+
+
+# ---------------------------------------------------------------------------
+# F. a gap where the optimum needs 0 kWh; Ctrl-C
+# ---------------------------------------------------------------------------
+
+def test_f_gap_where_the_optimum_needs_no_energy():
+    from trainlib.general_training import format_drive
+    from trainlib.optimal import gap_fields, gap_pct
+
+    assert gap_pct(103.0, 100.0) == 100.0 * (103.0 / 100.0 - 1.0)
+    assert gap_pct(0.0, 0.0) == 0.0 and gap_pct(5.0, 0.0) is None
+    g = gap_fields(5.0, 0.0)
+    assert g["gap_kwh"] == 5.0 and g["gap_pct"] is None and "0 kWh" in g["gap_reason"]
+    out = {"segments": [{"start_km": 0.0, "end_km": 1.0, "power_kw": 200.0}], "optimum_levels_kw": [0.0],
+           "route": "r", "t_max_s": 100.0, "mass_t": 1750.0, "from_km": 0.0, "start_speed_kmh": 40.0,
+           "elapsed_s": 0.0, "feasible": True, "energy_kwh": 5.0, "arrival_s": 90.0, "on_time": True,
+           "slack_scale": 1.0, "mass_scale": 1.0, "grade_scale": 1.0, "search_ms": 0.0, "policy_energy_kwh": 5.0,
+           "optimum_energy_kwh": 0.0, "optimum_arrival_s": 95.0, "decision_ms": 1.0, "network_ms": 1.0, **g}
+    assert "gap +5.0 kWh (the optimum needs 0 kWh: no percentage)" in format_drive(out)
+
+
+def test_f_a_late_replan_whose_optimum_coasts_to_the_end(capsys):
+    """The issue's case: the optimum from km 30.5 needs 0 kWh; drive ends normally with a defined gap."""
+    import json
+
+    argv = ["drive", "--route", str(REPO / "data" / "ttobench" / "tracks" / "CH_Fribourg_Bern.json"), "--t-max",
+            "1700", "--from-km", "30.5", "--speed-kmh", "40", "--elapsed-s", "1550", "--json"]
+    assert cli_main(argv) == 0
+    res = json.loads(capsys.readouterr().out.splitlines()[-1])
+    assert res["optimum_energy_kwh"] == 0.0 and res["gap_kwh"] == res["energy_kwh"] - 0.0
+    assert (res["gap_pct"] is None) == (res["energy_kwh"] > 0)
+
+
+def _sigint_when(proc, ready, timeout=300.0):
+    import subprocess
+    import time
+
+    t0 = time.time()
+    while not ready() and proc.poll() is None and time.time() - t0 < timeout:
+        time.sleep(0.05)
+    assert proc.poll() is None, "the process ended before it could be interrupted"
+    proc.send_signal(signal.SIGINT)
+    try:
+        _, err = proc.communicate(timeout=120)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        raise
+    return proc.returncode, err
+
+
+def test_f_ctrl_c_in_train_keeps_the_checkpoint_and_says_how_to_resume(tmp_path):
+    import shlex
+    import subprocess
+    import sys
+
+    from test_run_folders import tiny_toml
+
+    cfg = tiny_toml(tmp_path, episodes=100000)
+    out = tmp_path / "run"
+    argv = ["train", str(cfg), "--out", str(out), "--no-figures"]
+    proc = subprocess.Popen([sys.executable, "-m", "trainlib", *argv], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True, cwd=REPO)
+    rc, err = _sigint_when(proc, lambda: (out / "checkpoint.pt").exists())
+    assert rc == 130, err
+    lines = [x for x in err.splitlines() if x.strip() and not x.startswith("train")]
+    assert lines == [f"interrupted: kept the last checkpoint {out / 'checkpoint.pt'}; continue with: python -m "
+                     f"trainlib {shlex.join(argv + ['--resume'])}"], err
+    assert "Traceback" not in err and _leftovers(out) == []
+    import torch
+
+    ck = torch.load(out / "checkpoint.pt", weights_only=True)          # whole, not partial
+    assert ck["next_episode"] > 0 if "next_episode" in ck else ck
+
+
+def test_f_ctrl_c_in_drive_writes_nothing(tmp_path):
+    import subprocess
+    import sys
+    import time
+
+    csv = tmp_path / "advice.csv"
+    proc = subprocess.Popen([sys.executable, "-m", "trainlib", "drive", "--t-max", "15000", "--csv", str(csv)], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, cwd=REPO)
+    t0 = time.time()
+    rc, err = _sigint_when(proc, lambda: time.time() - t0 > 6.0)   # inside the planning (it takes longer)
+    assert rc == 130 and err == f"interrupted: nothing written (--csv {csv} is written only once the advice is " \
+                                f"complete)\n", err
+    assert list(tmp_path.iterdir()) == []

@@ -629,6 +629,25 @@ def solve(route, boundaries_m, params: TrainParams | None = None, t_max_s: float
                          lower_bound_kwh=lag["lower_j"] / 3.6e6, meta=meta)
 
 
+def gap_pct(energy_kwh: float, optimum_kwh: float) -> float | None:
+    """Energy above the exact optimum in percent, ``100 (E / E* - 1)``; the one definition every gap uses.
+
+    Where the optimum needs no energy (E* = 0: the train coasts to the end, e.g. a late replan downhill)
+    there is no percentage: ``None`` (0.0 if E is 0 too).  Report the absolute excess beside it
+    (:func:`gap_fields`: ``gap_kwh`` and ``gap_reason``)."""
+    e, o = float(energy_kwh), float(optimum_kwh)
+    if o > 0:
+        return 100.0 * (e / o - 1.0)
+    return 0.0 if e == o else None
+
+
+def gap_fields(energy_kwh: float, optimum_kwh: float) -> dict:
+    """``gap_pct`` (:func:`gap_pct`), ``gap_kwh`` (E - E*) and ``gap_reason`` (None, or why there is no %)."""
+    g = gap_pct(energy_kwh, optimum_kwh)
+    return {"gap_pct": g, "gap_kwh": float(energy_kwh) - float(optimum_kwh),
+            "gap_reason": None if g is not None else "the optimum needs 0 kWh: no percentage; see gap_kwh"}
+
+
 def schedule_outcomes(route, boundaries_m, params: TrainParams | None = None, v0_mps: float | None = None,
                       mass_kg: float | None = None, chunk: int = 20000) -> tuple[np.ndarray, np.ndarray]:
     """Every schedule (L^n; schedule k has level ``(k // L^(n-1-j)) % L`` on segment j) simulated with the
