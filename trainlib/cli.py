@@ -512,6 +512,7 @@ def _cmd_train(args) -> int:
         raise ValueError(f"--episodes {cfg.episodes} gives no evaluation: {args.config} evaluates every "
                          f"{cfg.eval_every} episodes (eval_every); train at least {cfg.eval_every}")
     out = Path(args.out) if args.out else training.RUNS_DIR / cfg.name
+    args.run_dir_ = out                      # for the Ctrl-C message (main)
     summary = training.train(cfg, out, resume=args.resume, reference_dir=args.reference, overwrite=args.overwrite,
                              figures=not args.no_figures)
     if args.json:
@@ -645,28 +646,33 @@ def _cmd_drive(args) -> int:
     from . import general_training
 
     torch.set_num_threads(1)                 # a batch of one: no thread-pool wake-ups per decision
+    if args.csv is not None:                 # refuse a bad --csv before the work, write it after all of it
+        check_new_file(args.csv, args.force, "--csv")
     out = general_training.plan_drive(args.policy, args.route, t_max_s=args.t_max, mass_t=args.mass_t,
                                       from_km=args.from_km, speed_kmh=args.speed_kmh, elapsed_s=args.elapsed_s,
                                       search=not args.no_search, rollout=args.rollout, polish=args.polish)
+    table = general_training.format_drive(out)
+    line = None
+    if args.json:
+        line = json.dumps({k: out[k] for k in ("energy_kwh", "arrival_s", "on_time", "optimum_energy_kwh", "gap_pct",
+                                               "gap_kwh", "gap_reason",
+                                               "levels_kw", "boundaries_m", "decision_ms", "feasible",
+                                               "slack_scale", "mass_scale", "grade_scale", "search_ms",
+                                               "views_energy_kwh", "rollout_steps", "rollout_energy_kwh",
+                                               "polish_moves", "policy_energy_kwh")},
+                          allow_nan=False)
     if args.csv is not None:
         import pandas as pd
 
-        p = Path(args.csv)
-        if p.exists() and not args.force:
-            raise ValueError(f"{p}: exists; pass --force to overwrite it")
-        if p.is_dir():
-            raise ValueError(f"{p}: is a folder, not a file")
-        pd.DataFrame(out["segments"]).to_csv(p, index=False)
+        from .fileio import atomic_writer
+
+        with atomic_writer(check_new_file(args.csv, args.force, "--csv"), "w", newline="") as fh:
+            pd.DataFrame(out["segments"]).to_csv(fh, index=False)
     if args.json:
-        print(general_training.format_drive(out), file=sys.stderr)
-        print(json.dumps({k: out[k] for k in ("energy_kwh", "arrival_s", "on_time", "optimum_energy_kwh", "gap_pct",
-                                              "levels_kw", "boundaries_m", "decision_ms", "feasible",
-                                              "slack_scale", "mass_scale", "grade_scale", "search_ms",
-                                              "views_energy_kwh", "rollout_steps", "rollout_energy_kwh",
-                                              "polish_moves", "policy_energy_kwh")},
-                         allow_nan=False))
+        print(table, file=sys.stderr)
+        print(line)
     else:
-        print(general_training.format_drive(out))
+        print(table)
     return 0
 
 
@@ -1074,11 +1080,34 @@ def print_json(obj) -> None:
     sys.stdout.write(text + "\n")
 
 
+def _interrupted(args, argv) -> str:
+    """The one line a Ctrl-C prints: what was kept (every file is written atomically: nothing partial)."""
+    import shlex
+
+    command = getattr(args, "command", None)
+    if command in ("train", "main"):
+        out = getattr(args, "run_dir_", None)
+        if out is None and command == "main":
+            out = Path(args.out) if args.out else Path(__file__).resolve().parents[1] / "runs" / "main"
+        if out is not None and (Path(out) / "checkpoint.pt").exists():
+            again = [a for a in argv if a != "--overwrite"] + ([] if "--resume" in argv else ["--resume"])
+            return (f"interrupted: kept the last checkpoint {Path(out) / 'checkpoint.pt'}; continue with: "
+                    f"python -m trainlib {shlex.join(again)}")
+        return "interrupted before the first checkpoint: nothing kept, nothing partial written"
+    if command == "drive" and getattr(args, "csv", None):
+        return f"interrupted: nothing written (--csv {args.csv} is written only once the advice is complete)"
+    return "interrupted: nothing partial written (trainlib writes every file atomically)"
+
+
 def main(argv=None) -> int:
     parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
     args = parser.parse_args(argv)
     try:
         result = args.func(args)
+    except KeyboardInterrupt:                # Ctrl-C: one line, exit 130 (128 + SIGINT)
+        print(_interrupted(args, argv), file=sys.stderr)
+        return 130
     except UnicodeEncodeError as exc:
         if _is_stdout_encoding(exc.encoding):
             bad = exc.object[exc.start:exc.end]

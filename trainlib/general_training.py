@@ -574,19 +574,19 @@ def evaluate_instance(task) -> dict:
             "mass_t": inst.mass_kg / 1000.0, "t_max_s": inst.t_max_s, "n_segments": course.n,
             "energy_kwh": res["energy_kwh"], "arrival_s": res["arrival_s"], "on_time": bool(res["on_time"]),
             "shielded": res["shielded"], "optimum_kwh": opt.energy_kwh, "optimum_arrival_s": opt.arrival_s,
-            "gap_pct": 100.0 * (res["energy_kwh"] / opt.energy_kwh - 1.0),
+            "gap_pct": _gap(res["energy_kwh"], opt.energy_kwh),
             "best_constant_kw": best["power_kw"] if best else None, "best_constant_kwh": best_e,
-            "gap_vs_best_constant_pct": 100.0 * (res["energy_kwh"] / best_e - 1.0),
-            "best_constant_gap_pct": 100.0 * (best_e / opt.energy_kwh - 1.0),
+            "gap_vs_best_constant_pct": _gap(res["energy_kwh"], best_e),
+            "best_constant_gap_pct": _gap(best_e, opt.energy_kwh),
             "heuristic_kwh": heur["energy_kwh"], "heuristic_on_time": bool(heur["arrival_s"] <= inst.t_max_s),
-            "heuristic_gap_pct": 100.0 * (heur["energy_kwh"] / opt.energy_kwh - 1.0),
+            "heuristic_gap_pct": _gap(heur["energy_kwh"], opt.energy_kwh),
             "decision_ms": res["observe_ms"] + res["network_ms"], "network_ms": res["network_ms"],
             "slack_scale": res["slack_scale"], "mass_scale": res["mass_scale"], "grade_scale": res["grade_scale"],
             "search_ms": res["search_ms"], "policy_kwh": res["policy_energy_kwh"], "policy_on_time": bool(res["policy_on_time"]),
-            "policy_gap_pct": 100.0 * (res["policy_energy_kwh"] / opt.energy_kwh - 1.0),
-            "views_kwh": res["views_energy_kwh"], "views_gap_pct": 100.0 * (res["views_energy_kwh"] / opt.energy_kwh - 1.0),
+            "policy_gap_pct": _gap(res["policy_energy_kwh"], opt.energy_kwh),
+            "views_kwh": res["views_energy_kwh"], "views_gap_pct": _gap(res["views_energy_kwh"], opt.energy_kwh),
             "rollout_steps": res["rollout_steps"], "rollout_kwh": res["rollout_energy_kwh"],
-            "rollout_gap_pct": 100.0 * (res["rollout_energy_kwh"] / opt.energy_kwh - 1.0),
+            "rollout_gap_pct": _gap(res["rollout_energy_kwh"], opt.energy_kwh),
             "polish_moves": res["polish_moves"], "drive_s": t_drive, "optimum_s": t_opt}
 
 
@@ -604,6 +604,12 @@ def replan_course(route, t_max_s: float, mass_kg: float, params: TrainParams, fr
         return base, int(near[0])
     nb = np.sort(np.append(b, from_m))
     return Course(route, t_max_s, mass_kg, params, boundaries_m=nb), int(np.searchsorted(nb, from_m))
+
+
+def _gap(energy_kwh: float, optimum_kwh: float) -> float:
+    """:func:`trainlib.optimal.gap_pct` as a table number (NaN where the optimum needs 0 kWh: no percentage)."""
+    g = optimal.gap_pct(energy_kwh, optimum_kwh)
+    return math.nan if g is None else g
 
 
 def optimum_from(course: Course, state: DriveState, config: optimal.SolverConfig | None = None):
@@ -686,7 +692,8 @@ def plan_drive(policy=None, route=None, *, t_max_s: float | None, mass_t: float 
            "on_time": bool(res["on_time"]),
            "optimum_energy_kwh": None if opt is None else opt.energy_kwh,
            "optimum_arrival_s": None if opt is None else opt.arrival_s + state.t_s,
-           "gap_pct": None if opt is None else 100.0 * (res["energy_kwh"] / opt.energy_kwh - 1.0),
+           **({"gap_pct": None, "gap_kwh": None, "gap_reason": "no optimum: not even full power is on time"}
+              if opt is None else optimal.gap_fields(res["energy_kwh"], opt.energy_kwh)),
            "levels_kw": [r["power_kw"] for r in res["segments"]],
            "optimum_levels_kw": None if opt is None else [float(x) for x in opt.levels_kw],
            "boundaries_m": [float(x) for x in course.boundaries_m[state.i:]],
@@ -717,7 +724,9 @@ def format_drive(out: dict) -> str:
                  + (f" (searched in {out['search_ms']:.0f} ms; as trained: {out['policy_energy_kwh']:.1f} kWh)"
                     if out["search_ms"] > 0 else ""))
     if out["optimum_energy_kwh"] is not None:
+        gap = (f"gap {out['gap_pct']:+.2f} %" if out["gap_pct"] is not None else
+               f"gap {out['gap_kwh']:+.1f} kWh (the optimum needs 0 kWh: no percentage)")
         lines.append(f"exact optimum: {out['optimum_energy_kwh']:.1f} kWh, arrival {out['optimum_arrival_s']:.1f} s; "
-                     f"gap {out['gap_pct']:+.2f} %")
+                     + gap)
     lines.append(f"one decision: {out['decision_ms']:.3f} ms (network {out['network_ms']:.3f} ms)")
     return "\n".join(lines)

@@ -675,8 +675,12 @@ class OptimumCache:
 
 
 def gap_pct(energy_kwh: float, optimum_kwh: float) -> float:
-    """Energy above the exact optimum in percent."""
-    return 100.0 * (float(energy_kwh) / float(optimum_kwh) - 1.0)
+    """Energy above the exact optimum in percent (:func:`trainlib.optimal.gap_pct`; an objective needs a number:
+    inf where the optimum needs 0 kWh and the run does not)."""
+    from .optimal import gap_pct as pct
+
+    g = pct(energy_kwh, optimum_kwh)
+    return math.inf if g is None else g
 
 
 def assess_run(run_dir, masses, cache: OptimumCache) -> dict:

@@ -875,7 +875,7 @@ def recommend(run: TrainedRun, mass_kg: float | None = None, with_optimum: bool 
         for r, lv in zip(rows, levels):
             r["optimal_power_kw"] = float(lv)
         out["optimum"] = {"energy_kwh": float(res.energy_kwh), "arrival_s": float(res.arrival_s),
-                          "gap_pct": 100.0 * (trip.energy_kwh / float(res.energy_kwh) - 1.0)}
+                          **optimal.gap_fields(trip.energy_kwh, float(res.energy_kwh))}
     return out
 
 
@@ -909,5 +909,6 @@ def format_recommendation(rec: dict) -> str:
                  f"punishments {rec['punishments']} (mass {rec['mass_kg'] / 1000:.0f} t)")
     if opt:
         lines.append(f"exact optimum: arrival {opt['arrival_s']:.0f} s, energy {opt['energy_kwh']:.1f} kWh; "
-                     f"agent uses {opt['gap_pct']:+.2f} %")
+                     + (f"agent uses {opt['gap_pct']:+.2f} %" if opt.get("gap_pct") is not None
+                        else f"agent uses {opt['gap_kwh']:+.1f} kWh more (the optimum needs 0 kWh)"))
     return "\n".join(lines)
