@@ -877,7 +877,7 @@ def _pareto(t, e):
     keep = []
     best_e = math.inf
     for q in order:
-        if e[q] < best_e - 1e-12 * max(1.0, abs(best_e)):
+        if best_e == math.inf or e[q] < best_e - 1e-12 * max(1.0, abs(best_e)):
             keep.append(q)
             best_e = e[q]
     return np.array(keep, np.int64)
