@@ -440,8 +440,10 @@ class PolicyConfig:
     fitted to the same labels and deciding together (:class:`EnsembleNet`)."""
 
     def __post_init__(self) -> None:
-        if not (isinstance(self.members, int) and not isinstance(self.members, bool) and self.members >= 1):
-            raise ValueError(f"members must be a positive integer, got {self.members!r}")
+        for name in ("hidden", "members"):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and not isinstance(v, bool) and v >= 1):
+                raise ValueError(f"{name} must be a positive integer, got {v!r}")
 
     def to_dict(self) -> dict:
         d = {"hidden": self.hidden, "obs": self.obs.to_dict(), "params": self.params.to_dict()}
