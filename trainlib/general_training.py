@@ -104,31 +104,7 @@ class GeneralTrainConfig:
         for key, off in RETIRED_KEYS.items():   # the training.json of policies trained while they were options
             if key in d and d.pop(key) != off and off is not None:
                 raise ValueError(f"{source}: {key} is no longer an option (git checkout 552e11b to train with it)")
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(d) - known
-        if unknown:
-            raise ValueError(f"{source}: unknown key(s) {sorted(unknown)}; known: {sorted(known)}")
-        pol = d.pop("policy", {})
-        pol = dict(pol) if isinstance(pol, dict) else pol
-        obs = _from_table(ObsConfig, pol.pop("obs", {}), f"{source}: policy.obs") if isinstance(pol, dict) else ObsConfig()
-        params = TrainParams.from_dict(pol.pop("params")) if isinstance(pol, dict) and "params" in pol else TrainParams()
-        try:
-            policy = PolicyConfig(hidden=int(pol.get("hidden", 256)), obs=obs, params=params,
-                                  members=pol.get("members", 1))
-        except ValueError as exc:
-            raise ValueError(f"{source}: policy: {exc}") from None
-        dist = d.pop("distribution", None)
-        if isinstance(dist, dict):
-            dist = dict(dist)
-            gen = _from_table(generator.GeneratorConfig, dist.pop("generator", {}), f"{source}: distribution.generator")
-            families = {}
-            for name in ("wide", "hilly"):
-                table = dist.pop(name, None)
-                families[name] = None if table is None else _from_table(generator.GeneratorConfig, table,
-                                                                        f"{source}: distribution.{name}")
-            dist = _from_table(generator.InstanceDistribution, dist, f"{source}: distribution", generator=gen,
-                               **families)
-        cfg = cls(**d, policy=policy, **({"distribution": dist} if dist is not None else {}))
+        cfg = _from_table(cls, d, source)
         for name in ("rounds", "first_instances", "instances_per_round", "states_per_trip", "epochs",
                      "batch_size", "validation_instances", "workers"):
             v = getattr(cfg, name)
@@ -155,17 +131,21 @@ def cosine_lr(lr: float, step: int, n_steps: int) -> float:
     return 0.5 * lr * (1.0 + math.cos(math.pi * step / n_steps))
 
 
-def _from_table(cls, d: dict, where: str, **given):
-    """A frozen config dataclass from a TOML table (lists become tuples); an unknown key or a bad value
-    raises ValueError naming ``where``.  ``given``: fields already built (nested tables)."""
+def _from_table(cls, d: dict, source: str, where: str = ""):
+    """A frozen config dataclass from a TOML table, its tables (:data:`_TABLES`) built first, lists as
+    tuples; an unknown key or a bad value raises ValueError naming ``source`` and the table."""
+    at = f"{source}: {where}" if where else source
     known = {f.name for f in dataclasses.fields(cls)}
     if not isinstance(d, dict) or set(d) - known:
         bad = sorted(set(d) - known) if isinstance(d, dict) else d
-        raise ValueError(f"{where}: unknown key(s) {bad}; known: {sorted(known)}")
+        raise ValueError(f"{at}: unknown key(s) {bad}; known: {sorted(known)}")
+    tables = _TABLES.get(cls, {})
+    kw = {k: _from_table(tables[k], v, source, f"{where}.{k}".lstrip(".")) if k in tables and v is not None
+          else tuple(v) if isinstance(v, list) else v for k, v in d.items()}      # (a family may be None)
     try:
-        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}, **given)
+        return cls(**kw)
     except (TypeError, ValueError) as exc:
-        raise ValueError(f"{where}: {exc}") from None
+        raise ValueError(f"{at}: {exc}") from None
 
 
 def _merge_tables(base: dict, d: dict) -> dict:

@@ -2,7 +2,7 @@
 
 The whole algorithm is :func:`train`, top to bottom (CleanRL style; thesis 2.4-2.5); what is not the
 algorithm is a small helper it calls (Stable-Baselines3 style): :func:`evaluate` (greedy trips by
-:func:`trainlib.env.rollout`), :func:`select_model` (Eq. 32), :func:`save_checkpoint` /
+:func:`trainlib.env.rollout`), :func:`run_episode` (step 2's inner loop), :func:`select_model` (Eq. 32), :func:`save_checkpoint` /
 :func:`load_checkpoint`, :class:`Stopwatch` (timing probes), :func:`write_run` and
 :func:`write_run_figures`.  The env is :func:`trainlib.wrappers.make_env` of the config's ``[env]``.
 
@@ -507,12 +507,50 @@ class Stopwatch:
 
 @dataclass(eq=False)
 class Learner:
-    """What the loop trains and a checkpoint saves: the networks, the optimiser, the replay buffer."""
+    """What the loop trains and a checkpoint saves: the networks, the optimiser, the replay buffer
+    (and the n-step accumulator, flushed at every episode end)."""
 
     policy: QNetwork
     target: QNetwork
     optimizer: torch.optim.Optimizer
     buffer: ReplayBuffer
+    nstep: NStepAccumulator | None = None
+
+    @classmethod
+    def create(cls, cfg: TrainConfig, n_obs: int, n_act: int) -> "Learner":
+        """Fresh networks (the target a copy of the policy), Adam at alpha_max, an empty buffer (thesis 2.4)."""
+        policy = QNetwork(n_obs, n_act, cfg.hidden, cfg.dropout)
+        target = QNetwork(n_obs, n_act, cfg.hidden, 0.0)
+        target.load_state_dict(policy.state_dict())
+        target.eval()
+        optimizer = torch.optim.Adam(policy.parameters(), lr=cfg.lr_max, fused=True)   # fused: ~15 % faster on CPU
+        return cls(policy, target, optimizer, ReplayBuffer(cfg.buffer_size, n_obs, discounts=cfg.n_step > 1),
+                   NStepAccumulator(cfg.n_step, cfg.gamma) if cfg.n_step > 1 else None)
+
+
+def run_episode(cfg: TrainConfig, env, obs, learner: Learner, eps: float, rng, clock: "Stopwatch"):
+    """One training episode from ``obs`` (just reset): an epsilon-greedy action per segment, each transition
+    stored, one learning step (Eqs. 26-29; plus a soft target update, Eq. 23) per step once the buffer
+    holds a batch.  Returns (reward, losses, steps, last info)."""
+    policy, target, buffer = learner.policy, learner.target, learner.buffer
+    ep_reward, losses, done, n_steps = 0.0, [], False, 0
+    while not done:
+        clock.start()
+        action = epsilon_greedy(policy, obs, eps, rng, int(env.action_space.n), eval_mode=cfg.dropout > 0)
+        clock.lap("act_s")
+        next_obs, reward, done, _, info = env.step(action)
+        clock.lap("physics_s")
+        store_transition(buffer, learner.nstep, obs, action, reward, next_obs, done)
+        if buffer.size >= cfg.batch_size:                                        # Eqs. (26)-(29)
+            losses.append(learn_step(policy, target, learner.optimizer, buffer.sample(rng, cfg.batch_size), cfg.gamma,
+                                     double=cfg.double_dqn))
+            if cfg.target_update == "soft":
+                soft_update(target, policy, cfg.tau)                              # Eq. (23)
+        clock.lap("learn_s")
+        obs = next_obs
+        ep_reward += reward
+        n_steps += 1
+    return ep_reward, losses, n_steps, info
 
 
 def _rng_state_json(rng: np.random.Generator) -> str:
@@ -625,16 +663,8 @@ def _train_locked(cfg: TrainConfig, out: Path, route: Route, boundaries_m, resum
     eval_env = make_env(route, cfg.env, cfg.params, boundaries_m=nominal_m)
     check_t_max(cfg.env.t_max_s, route, cfg.params, boundaries_m=nominal_m, what=f"run {cfg.name}: env.t_max_s")
 
-    # --- agent: networks, optimiser, replay memory (thesis 2.4) --------------------------------------
-    n_obs, n_act = int(env.observation_space.shape[0]), int(env.action_space.n)
-    policy = QNetwork(n_obs, n_act, cfg.hidden, cfg.dropout)
-    target = QNetwork(n_obs, n_act, cfg.hidden, 0.0)
-    target.load_state_dict(policy.state_dict())
-    target.eval()
-    optimizer = torch.optim.Adam(policy.parameters(), lr=cfg.lr_max, fused=True)   # fused: ~15 % faster on CPU
-    buffer = ReplayBuffer(cfg.buffer_size, n_obs, discounts=cfg.n_step > 1)
-    nstep = NStepAccumulator(cfg.n_step, cfg.gamma) if cfg.n_step > 1 else None   # flushed at every episode end
-    learner = Learner(policy, target, optimizer, buffer)
+    learner = Learner.create(cfg, int(env.observation_space.shape[0]), int(env.action_space.n))   # thesis 2.4
+    policy, target, optimizer = learner.policy, learner.target, learner.optimizer
     fingerprint = route_fingerprint(route)
     ckpt_path = out / "checkpoint.pt"
     history, snapshots, start, clock = [], [], 0, Stopwatch()   # snapshots: policy weights at every evaluation
@@ -651,23 +681,7 @@ def _train_locked(cfg: TrainConfig, out: Path, route: Route, boundaries_m, resum
         for group in optimizer.param_groups:
             group["lr"] = alpha
         obs, info0 = env.reset(seed=cfg.seed if k == 0 else None)
-        ep_reward, losses, done, n_steps = 0.0, [], False, 0
-        while not done:
-            clock.start()
-            action = epsilon_greedy(policy, obs, eps, rng, n_act, eval_mode=cfg.dropout > 0)
-            clock.lap("act_s")
-            next_obs, reward, done, _, info = env.step(action)
-            clock.lap("physics_s")
-            store_transition(buffer, nstep, obs, action, reward, next_obs, done)
-            if buffer.size >= cfg.batch_size:                                        # Eqs. (26)-(29)
-                losses.append(learn_step(policy, target, optimizer, buffer.sample(rng, cfg.batch_size), cfg.gamma,
-                                         double=cfg.double_dqn))
-                if cfg.target_update == "soft":
-                    soft_update(target, policy, cfg.tau)                              # Eq. (23)
-            clock.lap("learn_s")
-            obs = next_obs
-            ep_reward += reward
-            n_steps += 1
+        ep_reward, losses, n_steps, info = run_episode(cfg, env, obs, learner, eps, rng, clock)
         if cfg.target_update == "copy" and (k + 1) % cfg.target_every == 0:
             target.load_state_dict(policy.state_dict())
         row = history_row(k, ep_reward, losses, eps, alpha, n_steps, info, info0["mass_kg"])
