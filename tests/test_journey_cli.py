@@ -23,6 +23,7 @@ TRACKS = sorted(glob.glob(str(REPO / "data" / "ttobench" / "tracks" / "*.json"))
 STGALLEN = REPO / "data" / "ttobench" / "tracks" / "CH_StGallen_Wil.json"
 JOURNEY_01 = REPO / "data" / "ttobench" / "journeys" / "CH_StGallen_Wil_Journey_01.json"
 FLIRT = REPO / "data" / "ttobench" / "trains" / "CH_Stadler_FLIRT_TPF.json"
+KISS = REPO / "data" / "ttobench" / "trains" / "CH_Stadler_KISS_SBB.json"
 
 
 def one_line_error(capsys, argv, *parts) -> str:
@@ -261,7 +262,172 @@ def test_route_ttobench_writes_the_route_and_the_train(tmp_path, capsys, route):
 
 
 # ---------------------------------------------------------------------------------------------
-# journey: bad input
+# the journey optimum is the same on the written files as on the objects they came from
+
+
+def test_journey_optimum_same_after_ttobench_round_trip(route, tmp_path):
+    from trainlib.journeys.journey import journey_between_stops
+    from trainlib.journeys.optimum import JourneyConfig, solve_journey
+
+    assert cli(["route", "--ttobench", str(tmp_path / "route.json")]) == 0
+    assert cli(["route", "--train", "freight", "--ttobench", str(tmp_path / "freight.json")]) == 0
+    train0, train1 = freight_train(), read_ttobench_train(tmp_path / "freight.json")
+    c0 = course_from_route(route).sub(0.0, 20_000.0)
+    c1 = course_from_route(read_ttobench_track(tmp_path / "route.json")).sub(0.0, 20_000.0)
+    cfg = JourneyConfig(dv_mps=0.5)
+    t_min = None
+    for scale in (1.1, 1.4):
+        if t_min is None:
+            from trainlib.journeys.physics import minimum_running_time
+
+            t_min = minimum_running_time(c0, train0).arrival_s
+        j = journey_between_stops((0.0, 20_000.0), 0, 1, scale * t_min)
+        r0, r1 = solve_journey(c0, train0, j, config=cfg), solve_journey(c1, train1, j, config=cfg)
+        assert r0.on_time and r1.on_time
+        # the train file's numbers come back to ~1e-16 (unit conversions), the grades to 1e-15 on the
+        # steps a station splits: the optimum agrees far inside 1e-9
+        assert r1.energy_kwh == pytest.approx(r0.energy_kwh, rel=1e-9)
+        assert r1.arrival_s == pytest.approx(r0.arrival_s, rel=1e-9)
+        assert np.allclose(r1.trajectory.table["speed_mps"], r0.trajectory.table["speed_mps"], rtol=0, atol=1e-9)
+
+
+# ---------------------------------------------------------------------------------------------
+# journey: the command end to end
+
+
+KEYS = ("energy_kwh", "energy_wheel_kwh", "regen_kwh", "braking_kwh", "aux_kwh", "arrival_s", "on_time", "seconds",
+        "lower_bound_kwh", "legs", "min_running_time_s", "train", "track")
+
+
+def _resimulated_energy_kwh(traj, train) -> float:
+    """The trajectory's controls run again through the compiled kernel (simulate_controls), from its
+    first speed, on the course its rows describe (stand rows dropped: only auxiliaries while standing)."""
+    from trainlib.journeys import Course, simulate_controls
+
+    tab = traj.table
+    moving = tab["position_m"].diff(-1).fillna(0.0).to_numpy() < 0           # rows whose step moves
+    nodes = np.append(np.flatnonzero(moving), len(tab) - 1)
+    t = tab.iloc[nodes]
+    course = Course("resim", t["position_m"].to_numpy(), t["grade"].to_numpy()[:-1], t["limit_mps"].to_numpy()[:-1])
+    ft = t["traction_force_n"].to_numpy()[:-1]
+    brake = (t["regen_force_n"] + t["pneumatic_force_n"]).to_numpy()[:-1]
+    run = simulate_controls(course, train, float(t["speed_mps"].iloc[0]), ft, brake, regen=traj.regen)
+    assert run.feasible, run.violation
+    np.testing.assert_allclose(run.table["speed_mps"], t["speed_mps"], rtol=0, atol=1e-6)
+    stand = float(tab["time_s"].iloc[-1] - run.table["time_s"].iloc[-1])
+    return run.energy_kwh + train.aux_power_w * stand / 3.6e6
+
+
+def _fastest_s(journey, train, a_m, b_m) -> float:
+    """The fastest run's time from a_m to b_m on the journey's St. Gallen-Wil course (stopping at its stops)."""
+    from trainlib.journeys.physics import minimum_running_time
+
+    course = course_from_route(read_ttobench_track(STGALLEN), extra_nodes_m=[p.position_m for p in journey.points])
+    tab = minimum_running_time(course, train, stops_m=journey.stops_m).table
+    x, t = tab["position_m"].to_numpy(), tab["time_s"].to_numpy()
+    return float(t[np.flatnonzero(np.abs(x - b_m) < 1e-9)[0]] - t[np.flatnonzero(np.abs(x - a_m) < 1e-9)[-1]])
+
+
+def relaxed_journey_01(path: Path) -> Path:
+    """St. Gallen-Wil journey 01 without the earliest time at 20000 m (our relaxation: as published no
+    TTOBench train meets it, see the next test), written as a TTOBench journey file."""
+    doc = json.loads(JOURNEY_01.read_text())
+    row = doc["timing points"]["values"][4]
+    assert row[0] == 20000 and row[1] == 1200
+    row[1] = None
+    doc["metadata"]["id"] += "_without_earliest_at_20km"
+    path.write_text(json.dumps(doc, indent=1))
+    return path
+
+
+@pytest.mark.parametrize("train_file", [FLIRT, KISS])
+def test_journey_command_stgallen_wil_journey_01_as_published_is_infeasible(capsys, train_file):
+    # at least 1200 s at 20 km and at most 1450 s at the end leave 250 s for the last 9.6 km; the
+    # fastest run (full power, braking curves) needs more: the command says so in one line
+    from trainlib.journeys.journey import read_ttobench_journey
+
+    journey = read_ttobench_journey(JOURNEY_01)
+    need = _fastest_s(journey, read_ttobench_train(train_file), 20000.0, 29556.1)
+    assert need > 1450 - 1200
+    one_line_error(capsys, ["journey", "--journey", str(JOURNEY_01), "--train", str(train_file)],
+                   "cannot be met", "20000.0 m", "1200 s", "1450 s", f"{need:.1f} s")
+
+
+def test_journey_command_stgallen_wil_journey_01_relaxed(tmp_path, capsys):
+    csv, png = tmp_path / "advice.csv", tmp_path / "journey.png"
+    relaxed = relaxed_journey_01(tmp_path / "journey_01_relaxed.json")
+    argv = ["journey", "--journey", str(relaxed), "--train", str(FLIRT), "--json", "--csv", str(csv),
+            "--plot", str(png)]
+    assert cli(argv) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert set(KEYS) <= set(out)
+    assert out["track"] == "CH_StGallen_Wil" and out["train"] == "CH_Stadler_FLIRT_TPF" and out["on_time"]
+    # the energies: supply = traction / eta_t - eta_r regeneration + auxiliaries (the train's efficiencies)
+    train = read_ttobench_train(FLIRT)
+    assert out["energy_kwh"] == pytest.approx(out["energy_wheel_kwh"] / train.eta_traction
+                                              - train.eta_regen * out["regen_kwh"] + out["aux_kwh"], rel=1e-9)
+    assert out["lower_bound_kwh"] <= out["energy_kwh"] * (1 + 1e-9)
+    # the legs: 0 -> 15 km -> the end, each inside its window, their energies the trip's
+    legs = out["legs"]
+    assert [(leg["from_m"], leg["to_m"]) for leg in legs] == [(0.0, 15000.0), (15000.0, 29556.1)]
+    for leg in legs:
+        assert (leg["earliest_s"] is None or leg["arrival_s"] >= leg["earliest_s"] - 1e-6)
+        assert (leg["latest_s"] is None or leg["arrival_s"] <= leg["latest_s"] + 1e-6)
+    assert 800 - 1e-6 <= legs[1]["departure_s"] <= 840 + 1e-6                # the departure window at 15 km
+    assert sum(leg["energy_kwh"] for leg in legs) == pytest.approx(out["energy_kwh"], rel=1e-9)
+    assert out["min_running_time_s"] < out["arrival_s"] <= 1450 + 1e-6
+    # the advice table covers the trip and adds up to it; the figure is an image
+    adv = pd.read_csv(csv)
+    assert adv["energy_kwh"].sum() == pytest.approx(out["energy_kwh"], rel=1e-9)
+    assert adv["start_km"].iloc[0] == 0.0 and adv["end_km"].iloc[-1] == pytest.approx(29.5561)
+    assert adv["time_end_s"].iloc[-1] == pytest.approx(out["arrival_s"], rel=1e-12)
+    assert (adv["regime"] == "stand").sum() == 1
+    import matplotlib.image as mpimg
+
+    img = mpimg.imread(png)
+    assert img.shape[0] > 300 and img.shape[1] > 500 and float(img[..., :3].std()) > 0.05
+    # energy_kwh is the optimum's trajectory's, re-simulated through the compiled kernel
+    from trainlib.journeys.journey import read_ttobench_journey
+    from trainlib.journeys.optimum import solve_journey
+
+    journey = read_ttobench_journey(relaxed)
+    course = course_from_route(read_ttobench_track(STGALLEN), extra_nodes_m=[p.position_m for p in journey.points])
+    res = solve_journey(course, train, journey)
+    assert res.energy_kwh == pytest.approx(out["energy_kwh"], rel=1e-12)
+    assert _resimulated_energy_kwh(res.trajectory, train) == pytest.approx(out["energy_kwh"], rel=1e-9)
+    # every timing point of the relaxed journey holds on the trajectory (its passing points too)
+    tab = res.trajectory.table
+    x, t, v = (tab[c].to_numpy() for c in ("position_m", "time_s", "speed_mps"))
+    for p in journey.points:
+        rows = np.flatnonzero(np.abs(x - p.position_m) < 1e-9)
+        assert rows.size, p
+        assert p.earliest_s is None or t[rows[-1]] >= p.earliest_s - 1e-6
+        assert p.latest_s is None or t[rows[0]] <= p.latest_s + 1e-6
+        assert p.min_speed_mps is None or v[rows].min() >= p.min_speed_mps - 1e-9
+    assert t[np.flatnonzero(x == 20000.0)[0]] <= 1250 + 1e-6 and v[np.flatnonzero(x == 12500.0)[0]] >= 10 / 3.6
+    # outputs are never overwritten unless asked; --force replaces them
+    before = csv.read_bytes(), png.read_bytes()
+    one_line_error(capsys, argv, csv, "--force")
+    assert (csv.read_bytes(), png.read_bytes()) == before
+    csv.write_text("old")
+    assert cli(argv[:-4] + ["--csv", str(csv), "--force"]) == 0
+    assert pd.read_csv(csv)["energy_kwh"].sum() == pytest.approx(out["energy_kwh"], rel=1e-9)
+
+
+def test_journey_command_default_route_table_and_no_regen(capsys):
+    # the freight train between the first two stations of the default route, in human form
+    assert cli(["journey", "--to-stop", "1", "--t-max", "1500"]) == 0
+    text = capsys.readouterr().out
+    assert "driver advice" in text and "legs" in text and "on time" in text
+    # a train with regeneration: --no-regen brakes pneumatically only and draws no less
+    base = ["journey", "--track", str(STGALLEN), "--train", str(FLIRT), "--t-max", "1500", "--json"]
+    assert cli(base) == 0
+    on = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert cli(base + ["--no-regen"]) == 0
+    off = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert on["regen_kwh"] > 0 and off["regen_kwh"] == 0 and off["regen"] is False
+    assert off["energy_kwh"] >= on["energy_kwh"] - 1e-9
+    assert off["energy_kwh"] == pytest.approx(off["energy_wheel_kwh"] / 0.9 + off["aux_kwh"], rel=1e-9)
 
 
 @pytest.mark.parametrize("args, parts", [
