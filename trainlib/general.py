@@ -969,16 +969,10 @@ class GeneralPowerEnv(gym.Env):
             raise RuntimeError("call reset() before step()")
         if not self.action_space.contains(action):
             raise ValueError(f"action {action!r} is not in {self.action_space}")
-        c, s, pv = self.course, self._s, self._pv
+        c, s = self.course, self._s
         if s.i >= c.n:
             raise RuntimeError("episode is over; call reset()")
-        d = c.shield(int(action), s.t_s, pv)
-        dt, de = float(pv["t_s"][d]), float(pv["energy_j"][d])
-        s.i, s.v_mps, s.t_s, s.energy_j = s.i + 1, float(pv["v_mps"][d]), s.t_s + dt, s.energy_j + de
-        terminated = s.i == c.n
-        reward = -de / (c.p_max_w * c.t_max_s)
-        if terminated and s.t_s > c.t_max_s:
-            reward -= self.config.late_penalty
+        d, reward, terminated = self._advance(action)
         if terminated:
             obs = np.zeros(self.observation_space.shape, np.float32)
         else:
@@ -986,6 +980,18 @@ class GeneralPowerEnv(gym.Env):
         info = {"action_driven": d, "shielded": d != int(action), "time_s": s.t_s, "energy_j": s.energy_j,
                 "speed_mps": s.v_mps, "segment": s.i - 1}
         return obs, float(reward), terminated, False, info
+
+    def _advance(self, action) -> tuple[int, float, bool]:
+        """The transition: the shielded level driven over the segment previewed; (level, reward, ended)."""
+        c, s, pv = self.course, self._s, self._pv
+        d = c.shield(int(action), s.t_s, pv)
+        dt, de = float(pv["t_s"][d]), float(pv["energy_j"][d])
+        s.i, s.v_mps, s.t_s, s.energy_j = s.i + 1, float(pv["v_mps"][d]), s.t_s + dt, s.energy_j + de
+        terminated = s.i == c.n
+        reward = -de / (c.p_max_w * c.t_max_s)
+        if terminated and s.t_s > c.t_max_s:
+            reward -= self.config.late_penalty
+        return d, reward, terminated
 
 
 def make_env(config: GeneralEnvConfig | None = None, params: TrainParams | None = None) -> GeneralPowerEnv:
@@ -1068,16 +1074,9 @@ class GeneralPowerVectorEnv(gym.vector.VectorEnv):
         infos: dict = {}
         going = []
         for e, (env, a) in enumerate(zip(self.envs, actions)):
-            c, s, pv = env.course, env._s, env._pv
-            d = c.shield(int(a), s.t_s, pv)
-            dt, de = float(pv["t_s"][d]), float(pv["energy_j"][d])
-            s.i, s.v_mps, s.t_s, s.energy_j = s.i + 1, float(pv["v_mps"][d]), s.t_s + dt, s.energy_j + de
-            rewards[e] = -de / (c.p_max_w * c.t_max_s)
-            terminated[e] = s.i == c.n
-            if terminated[e] and s.t_s > c.t_max_s:
-                rewards[e] -= env.config.late_penalty
-            infos = self._add_info(infos, {"action_driven": d, "shielded": d != int(a), "time_s": s.t_s,
-                                           "energy_j": s.energy_j}, e)
+            d, rewards[e], terminated[e] = env._advance(a)
+            infos = self._add_info(infos, {"action_driven": d, "shielded": d != int(a), "time_s": env._s.t_s,
+                                           "energy_j": env._s.energy_j}, e)
             if not terminated[e]:
                 going.append(e)
         if going:
