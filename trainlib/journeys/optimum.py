@@ -139,7 +139,9 @@ class JourneyResult:
     trajectory: object
     """The re-simulated optimum (``trajectory_from_speeds``)."""
     lower_bound_kwh: float
-    """Lagrangian dual bound of the discretised problem (nan in exact mode: the result is exact)."""
+    """A valid lower bound of the grid problem: the Lagrangian dual with the pure grid DP
+    (``interpolate=False``); nan in exact mode (the result is the grid optimum) and in the default
+    interpolating mode, whose dual value (``meta['dual_value_kwh']``) is not a bound (V is interpolated)."""
     meta: dict = field(default_factory=dict)
     """Multipliers, DP passes, duality gap, grid sizes, settings."""
 
@@ -618,9 +620,13 @@ def _grid(cap, dv, lo=None, hi=None):
     return v
 
 
-def _speed_table(course, train, dv, v_start, v_end, stop_nodes, bounds):
-    """(N+1, W) sorted node speeds (padded with +inf) and their counts."""
+def _speed_table(course, train, dv, v_start, v_end, stop_nodes, bounds, envelope=None):
+    """(N+1, W) sorted node speeds (padded with +inf) and their counts; ``envelope`` (N+1,): the fastest
+    run's node speeds, an upper bound of every feasible profile, used as the node's top speed (so the
+    braking curves are node speeds: an exact braking candidate is not lost to an infeasible neighbour)."""
     caps = node_caps_mps(course, train)
+    if envelope is not None:
+        caps = np.minimum(caps, envelope)
     rows = []
     n_nodes = course.position_m.size
     for k in range(n_nodes):
@@ -1018,7 +1024,8 @@ def solve_journey(course: Course, train: TrainModel, journey=None, *, t_max_s=No
                     raise ValueError(f"the windows cannot be met: from {course.position_m[p.k]:.1f} m (earliest "
                                      f"{p.earliest:g} s) to {course.position_m[q.k]:.1f} m (latest {q.latest:g} s) "
                                      f"the fastest run takes {need:.1f} s")
-    sp, cnt = _speed_table(course, train, cfg.dv_mps, v_start_mps, v_end_mps, stop_nodes, bounds)
+    env = v_env if (cfg.interpolate and not cfg.exact and v_env.size == course.position_m.size) else None
+    sp, cnt = _speed_table(course, train, cfg.dv_mps, v_start_mps, v_end_mps, stop_nodes, bounds, env)
     c = train_constants(train, use_regen)
     lam_scale = 0.2 * train.max_traction_power_w
     if cfg.exact:
@@ -1055,6 +1062,12 @@ def solve_journey(course: Course, train: TrainModel, journey=None, *, t_max_s=No
                          rel, t_dep, offsets, interpolate=cfg.interpolate, near=cfg.grid_candidates)
             best, mu, ok = _solve_block(blk, cfg, lam_scale)
             meta["dp_passes"] += blk.passes
+            if best["primal"] is None and cfg.interpolate and cfg.grid_candidates >= 0:
+                # the narrow band of grid next speeds missed every window: again with every reachable one
+                blk = _Block(blk.ds, blk.grade, blk.sp, blk.cnt, c, rel, t_dep, offsets, interpolate=True, near=-1)
+                best, mu, ok = _solve_block(blk, cfg, lam_scale)
+                meta["dp_passes"] += blk.passes
+                meta.setdefault("full_band_blocks", []).append(bi)
             if best["primal"] is None:
                 where = f" (block {bi} from {course.position_m[k0]:.1f} m)" if len(cuts) > 1 else ""
                 raise ValueError(f"no speed profile on the grid meets every time window of this journey{where}; "
@@ -1108,7 +1121,12 @@ def solve_journey(course: Course, train: TrainModel, journey=None, *, t_max_s=No
                  "n_speeds": int(sp.shape[1]), "regen": use_regen, "config": cfg.to_dict(),
                  "balance_residual_rel": float(traj.balance_residual_rel)})
     if not cfg.exact:
+        meta["dual_value_kwh"] = float(lower)
         meta["gap_kwh"] = traj.energy_kwh - train.aux_power_w * float(stand.sum()) / J_PER_KWH - lower
+        if cfg.interpolate:       # V interpolated in speed is no minimum over real runs: not a bound
+            meta["lower_bound_note"] = ("no bound: the interpolating DP's dual value (dual_value_kwh) is not a "
+                                        "minimum over real runs; JourneyConfig(interpolate=False) gives one")
+            lower = math.nan
     return JourneyResult(energy_kwh=traj.energy_kwh, energy_wheel_kwh=traj.energy_wheel_kwh, regen_kwh=traj.regen_kwh,
                          braking_kwh=traj.braking_kwh, aux_kwh=traj.aux_kwh, arrival_s=traj.arrival_s,
                          on_time=bool(on_time), seconds=seconds, legs=legs, trajectory=traj,
