@@ -34,7 +34,7 @@ from trainlib.route import RawRoute, SpeedZone, build_route
 def test_list_is_ordered_and_matches_the_folder():
     numbers = [int(n.number) for n in runner.NOTEBOOKS]
     assert numbers == list(range(1, len(numbers) + 1))
-    assert len(runner.NOTEBOOKS) == 15
+    assert len(runner.NOTEBOOKS) == 16
     listed = {n.name for n in runner.NOTEBOOKS}
     on_disk = {p.stem for p in nbs.NOTEBOOKS_DIR.glob("[0-9][0-9]_*.py")}
     assert on_disk <= listed, f"notebooks not in trainlib.notebooks.NOTEBOOKS: {on_disk - listed}"
@@ -630,6 +630,62 @@ def check_13(n, fig_dir):
         assert len(r["optimum"]["levels_kw"]) == r["n_segments"]
         _check_experiment(r["agent"], fig_dir)
         assert r["agent"]["n_segments"] == r["n_segments"]
+
+
+
+def check_16(n, fig_dir):
+    from trainlib.journeys import load_train
+
+    # journey 01 as published: the fastest run of every TTOBench train over the last 9.6 km takes longer
+    # than the 250 s its windows leave (the file's numbers, read here), and the solver refuses it
+    doc = json.loads((trainlib.route.DATA_DIR / "ttobench" / "journeys" / "CH_StGallen_Wil_Journey_01.json").read_text())
+    vals = doc["timing points"]["values"]
+    assert vals[4][0] == 20000 and n["journey_01"]["time_left_s"] == vals[-1][2] - vals[4][1] == 250
+    need = n["journey_01"]["fastest_20km_to_end_s"]
+    assert len(need) == 4 and all(250 < s < 1000 for s in need.values())
+    assert "cannot be met" in n["journey_01"]["error"] and f"{need[n['train']]:.1f} s" in n["journey_01"]["error"]
+    # the relaxed journey: every timing point but the dropped one holds, at the optimum's own times and speeds
+    r = n["relaxed"]
+    assert r["on_time"] and r["min_running_time_s"] < r["arrival_s"] <= vals[-1][2] + 1e-6
+    assert len(r["points"]) == len(vals)
+    for p, (x, lo, hi, vmin, vmax) in zip(r["points"], vals):
+        assert p["position_m"] == x and p["met"]
+        assert (lo is None or x == 20000 or p["time_s"] >= lo - 1e-6) and (hi is None or p["time_s"] <= hi + 1e-6)
+        assert vmin is None or p["speed_kmh"] >= vmin - 1e-9
+        assert vmax != 0 or p["speed_kmh"] == 0
+    assert sum(leg["energy_kwh"] for leg in r["legs"]) == pytest.approx(r["energy_kwh"], rel=1e-9)
+    # the energy: the supply is traction / eta_t - eta_r regeneration + auxiliaries with the train file's
+    # efficiencies; the step balance closes; the breakdown's parts add up both ways
+    train = load_train(n["train"])
+    assert r["energy_kwh"] == pytest.approx(r["energy_wheel_kwh"] / train.eta_traction
+                                            - train.eta_regen * r["regen_kwh"] + r["aux_kwh"], rel=1e-9)
+    assert r["balance_residual_rel"] < 1e-6
+    for b, e in ((r["breakdown"], r["energy_kwh"]), (r["no_regen"]["breakdown"], r["no_regen"]["energy_kwh"])):
+        assert b["supply_kwh"] == pytest.approx(e, rel=1e-9)
+        assert b["traction_supply_kwh"] == pytest.approx(b["traction_wheel_kwh"] / train.eta_traction, rel=1e-9)
+        assert b["regen_returned_kwh"] == pytest.approx(train.eta_regen * b["regen_wheel_kwh"], rel=1e-9, abs=1e-9)
+        assert b["traction_wheel_kwh"] == pytest.approx(b["potential_kwh"] + b["resistance_kwh"] + b["regen_wheel_kwh"]
+                                                        + b["pneumatic_kwh"], rel=1e-6)   # standstill to standstill
+    # without regeneration the same journey regenerates nothing and draws no less
+    nr = r["no_regen"]
+    assert r["regen_kwh"] > 0 and nr["regen_kwh"] == 0 and nr["on_time"]
+    assert nr["energy_kwh"] >= r["energy_kwh"] - 1e-9
+    assert nr["energy_kwh"] == pytest.approx(nr["energy_wheel_kwh"] / train.eta_traction + nr["aux_kwh"], rel=1e-9)
+    a = n["advice"]                                                     # the driver's table adds up to the trip
+    assert a["energy_kwh"] == pytest.approx(r["energy_kwh"], rel=1e-9)
+    assert a["time_end_s"] == pytest.approx(r["arrival_s"], rel=1e-12) and a["end_km"] == pytest.approx(29.5561)
+    # the default route: both on time at the thesis's pace; stopping at the stations in the same time is
+    # a constrained version of passing them: never cheaper (up to the grid)
+    d = n["default_route"]
+    assert d["thesis"]["arrival_s"] <= d["t_max_s"] + 1e-6
+    assert d["passing"]["on_time"] and d["stopping"]["on_time"] and d["stopping"]["arrival_s"] <= d["t_max_s"] + 1e-6
+    assert d["stations"] >= 3 and len(d["stopping"]["legs"]) == d["stations"] - 1
+    for a_, b_ in zip(d["stopping"]["legs"], d["stopping"]["legs"][1:]):
+        assert b_["departure_s"] >= a_["arrival_s"] + d["dwell_s"] - 1e-6
+    assert d["stopping"]["energy_kwh"] > d["passing"]["energy_kwh"] and d["stopping"]["braking_kwh"] > 0
+    _png(fig_dir / "16_journey_speed.png", 11, 7)
+    _png(fig_dir / "16_energy_breakdown.png", 7.9, 5)
+    _png(fig_dir / "16_thesis_vs_journey.png", 12, 4.5)
 
 
 CHECKS = {n.number: globals()[f"check_{n.number}"] for n in runner.NOTEBOOKS if f"check_{n.number}" in globals()}

@@ -85,6 +85,8 @@ NOTEBOOKS: tuple[NotebookInfo, ...] = (
                  "generated routes, gap histogram"),
     NotebookInfo("15", "hyperparameter_study", "Hyper-parameter study", "beyond (limitation 4)",
                  "optimisation history, importances"),
+    NotebookInfo("16", "real_journeys", "Real journeys: stops, braking, timing points", "beyond (limitation 1)",
+                 "speed profile, energy breakdown, thesis vs journey"),
 )
 
 
