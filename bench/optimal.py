@@ -4,6 +4,11 @@ Run: ``.venv/bin/python bench/optimal.py [--quick]``.  Prints progress lines, wr
 (segmentation_*.png, optimal_trip.png, energy_time_curve.png) and ends with one JSON line.
 Targets (issue 4): the optimum with the combined segmentation in <= 10 s, the whole trade-off
 curve in <= 60 s (timed after a warm-up that compiles the numba kernels).
+
+Scaling (issue 29, fault 8): ``--scaling`` (or ``--scaling-only``) times the optimum on generated routes of
+100, 500, 1000 and 5000 km (``trainlib.generator.generate_route(seed, length_km=L)``, the combined
+segmentation, nominal mass, t_max = 1.3 x the full-power trip) and reports the growth exponent, the
+least-squares slope of log(time) against log(length).  Targets: exponent <= 1.1, 5000 km in <= 60 s.
 """
 from __future__ import annotations
 
@@ -23,6 +28,40 @@ from trainlib.physics import TrainParams  # noqa: E402
 from trainlib.segmentation import STRATEGIES, route_or_synthetic, segment  # noqa: E402
 
 REFINED = SolverConfig(n_speed=961, bucket_speed_mps=0.02, bucket_time_s=0.5)
+SCALING_LENGTHS_KM = (100.0, 500.0, 1000.0, 5000.0)
+SCALING_SEED = 7
+SCALING_SLACK = 0.3
+
+
+def scaling(lengths_km, seed: int = SCALING_SEED) -> dict:
+    """The optimum's wall time on generated routes of the given lengths, and its growth exponent."""
+    from trainlib.generator import generate_route, make_instance
+
+    params = TrainParams()
+    warm = generate_route(seed, length_km=20.0)
+    solve(warm, segment(warm, "combined").boundaries_m, params, make_instance(warm, SCALING_SLACK).t_max_s,
+          progress=False)                                    # compile / load the kernels
+    rows = []
+    for L in lengths_km:
+        route = generate_route(seed, length_km=L)
+        inst = make_instance(route, SCALING_SLACK, 1.0, params)
+        b = segment(route, "combined").boundaries_m
+        t0 = time.perf_counter()
+        res = solve(route, b, params, inst.t_max_s, progress=True)
+        sec = time.perf_counter() - t0
+        rows.append({"length_km": float(L), "n_segments": int(b.size - 1), "seconds": sec,
+                     "lagrange_seconds": res.meta["lagrange_seconds"], "labels_max": res.meta["labels_max"],
+                     "labels_total": res.meta["labels_total"], "improve_rounds": res.meta["improve_rounds"],
+                     "energy_kwh": res.energy_kwh, "t_max_s": inst.t_max_s, "arrival_s": res.arrival_s})
+        print(f"scaling: {L:g} km, {b.size - 1} segments: {sec:.1f} s ({res.meta['labels_total']} labels, "
+              f"{res.meta['improve_rounds']} repair rounds)", flush=True)
+    x = np.log([r["length_km"] for r in rows])
+    y = np.log([r["seconds"] for r in rows])
+    slope = float(np.polyfit(x, y, 1)[0]) if len(rows) > 1 else float("nan")
+    longest = max(rows, key=lambda r: r["length_km"])
+    return {"seed": seed, "slack": SCALING_SLACK, "rows": rows, "exponent": slope,
+            "targets": {"exponent_le_1_1": slope <= 1.1,
+                        "longest_le_60s": longest["seconds"] <= 60.0 if longest["length_km"] >= 5000 else None}}
 
 
 def main(argv=None) -> int:
@@ -30,7 +69,15 @@ def main(argv=None) -> int:
     ap.add_argument("--t-max", type=float, default=15000.0)
     ap.add_argument("--quick", action="store_true", help="skip the refinement run and use 12 curve points")
     ap.add_argument("--no-plots", action="store_true")
+    ap.add_argument("--scaling", action="store_true", help="also time 100-5000 km generated routes")
+    ap.add_argument("--scaling-only", action="store_true", help="only the scaling measurement")
+    ap.add_argument("--lengths-km", type=float, nargs="+", default=list(SCALING_LENGTHS_KM))
+    ap.add_argument("--seed", type=int, default=SCALING_SEED, help="generator seed of the scaling routes")
     args = ap.parse_args(argv)
+    if args.scaling_only:
+        out = {"scaling": scaling(args.lengths_km, args.seed)}
+        print(json.dumps(out, default=float))
+        return 0
     out = {}
     params = TrainParams()
     route = route_or_synthetic()
@@ -131,6 +178,8 @@ def main(argv=None) -> int:
                                               {"arrival_s": res.arrival_s, "energy_kwh": res.energy_kwh}),
                              FIGURES_DIR / "energy_time_curve.png")))
         out["figures"] = figs
+    if args.scaling:
+        out["scaling"] = scaling(args.lengths_km, args.seed)
     out["targets"] = {"optimum_le_10s": out["optimum_seconds"] <= 10.0,
                       "optimum_61_le_10s": out["optimum_61_equal"]["seconds"] <= 10.0,
                       "curve_le_60s": out["curve_seconds"] <= 60.0}

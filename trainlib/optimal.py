@@ -362,8 +362,12 @@ class Problem:
                              boundaries_m=self.boundaries_m, mass_kg=self.mass)
 
 
+PROGRESS_DELAY_S = 2.0
+"""A solve shows progress bars (tqdm, on a terminal) only for phases that last longer than this."""
+
+
 def _lagrange(problem: Problem, t_max_s: float, t_min_s: float | None, t_check_s: float | None = None,
-              allow_stall: bool = True):
+              allow_stall: bool = True, progress: bool = False):
     """Lagrangian step (module doc step 2).
 
     The log-spaced lambda sweep and a bisection, both with the greedy policy on the tables (no
@@ -380,7 +384,8 @@ def _lagrange(problem: Problem, t_max_s: float, t_min_s: float | None, t_check_s
     ok = np.flatnonzero(T_sweep <= t_max_s)
     hi = int(ok[0]) if ok.size else lams.size - 1
     lam_lo, lam_hi = (lams[hi - 1] if hi > 0 else 0.0), lams[hi]
-    for _ in range(cfg.bisect_iter if hi > 0 else 0):
+    for _ in tqdm(range(cfg.bisect_iter if hi > 0 else 0), desc="optimum: Lagrangian bisection", leave=False,
+                  disable=None if progress else True, delay=PROGRESS_DELAY_S):
         mid = 0.5 * (lam_lo + lam_hi)
         _, Tm, _ = problem.greedy(problem.backward([mid]), [mid])
         lam_lo, lam_hi = (lam_lo, mid) if Tm[0] <= t_max_s else (mid, lam_hi)
@@ -420,7 +425,11 @@ def _search(problem: Problem, t_max_s, t_min_s, lam, V, e_inc, lam_star=0.0, pro
     counts = []
     t_bucket = max(cfg.bucket_time_s, 1e-9) if t_min_s is not None else 0.0
     coarsen = 1.0
-    for i in tqdm(range(problem.n), desc="optimum", disable=None if progress else True, leave=False):
+    if lam is not None:                                   # the bound's screening lambdas (nearest lam*)
+        screen = np.argsort(np.abs(np.log(np.maximum(lam, 1e-300)) - np.log(max(lam_star, 1e-300))),
+                            kind="stable")[:4]
+    for i in tqdm(range(problem.n), desc="optimum: label search", disable=None if progress else True, leave=False,
+                  delay=PROGRESS_DELAY_S, unit="segment"):
         nv, nt, ne, vmin = problem.transition(i, v)
         if not allow_stall:      # a stall: a step of the segment ends at the floor
             stalled = (vmin <= problem.floor_tol) & (v > problem.floor_tol)[:, None]
@@ -438,7 +447,11 @@ def _search(problem: Problem, t_max_s, t_min_s, lam, V, e_inc, lam_star=0.0, pro
             keep &= moving
         idx = np.flatnonzero(keep)
         if lam is not None and np.isfinite(e_cut) and idx.size:
-            # convex-hull (Lagrangian) bound, the best over the lambda set, for each label
+            # convex-hull (Lagrangian) bound, the best over the lambda set, for each label.  First the few
+            # lambdas nearest lam*: a label they already cut is cut by the full set too (the bound is a max
+            # over lambdas, each computed alike), so only the others need every lambda
+            vals = problem.interp(V[i + 1][screen], nv[idx]) - lam[screen, None] * (t_max_s - nt[idx])[None, :]
+            idx = idx[ne[idx] + vals.max(axis=0) <= e_cut]
             lb = np.full(idx.size, -np.inf)
             for c in range(0, idx.size, 20000):
                 sl = idx[c:c + 20000]
@@ -484,16 +497,82 @@ def _merge_buckets(idx, nv, nt, ne, dv, dt, lam_star):
     kv = np.floor(nv[idx] / dv) if dv > 0 else nv[idx]
     kt = np.floor(nt[idx] / dt) if dt > 0 else nt[idx]
     keep_b = np.zeros(idx.size, bool)
+    # one stable sort by bucket (equal buckets keep the labels' order), then per score the first label of
+    # each bucket with the bucket's least score: the first of lexsort((score, kt, kv)) in each bucket
+    o = np.lexsort((kt, kv))
+    kvo, kto = kv[o], kt[o]
+    new = np.ones(o.size, bool)
+    new[1:] = (kvo[1:] != kvo[:-1]) | (kto[1:] != kto[:-1])
+    starts = np.flatnonzero(new)
+    group = np.cumsum(new) - 1
     for score in (ne[idx], nt[idx], ne[idx] + lam_star * nt[idx]):
-        o = np.lexsort((score, kt, kv))
-        first = np.ones(o.size, bool)
-        first[1:] = (kv[o][1:] != kv[o][:-1]) | (kt[o][1:] != kt[o][:-1])
-        keep_b[o[first]] = True
+        so = score[o]
+        at_min = np.flatnonzero(so == np.minimum.reduceat(so, starts)[group])
+        g = group[at_min]
+        first = np.ones(at_min.size, bool)
+        first[1:] = g[1:] != g[:-1]
+        keep_b[o[at_min[first]]] = True
     return idx[keep_b]
 
 
+def _move_pairs(n: int, window: int) -> tuple[np.ndarray, np.ndarray]:
+    """Segment pairs (i, j), i != j, |i - j| <= window, ordered by i then j (O(n window), not an n x n grid)."""
+    offs = np.concatenate([np.arange(-window, 0), np.arange(1, window + 1)])
+    pi = np.repeat(np.arange(n), offs.size)
+    pj = pi + np.tile(offs, n)
+    keep = (pj >= 0) & (pj < n)
+    return pi[keep], pj[keep]
+
+
+MOVE_HORIZON_STEPS = 2000
+"""Steps a repair move's trip is simulated past its last changed segment before it is compared with the
+current trip (:func:`_move_outcomes`); further windows of this length follow until the two agree."""
+
+
+def _move_outcomes(problem: Problem, lv: np.ndarray, cand: np.ndarray, tol_v_mps: float = 1e-12):
+    """Energy (J) and time (s) of the trips of ``cand`` (C, n), schedules that differ from ``lv`` on a few
+    segments: each is simulated from its first changed segment (from the current trip's state there) until
+    its speed, past its last changed segment, agrees with the current trip's within ``tol_v_mps``; the rest
+    of the route is then the current trip's (same speeds, so the same step times and energies).
+
+    The cost of a move is its changed stretch plus the distance the speeds take to agree, not the route's
+    length, so a round costs O(n).  The values differ from a full re-simulation by rounding (the state is
+    handed over mid-route): ~1e-12 relative, which :func:`local_improve` settles by simulating in full
+    every move its decision could depend on."""
+    steps, p = problem.steps, problem.params
+    edges = steps.segment_edges
+    K = steps.n_steps
+    base = simulate(problem.v0, problem.levels_w[lv][steps.segment_index][None], steps.ds_m, steps.dh_m,
+                    problem.vmax, p, mass_kg=problem.mass)
+    problem.n_simulated += K
+    vb, tb, eb = base.v_mps[0], base.t_s[0], base.energy_j[0]
+    diff = cand != lv[None]
+    first = diff.argmax(axis=1)
+    last = problem.n - 1 - diff[:, ::-1].argmax(axis=1)
+    E, T = np.empty(cand.shape[0]), np.empty(cand.shape[0])
+    for s0 in np.unique(first):
+        rows = np.flatnonzero(first == s0)
+        pos = int(edges[s0])
+        v, e_acc, t_acc = np.full(rows.size, vb[pos]), np.full(rows.size, eb[pos]), np.full(rows.size, tb[pos])
+        changed_to = edges[last[rows] + 1]
+        stop = min(K, int(changed_to.max()) + MOVE_HORIZON_STEPS)
+        while rows.size:
+            pw = problem.levels_w[cand[rows]][:, steps.segment_index[pos:stop]]
+            f = simulate(v, pw, steps.ds_m[pos:stop], steps.dh_m[pos:stop], problem.vmax[pos:stop], p,
+                         mass_kg=problem.mass, final=True)
+            problem.n_simulated += pw.size
+            v, e_acc, t_acc = f.v_mps, e_acc + f.energy_j, t_acc + f.t_s
+            done = (np.abs(v - vb[stop]) <= tol_v_mps * max(1.0, vb[stop])) & (changed_to <= stop) \
+                if stop < K else np.ones(rows.size, bool)
+            E[rows[done]] = e_acc[done] + (eb[K] - eb[stop])
+            T[rows[done]] = t_acc[done] + (tb[K] - tb[stop])
+            rows, v, e_acc, t_acc, changed_to = rows[~done], v[~done], e_acc[~done], t_acc[~done], changed_to[~done]
+            pos, stop = stop, min(K, stop + MOVE_HORIZON_STEPS)
+    return E, T
+
+
 def local_improve(problem: Problem, levels_idx, t_max_s: float, t_min_s: float | None = None,
-                  max_rounds: int = 10, window: int = 8, accept=None):
+                  max_rounds: int = 10, window: int = 8, accept=None, progress: bool = False):
     """Steepest-descent repair of a feasible schedule by exact full re-simulation.
 
     Moves: one segment one level up or down; one segment down and another (at most ``window``
@@ -504,16 +583,23 @@ def local_improve(problem: Problem, levels_idx, t_max_s: float, t_min_s: float |
     rest of a course from a mid-route state, ``trainlib.general.polish``).  ``accept``: None, or a test
     ``levels -> bool`` a move's schedule must pass (the best move that passes is taken; :func:`solve`
     refuses stalling schedules with it).
+
+    On a :class:`Problem` the moves are first simulated only where they change the trip
+    (:func:`_move_outcomes`, O(n) a round instead of O(n^2)); every move the round's decision could
+    depend on (within 1e-9 of the best energy, of the saving threshold, or 1e-6 s of the time bounds) is
+    then simulated in full, so the moves taken and the numbers returned are those of full re-simulation.
     """
     lv = np.asarray(levels_idx, dtype=np.int64).copy()
     n, L = problem.n, problem.n_levels
     f0 = problem.simulate_many(lv)
     e_best, t_best = float(f0.energy_j[0]), float(f0.t_s[0])
-    ii, jj = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
-    near = (ii != jj) & (np.abs(ii - jj) <= window)
-    pi, pj = ii[near], jj[near]
+    pi, pj = _move_pairs(n, window)
+    local = isinstance(problem, Problem)
     rounds = 0
+    bar = tqdm(total=max_rounds, desc="optimum: local repair", leave=False, disable=None if progress else True,
+               delay=PROGRESS_DELAY_S, unit="round")
     for rounds in range(1, max_rounds + 1):
+        bar.update()
         cand = []
         for d in (-1, 1):
             c = np.repeat(lv[None], n, axis=0)
@@ -527,18 +613,51 @@ def local_improve(problem: Problem, levels_idx, t_max_s: float, t_min_s: float |
         cand = cand[np.all((cand >= 0) & (cand < L), axis=1)]
         if cand.size == 0:
             break
-        f = problem.simulate_many(cand)
-        ok = (f.t_s <= t_max_s) & (f.energy_j < e_best * (1 - 1e-12))
+        if local:
+            E, T = _settle_moves(problem, lv, cand, e_best, t_max_s, t_min_s)
+        else:
+            f = problem.simulate_many(cand)
+            E, T = f.energy_j, f.t_s
+        ok = (T <= t_max_s) & (E < e_best * (1 - 1e-12))
         if t_min_s is not None:
-            ok &= f.t_s >= t_min_s
+            ok &= T >= t_min_s
         if not ok.any():
             break
-        order = np.flatnonzero(ok)[np.argsort(f.energy_j[ok], kind="stable")]     # argmin first
+        order = np.flatnonzero(ok)[np.argsort(E[ok], kind="stable")]     # argmin first
         j = next((int(k) for k in order if accept is None or accept(cand[k])), None)
         if j is None:
             break
-        lv, e_best, t_best = cand[j], float(f.energy_j[j]), float(f.t_s[j])
+        lv, e_best, t_best = cand[j], float(E[j]), float(T[j])
+    bar.close()
     return lv, e_best, t_best, rounds
+
+
+def _settle_moves(problem: Problem, lv, cand, e_best: float, t_max_s: float, t_min_s: float | None,
+                  tol_rel: float = 1e-9, tol_s: float = 1e-6):
+    """Energies and times of the moves ``cand``: :func:`_move_outcomes`, with every move whose place in the
+    round's decision is not clear by more than the tolerances simulated in full (exact values)."""
+    E, T = _move_outcomes(problem, lv, cand)
+    exact = np.zeros(E.size, bool)
+    tol_e = tol_rel * abs(e_best)
+    while True:
+        late = T > t_max_s + np.where(exact, 0.0, tol_s)
+        if t_min_s is not None:
+            late |= T < t_min_s - np.where(exact, 0.0, tol_s)
+        maybe = ~late & (E < e_best * (1 - 1e-12) + np.where(exact, 0.0, tol_e))
+        if not maybe.any():
+            break
+        near = maybe & (E <= E[maybe].min() + np.where(exact, 0.0, 2 * tol_e))           # could be the best
+        near |= maybe & ((np.abs(T - t_max_s) <= tol_s)                                  # feasibility unclear
+                         | (np.abs(E - e_best * (1 - 1e-12)) <= tol_e))                  # saving unclear
+        if t_min_s is not None:
+            near |= maybe & (np.abs(T - t_min_s) <= tol_s)
+        todo = np.flatnonzero(near & ~exact)
+        if todo.size == 0:
+            break
+        # in a batch of at least two: a batch of one runs the scalar kernel, whose bits differ in the last place
+        f = problem.simulate_many(cand[todo if todo.size > 1 else np.repeat(todo, 2)])
+        E[todo], T[todo], exact[todo] = f.energy_j[:todo.size], f.t_s[:todo.size], True
+    return E, T
 
 
 def solve(route, boundaries_m, params: TrainParams | None = None, t_max_s: float = 15000.0,
@@ -581,7 +700,7 @@ def solve(route, boundaries_m, params: TrainParams | None = None, t_max_s: float
     if not allow_stall and fast.floor_m > 0:
         raise ValueError(f"optimal.solve: even full power stalls ({fast.floor_m:.0f} m at the "
                          f"{problem.params.v_floor_mps:g} m/s floor): the train cannot run this route")
-    lag = _lagrange(problem, t_max_s, t_min_s, allow_stall=allow_stall)
+    lag = _lagrange(problem, t_max_s, t_min_s, allow_stall=allow_stall, progress=progress)
     inc = lag["incumbent"]
     if inc is None and t_min_s is not None:          # aim the Lagrangian step inside the window
         for target in np.linspace(t_min_s, t_max_s, 6)[1:-1][::-1]:
@@ -605,7 +724,7 @@ def solve(route, boundaries_m, params: TrainParams | None = None, t_max_s: float
     if improve:
         f = problem.simulate_many(sched)
         if f.t_s[0] <= t_max_s and (t_min_s is None or f.t_s[0] >= t_min_s):
-            sched, _, _, rounds = local_improve(problem, sched, t_max_s, t_min_s,
+            sched, _, _, rounds = local_improve(problem, sched, t_max_s, t_min_s, progress=progress,
                                                 accept=None if allow_stall else (lambda lv: not problem.stalls(lv)))
     trip = problem.simulate(sched)
     late = trip.arrival_s > t_max_s or (t_min_s is not None and trip.arrival_s < t_min_s)
