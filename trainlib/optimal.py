@@ -366,6 +366,25 @@ PROGRESS_DELAY_S = 2.0
 """A solve shows progress bars (tqdm, on a terminal) only for phases that last longer than this."""
 
 
+def _unstall(problem: Problem, levels_idx, max_raises: int | None = None):
+    """A schedule that stalls, repaired: the level of the segment where the trip first stalls (or of the
+    nearest earlier one below full power) raised by one, until the trip does not stall: (levels, Trip) or None."""
+    lv = np.asarray(levels_idx, dtype=np.int64).copy()
+    seg_of_step = problem.steps.segment_index
+    for _ in range(max_raises or problem.n * (problem.n_levels - 1)):
+        trip = problem.simulate(lv)
+        at = np.flatnonzero(trip.v_mps[1:] <= problem.floor_tol)
+        if at.size == 0:
+            return lv, trip
+        s = int(seg_of_step[at[0]])
+        while s >= 0 and lv[s] == problem.n_levels - 1:
+            s -= 1
+        if s < 0:
+            return None
+        lv[s] += 1
+    return None
+
+
 def _lagrange(problem: Problem, t_max_s: float, t_min_s: float | None, t_check_s: float | None = None,
               allow_stall: bool = True, progress: bool = False):
     """Lagrangian step (module doc step 2).
@@ -399,11 +418,25 @@ def _lagrange(problem: Problem, t_max_s: float, t_min_s: float | None, t_check_s
         ok &= fin.t_s >= t_min_s
     best = None
     if ok.any():
-        # the least energy first (the first of equals, as argmin); a stalling schedule is skipped
+        # the least energy first (the first of equals, as argmin); a stalling schedule is skipped, and the
+        # (at most 3) cheaper ones that stall are repaired (levels raised where they stall) as candidates too
+        stalled = []
         for j in np.flatnonzero(ok)[np.argsort(fin.energy_j[ok], kind="stable")]:
             if allow_stall or not problem.stalls(lev[j]):
                 best = (lev[j], float(fin.energy_j[j]), float(fin.t_s[j]))
                 break
+            stalled.append(j)
+        for j in stalled[:3]:
+            fixed = _unstall(problem, lev[j])
+            if fixed is None:
+                continue
+            f_lv, trip = fixed
+            if trip.arrival_s <= t_check_s and (t_min_s is None or trip.arrival_s >= t_min_s):
+                # polished by the local repair (moves that stall refused): an incumbent close to the optimum
+                f_lv, e_j, t_s, _ = local_improve(problem, f_lv, t_check_s, t_min_s,
+                                                  accept=lambda x: not problem.stalls(x))
+                if best is None or e_j < best[1]:
+                    best = (f_lv, e_j, t_s)
     lam_set = np.concatenate([lams, local])
     V_bound = np.concatenate([V_sweep, V_local], axis=1)                          # (n+1, Lam, G)
     lower = float(np.max(problem.interp(V_bound[0], problem.v0) - lam_set * t_max_s))
