@@ -366,7 +366,8 @@ def test_journey_command_stgallen_wil_journey_01_relaxed(tmp_path, capsys):
     train = read_ttobench_train(FLIRT)
     assert out["energy_kwh"] == pytest.approx(out["energy_wheel_kwh"] / train.eta_traction
                                               - train.eta_regen * out["regen_kwh"] + out["aux_kwh"], rel=1e-9)
-    assert out["lower_bound_kwh"] <= out["energy_kwh"] * (1 + 1e-9)
+    # the default (interpolating) DP gives no lower bound: null in the JSON, and the note says why
+    assert out["lower_bound_kwh"] is None and "no bound" in out["lower_bound_note"]
     # the legs: 0 -> 15 km -> the end, each inside its window, their energies the trip's
     legs = out["legs"]
     assert [(leg["from_m"], leg["to_m"]) for leg in legs] == [(0.0, 15000.0), (15000.0, 29556.1)]

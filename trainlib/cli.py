@@ -975,6 +975,8 @@ def _cmd_journey(args) -> int:
                         v_end_mps=prob["v_end_mps"], regen=args.regen, progress=not args.json)
     advice = driver_advice(res.trajectory, prob["train"].max_traction_power_w)
     out = dict(res.summary())
+    if not math.isfinite(out["lower_bound_kwh"]):          # no bound from this solve (see lower_bound_note): null
+        out["lower_bound_kwh"] = None
     out.update({"min_running_time_s": prob["min_time"].arrival_s, "train": prob["train"].name,
                 "track": prob["track"], "regen": bool(args.regen), "advice_rows": int(len(advice))})
     if args.csv:
@@ -992,7 +994,8 @@ def _cmd_journey(args) -> int:
           f"{'' if args.regen else ', regeneration off'}")
     print(f"  energy   {out['energy_kwh']:.2f} kWh from the supply ({out['energy_wheel_kwh']:.2f} kWh traction at "
           f"the wheel, {out['regen_kwh']:.2f} kWh regenerated, {out['braking_kwh']:.2f} kWh pneumatic braking, "
-          f"{out['aux_kwh']:.2f} kWh auxiliaries); lower bound {out['lower_bound_kwh']:.2f} kWh")
+          f"{out['aux_kwh']:.2f} kWh auxiliaries)" + ("" if out["lower_bound_kwh"] is None else
+                                                   f"; lower bound {out['lower_bound_kwh']:.2f} kWh"))
     print(f"  arrival  {out['arrival_s']:.1f} s ({'on time' if out['on_time'] else 'NOT on time'}); minimum "
           f"running time {out['min_running_time_s']:.1f} s; solved in {out['seconds']:.2f} s")
     legs = pd.DataFrame(out["legs"])
