@@ -495,3 +495,72 @@ def test_f_ctrl_c_in_drive_writes_nothing(tmp_path):
     assert rc == 130 and err == f"interrupted: nothing written (--csv {csv} is written only once the advice is " \
                                 f"complete)\n", err
     assert list(tmp_path.iterdir()) == []
+
+
+# ---------------------------------------------------------------------------
+# E. bounded reads; the optimum's repair in O(n) with the same moves
+# ---------------------------------------------------------------------------
+
+@pytest.mark.parametrize("kind", ["huge", "fifo", "endless"])
+def test_e_a_policy_file_larger_than_any_model_is_not_read(tmp_path, capsys, kind):
+    d = _policy_copy(tmp_path)
+    (d / "policy.pt").unlink()
+    if kind == "huge":                                   # sparse: no disk used, 300 MiB to a reader
+        with open(d / "policy.pt", "wb") as fh:
+            fh.truncate(fileio.MAX_MODEL_BYTES + 1)
+    elif kind == "fifo":
+        os.mkfifo(d / "policy.pt")
+    else:
+        (d / "policy.pt").symlink_to("/dev/zero")
+    assert cli_main(["drive", "--policy", str(d), "--t-max", "15000"]) == 2
+    err = capsys.readouterr().err
+    want = {"huge": "MiB is larger than any policy trainlib writes (256 MiB at most); not read",
+            "fifo": "a named pipe (FIFO), not a file", "endless": "a device, not a file"}[kind]
+    assert err.startswith(f"error: {d / 'policy.pt'}: ") and want in err and err.count("\n") == 1
+
+
+def test_e_sha256_in_chunks_equals_hashlib(tmp_path):
+    import hashlib
+
+    data = os.urandom(3 * 2 ** 20 + 17)
+    p = tmp_path / "f.bin"
+    p.write_bytes(data)
+    assert fileio.sha256_file(p) == hashlib.sha256(data).hexdigest()
+    with pytest.raises(ValueError, match="larger than any file"):
+        fileio.sha256_file(p, max_bytes=2 ** 20)
+
+
+class _Plain:
+    """A Problem seen through ``n``, ``n_levels`` and ``simulate_many`` only: local_improve's plain path, every
+    move simulated over the whole route (the reference)."""
+
+    def __init__(self, problem):
+        self.n, self.n_levels, self.simulate_many = problem.n, problem.n_levels, problem.simulate_many
+
+
+def test_e_local_repair_takes_the_moves_full_re_simulation_takes():
+    import numpy as np
+
+    from trainlib import generator, optimal, segmentation
+    from trainlib.physics import TrainParams
+
+    params = TrainParams()
+    rng = np.random.default_rng(3)
+    for seed, length_km, slack in ((11, 60.0, 0.2), (12, 150.0, 0.5), (13, 250.0, 0.1)):
+        route = generator.generate_route(seed, length_km=length_km)
+        inst = generator.make_instance(route, slack, 1.0, params)
+        b = segmentation.segment(route, "combined").boundaries_m
+        problem = optimal.Problem(route, b, params)
+        start = np.full(problem.n, 6)
+        start[rng.choice(problem.n, problem.n // 3, replace=False)] = 8
+        fast = optimal.local_improve(problem, start, inst.t_max_s)
+        full = optimal.local_improve(_Plain(problem), start, inst.t_max_s)
+        assert np.array_equal(fast[0], full[0]) and fast[1:] == full[1:]
+        assert fast[3] >= 2                                      # several rounds of moves were taken
+        # the windowed outcomes agree with full re-simulation to rounding
+        cand = np.repeat(fast[0][None], 6, axis=0)
+        cand[np.arange(6), rng.choice(problem.n, 6, replace=False)] = rng.integers(0, 9, 6)
+        E, T = optimal._move_outcomes(problem, fast[0], cand)
+        f = problem.simulate_many(cand)
+        np.testing.assert_allclose(E, f.energy_j, rtol=1e-11)
+        np.testing.assert_allclose(T, f.t_s, rtol=1e-11)
