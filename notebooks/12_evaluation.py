@@ -143,8 +143,8 @@ for thesis_row in masses:                       # the thesis's final model at ea
            "shielded_kwh": ev_s["energy_kwh"], "shielded_arrival_s": ev_s["arrival_s"],
            "shielded_in_window": ev_s["in_window"], "shielded_punishments": ev_s["punishments"]}
     if "optimum_kwh" in thesis_row:
-        row["shielded_gap_pct"] = 100.0 * (ev_s["energy_kwh"] / thesis_row["optimum_kwh"] - 1.0)
-        row["thesis_final_gap_pct"] = 100.0 * (thesis_row["model_kwh"] / thesis_row["optimum_kwh"] - 1.0)
+        row["shielded_gap_pct"] = optimal.gap_pct(ev_s["energy_kwh"], thesis_row["optimum_kwh"])
+        row["thesis_final_gap_pct"] = optimal.gap_pct(thesis_row["model_kwh"], thesis_row["optimum_kwh"])
     beyond.append(row)
 pd.DataFrame(beyond).set_index("mass_t").round(1)
 
