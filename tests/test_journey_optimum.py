@@ -178,3 +178,37 @@ def test_committed_table_rows_resolve():
         assert r.regen_kwh == pytest.approx(float(row["regen_kwh"]), rel=1e-6, abs=1e-9)
         checked += 1
     assert checked >= 2
+
+
+def test_time_split_across_legs_is_exact():
+    """Two legs of different hilliness under one deadline.  With the pure grid DP (every pass an exact minimum
+    of E + lam T, so each leg's trade-off hull is complete) the split equals the best split of brute force:
+    every leg solved alone at every deadline it can use, every pairing.  It beats splitting the time in
+    proportion to the legs' minimum running times (a leg-by-leg greedy); the default (interpolating) mode
+    comes within 0.5 % of its own brute force and beats its proportional split too."""
+    train = tiny_train()
+    course = Course("two legs", np.arange(17) * 100.0, np.r_[np.zeros(8), np.tile([0.02, 0.02, -0.02, -0.02], 2)],
+                    np.full(16, 15.0), (0.0, 800.0, 1600.0))
+    legs = [course.sub(0.0, 800.0), course.sub(800.0, 1600.0)]
+    t_min = [minimum_running_time(c, train).arrival_s for c in legs]
+    t_total = 1.25 * sum(t_min)
+    share = [t_total * t / sum(t_min) for t in t_min]
+    for cfg, rel in ((JourneyConfig(dv_mps=0.5, interpolate=False), 1e-9), (JourneyConfig(dv_mps=0.25), 5e-3)):
+        j = journey_between_stops(course.stops_m, 0, 2, t_total, stop_at_intermediate=True)
+        r = solve_journey(course, train, j, config=cfg)
+        assert r.on_time and r.meta["mode"] == "legs" and r.arrival_s <= t_total + 1e-6
+
+        def alone(i, t):
+            return solve_journey(legs[i], train, t_max_s=t, config=cfg)
+
+        first = {}
+        for t1 in np.linspace(t_min[0], t_total - t_min[1], 40)[1:]:
+            s = alone(0, t1)
+            first[round(s.arrival_s, 9)] = s.energy_kwh
+        brute = min(e1 + alone(1, t_total - a1).energy_kwh for a1, e1 in first.items() if t_total - a1 > t_min[1])
+        if rel > 1e-9:              # interpolating: nearly convex trade-offs, the split within rel of brute force
+            assert r.energy_kwh <= brute * (1 + rel)
+        else:                       # pure grid: exact
+            assert r.energy_kwh == pytest.approx(brute, rel=1e-9)
+        assert alone(0, share[0]).energy_kwh + alone(1, share[1]).energy_kwh > r.energy_kwh * (1 + 1e-3)
+        assert sum(leg["energy_kwh"] for leg in r.legs) == pytest.approx(r.energy_kwh, rel=1e-9)

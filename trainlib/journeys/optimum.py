@@ -36,11 +36,19 @@ Method (DP over distance and speed with Lagrangian multipliers for time).
    so the duality gap (``meta['gap_kwh']``) bounds its distance to the grid optimum.  A Lagrangian
    DP reaches only the convex hull of the energy-time trade-off; on the grids used here T(lambda)
    has many tiny steps and the gap is ~1e-4 relative (bench/journeys.py reports it).
-4. *Stops and legs.*  A stop is a node whose only speed is 0.  Legs between stops are independent
-   given their running times; one DP over the whole course with one lambda for all legs (v = 0
-   forced at stops, dwell added to the time) is exactly the Lagrangian of the total time, so the
-   split of a deadline across legs is solved by the same bisection (legs share the marginal value
-   of time, the optimality condition of the split).
+4. *Stops and legs.*  A stop is a node whose only speed is 0, so legs between stops are independent
+   given their running times, and one DP pass over the whole course with a price lambda_i on the
+   steps of leg i gives every leg's least E_i + lambda_i T_i at once.  When the journey has stops
+   and windows only at its stopping points (arrival, dwell, waiting for an earliest departure), each
+   leg's lower convex hull of (T, E) is built from such passes (a sweep of common prices, then the
+   chord price between known vertices, :func:`_solve_legs`), and the split of time across the legs
+   is solved exactly over those points by a label DP over the legs under the cumulative windows
+   (:func:`_allocate`: dominance-pruned; dwell and waiting included).  Exact: the allocation over
+   the points found, and, with the pure grid DP (``interpolate=False``), each hull is complete, so the
+   split is the exact optimum over the legs' hull points (a test checks it against brute force over
+   the splits).  Approximate: a leg's running time is one of its hull points (times between two
+   vertices are not reached, as for any Lagrangian), and the interpolating DP is only nearly convex
+   (points are found by up to ``leg_passes`` passes; within ~0.5 % of brute force in the tests).
 5. *Time windows.*  Each timing point j with a window gets multipliers a_j >= 0 (latest) and
    b_j >= 0 (earliest); the price of time in a step is lambda_k = sum over later points
    (a_j - b_j): piecewise constant over the sections between timing points, the same DP.  The dual
@@ -55,7 +63,10 @@ Method (DP over distance and speed with Lagrangian multipliers for time).
    block arrives before the next block's earliest departure (every TTOBench journey: the arrival
    window closes before the departure window opens) the next block's problem does not depend on
    the earlier one and the split is exact; otherwise the earlier block is solved first (greedy),
-   which can be suboptimal, and ``meta['coupled_stations']`` says where.  Within a block the
+   which can be suboptimal, and ``meta['coupled_stations']`` says where (TTOBench journey 01 is
+   decoupled: its arrival window at the station closes before the departure window opens).  This
+   block path is used when a passing point inside a leg has a window; a journey whose windows are
+   all at stops takes the exact leg split of item 4.  Within a block the
    result is the best primal of the dual ascent: optimal for the grid when the gap is zero, and
    within ``gap_kwh`` of it in any case.
 6. *Exact mode* (``JourneyConfig(exact=True)``, small instances): label setting over (node, speed)
@@ -107,6 +118,10 @@ class JourneyConfig:
     False: the pure grid DP (every next speed on the grid; exact on the grid, a rigorous dual bound)."""
     grid_candidates: int = 2
     """Interpolating DP: grid speeds offered on each side of the current speed (-1: every reachable one)."""
+    leg_sweep: int = 8
+    """Journeys with stops: common prices of time that seed each leg's energy-time trade-off."""
+    leg_passes: int = 80
+    """Journeys with stops: most DP passes filling the legs' trade-offs (each pass serves every leg)."""
     max_labels: int = 2_000_000
     """Exact mode: more labels than this in total raise ValueError (the instance is too large)."""
 
@@ -732,6 +747,26 @@ class _Block:
             lam[:p.k] += aj - bj
         return lam
 
+    def run_lam(self, lam):
+        """One backward pass and the forward profile at step prices ``lam`` (N,): (speed, e_cum J,
+        t_cum s from the block's start, V_0 J) or None when no profile is feasible."""
+        if self.interpolate:
+            if self.table is None:
+                self.table = _build(self.ds, self.grade, self.sp, self.cnt, self.c, self.near)
+            _pass(*self.table, self.cnt, lam, self.V)
+        else:
+            _backward(self.ds, self.grade, lam, self.sp, self.cnt, self.c, self.V, self.choice)
+        self.passes += 1
+        if not math.isfinite(self.V[0, 0]):
+            return None
+        if self.interpolate:
+            speed, e_cum, t_cum, ok = _forward_interp(self.ds, self.grade, lam, self.sp, self.cnt, self.c,
+                                                      self.V, self.near)
+        else:
+            idx, e_cum, t_cum, ok = _forward(self.ds, self.grade, self.sp, self.choice, self.c)
+            speed = self.sp[np.arange(idx.size), idx]
+        return (speed, e_cum, t_cum, float(self.V[0, 0])) if ok else None
+
     def run(self, a, b):
         lam = self.lam_steps(a, b)
         if self.interpolate:
@@ -951,6 +986,154 @@ def _solve_exact(ds, grade, sp, cnt, c, points, cfg, min_dwell):
 # The solve
 
 
+# ---------------------------------------------------------------------------------------------
+# Legs between stops: each leg's energy-time trade-off, then the exact split of the time
+
+
+def _stop_groups(pts, stop_nodes):
+    """Point indices per stopping node (start, stations, end), in order: [[arrival(, departure)], ...]."""
+    groups: list[list[int]] = []
+    for i, p in enumerate(pts):
+        if i == 0 or i == len(pts) - 1 or p.k in stop_nodes:
+            if groups and pts[groups[-1][-1]].k == p.k:
+                groups[-1].append(i)
+            else:
+                groups.append([i])
+    return groups
+
+
+def _leave(pts, group, t_arr, min_dwell, tol):
+    """Departure time from a stop group reached at ``t_arr`` (dwell, then waiting for an earliest
+    departure), or None when a window of the group is missed."""
+    p = pts[group[0]]
+    if not (p.earliest - tol <= t_arr <= p.latest + tol):
+        return None
+    if len(group) == 1:
+        return t_arr
+    q = pts[group[-1]]
+    dep = t_arr + min_dwell
+    if q.wait:
+        dep = max(dep, q.earliest)
+    return dep if q.earliest - tol <= dep <= q.latest + tol else None
+
+
+def _allocate(cands, pts, groups, min_dwell, tol):
+    """The least-energy choice of one (time, energy) candidate per leg meeting every stop window.
+
+    Labels (time, energy, choices) leg after leg, the departure from each stop by :func:`_leave`;
+    pruned by dominance (time <=, energy <=), which is exact because an earlier arrival can always
+    wait or is never refused (no stop window here has an earliest arrival that waiting cannot cure:
+    when one has, labels are kept unpruned).  Returns (energy, choices) or None."""
+    prune = all(not math.isfinite(pts[g[0]].earliest) for g in groups[1:])
+    labels = [(max(pts[0].earliest, 0.0), 0.0, ())]
+    for i, leg in enumerate(cands):
+        new = []
+        for t, e, ch in labels:
+            for q, (dt, de, _) in enumerate(leg):
+                dep = _leave(pts, groups[i + 1], t + dt, min_dwell, tol) if i + 1 < len(groups) - 1 else \
+                    (t + dt if pts[groups[-1][0]].earliest - tol <= t + dt <= pts[groups[-1][0]].latest + tol else None)
+                if dep is not None:
+                    new.append((dep, e + de, ch + (q,)))
+        if prune and new:
+            new.sort(key=lambda x: (x[0], x[1]))
+            kept, best_e = [], math.inf
+            for lab in new:
+                if lab[1] < best_e - 1e-9:
+                    kept.append(lab)
+                    best_e = lab[1]
+            new = kept
+        labels = new
+        if not labels:
+            return None
+    t, e, ch = min(labels, key=lambda x: x[1])
+    return e, ch
+
+
+def _solve_legs(blk, pts, groups, min_dwell, cfg, lam_scale):
+    """Every leg's energy-time trade-off from DP passes with one price of time per leg, then the exact split.
+
+    The course is one DP (v = 0 at the stops), so a pass with price lam_i on the steps of leg i gives
+    every leg's least E_i + lam_i T_i at once (legs are independent given their running times).  A few
+    common prices (0 and ``leg_sweep`` geometric ones, 1e-3 to 1e2 x 0.2 P_max) seed each leg's lower
+    convex hull of (T, E); then, leg by leg in the same passes, the hull between two known vertices A, B
+    is filled by the price of their chord, lam* = (E_B - E_A) / (T_A - T_B): a point C below the chord is
+    a new vertex (both halves queued), none means A-B is an edge (the classic exact construction of a
+    convex trade-off curve).  Only the part a leg can use is filled (its time at most the budget less the
+    other legs' minimum times), widest gaps first, at most ``leg_passes`` passes.  Every point is a real
+    run.  The split over these points is exact (:func:`_allocate`).  Returns (speed, energy J, dual J
+    over the common prices (a bound of the grid problem with ``interpolate=False``), meta) or None."""
+    bounds = [(pts[g0[-1]].k, pts[g1[0]].k) for g0, g1 in zip(groups[:-1], groups[1:])]
+    n_leg = len(bounds)
+    found = [dict() for _ in bounds]          # per leg: price -> (time, energy, speeds)
+    dual = -math.inf
+    t0 = max(pts[0].earliest, 0.0)
+    budget = pts[groups[-1][0]].latest - t0 - min_dwell * sum(len(g) > 1 for g in groups[1:-1])
+
+    def run(prices):
+        nonlocal dual
+        lam = np.zeros(blk.ds.size)
+        for (a, b), x in zip(bounds, prices):
+            lam[a:b] = x
+        r = blk.run_lam(lam)
+        if r is None:
+            return False
+        speed, e_cum, t_cum, v0 = r
+        for i, ((a, b), x) in enumerate(zip(bounds, prices)):
+            found[i].setdefault(x, (t_cum[b] - t_cum[a], e_cum[b] - e_cum[a], speed[a:b + 1].copy()))
+        if len(set(prices)) == 1 and math.isfinite(budget):
+            dual = max(dual, v0 - prices[0] * budget)
+        return True
+
+    for x in np.concatenate([[0.0], lam_scale * np.geomspace(1e-3, 1e2, cfg.leg_sweep)]):
+        if not run([float(x)] * n_leg):
+            raise ValueError("no speed profile on the grid meets the limits and stops of this journey")
+    t_fast = [min(v[0] for v in f.values()) for f in found]
+    hi = [budget - sum(t_fast) + t_fast[i] for i in range(n_leg)] if math.isfinite(budget) else [math.inf] * n_leg
+    queues = []
+    for i, f in enumerate(found):
+        lams = sorted(f)
+        queues.append([(lams[j], lams[j + 1]) for j in range(len(lams) - 1)])
+    for _ in range(cfg.leg_passes):
+        prices, asked = [], []
+        for i, f in enumerate(found):
+            q = [(la, lb) for la, lb in queues[i]
+                 if abs(f[la][0] - f[lb][0]) > 1e-6 and min(f[la][0], f[lb][0]) < hi[i] + 1e-6]
+            q.sort(key=lambda ab: abs(f[ab[0]][0] - f[ab[1]][0]))
+            queues[i] = q
+            if not q:
+                prices.append(min(f))
+                asked.append(None)
+                continue
+            la, lb = q.pop()
+            (ta, ea, _), (tb, eb, _) = f[la], f[lb]
+            x = (eb - ea) / (ta - tb)
+            if not la < x < lb:
+                x = math.sqrt(la * lb) if la > 0 else 0.5 * lb
+            prices.append(float(x))
+            asked.append((la, lb))
+        if all(a is None for a in asked):
+            break
+        run(prices)
+        for i, (ab, x) in enumerate(zip(asked, prices)):
+            if ab is None:
+                continue
+            (ta, ea, _), (tc, ec, _) = found[i][ab[0]], found[i][x]
+            below = ec + x * tc < ea + x * ta - 1e-12 * (abs(ea) + abs(x * ta))
+            # the pure grid DP minimises E + lam T exactly: no point below the chord proves an edge; the
+            # interpolating DP is only nearly convex, so there both halves stay queued while prices differ
+            if below or blk.interpolate:
+                queues[i] += [(la, lb) for la, lb in ((ab[0], x), (x, ab[1])) if lb > la * (1 + 1e-9) + 1e-12]
+    cands = [[f[x] for x in sorted(f)] for f in found]
+    res = _allocate(cands, pts, groups, min_dwell, cfg.time_tol_s)
+    if res is None:
+        return None
+    speed = np.zeros(blk.ds.size + 1)
+    for (a, b), f, q in zip(bounds, cands, res[1]):
+        speed[a:b + 1] = f[q][2]
+    prices = [sorted(f)[q] for f, q in zip(found, res[1])]
+    return speed, res[0], dual, {"leg_prices_w": prices, "leg_points": [len(f) for f in found]}
+
+
 def _node_times(course, speed, points, min_dwell):
     """Times at the nodes and standing time per node (dwell + waiting) for a profile through the points."""
     x = course.position_m
@@ -1028,11 +1211,24 @@ def solve_journey(course: Course, train: TrainModel, journey=None, *, t_max_s=No
     sp, cnt = _speed_table(course, train, cfg.dv_mps, v_start_mps, v_end_mps, stop_nodes, bounds, env)
     c = train_constants(train, use_regen)
     lam_scale = 0.2 * train.max_traction_power_w
+    groups = _stop_groups(pts, stop_nodes)
+    in_groups = {i for g in groups for i in g}
     if cfg.exact:
         speed = _solve_exact(course.ds_m, course.grade, sp, cnt, c, pts, cfg, min_dwell)
         dp_energy = None
         lower = math.nan
         meta = {"mode": "exact", "multipliers_w": []}
+    elif len(groups) > 2 and not any(math.isfinite(p.earliest) or math.isfinite(p.latest)
+                                     for i, p in enumerate(pts) if i not in in_groups):
+        blk = _Block(course.ds_m, course.grade, sp, cnt, c, [], 0.0, [], interpolate=cfg.interpolate,
+                     near=cfg.grid_candidates)
+        res = _solve_legs(blk, pts, groups, min_dwell, cfg, lam_scale)
+        if res is None:
+            raise ValueError(f"no speed profile on the grid meets every stop window of this journey; the minimum "
+                             f"running time is {t_min:.3f} s")
+        speed, dp_energy, lower, meta = res
+        lower /= J_PER_KWH
+        meta.update(mode="legs", dp_passes=blk.passes, coupled_stations=[])
     else:
         # blocks: cut at departures that may wait
         cuts = [0] + [i for i, p in enumerate(pts) if i > 0 and p.wait]
@@ -1096,13 +1292,6 @@ def solve_journey(course: Course, train: TrainModel, journey=None, *, t_max_s=No
     tol = cfg.time_tol_s
     on_time = all(p.earliest - tol <= t_at[i] <= p.latest + tol for i, p in enumerate(pts) if i > 0)
     tab = traj.table
-    groups: list[list[int]] = []              # stopping points (start, stations, end), one group per node
-    for i, p in enumerate(pts):
-        if i == 0 or i == len(pts) - 1 or p.k in stop_nodes:
-            if groups and pts[groups[-1][-1]].k == p.k:
-                groups[-1].append(i)
-            else:
-                groups.append([i])
     pos = tab["position_m"].to_numpy()
     supply = tab["supply_kwh"].to_numpy()
     legs = []
