@@ -564,3 +564,9 @@ def test_e_local_repair_takes_the_moves_full_re_simulation_takes():
         f = problem.simulate_many(cand)
         np.testing.assert_allclose(E, f.energy_j, rtol=1e-11)
         np.testing.assert_allclose(T, f.t_s, rtol=1e-11)
+
+
+def test_c_drive_csv_in_a_missing_folder_is_refused_before_the_work(tmp_path, capsys):
+    out = tmp_path / "nodir" / "sub" / "out.csv"
+    assert cli_main(["drive", "--t-max", "15000", "--csv", str(out)]) == 2
+    assert capsys.readouterr().err == f"error: --csv {out}: the folder {out.parent} does not exist\n"
