@@ -142,21 +142,14 @@ class TrainConfig:
                 raise ValueError(f"TrainConfig.{name} must be a positive integer, got {v!r}")
         if self.batch_size > self.buffer_size:
             raise ValueError(f"TrainConfig.batch_size ({self.batch_size}) exceeds buffer_size ({self.buffer_size})")
-        if not (0 < self.gamma <= 1):
-            raise ValueError(f"TrainConfig.gamma must lie in (0, 1], got {self.gamma!r}")
-        if not (0 <= self.eps_max <= 1):
-            raise ValueError(f"TrainConfig.eps_max must lie in [0, 1], got {self.eps_max!r}")
-        for name in ("eps_halflives", "lr_halflives"):
-            if not (getattr(self, name) >= 0):
-                raise ValueError(f"TrainConfig.{name} must be >= 0, got {getattr(self, name)!r}")
-        if not (self.lr_max > 0):
-            raise ValueError(f"TrainConfig.lr_max must be positive, got {self.lr_max!r}")
+        for name, rule, ok in (("gamma", "lie in (0, 1]", lambda v: 0 < v <= 1), ("eps_max", "lie in [0, 1]", lambda v: 0 <= v <= 1),
+                               ("eps_halflives", "be >= 0", lambda v: v >= 0), ("lr_halflives", "be >= 0", lambda v: v >= 0),
+                               ("lr_max", "be positive", lambda v: v > 0), ("tau", "lie in (0, 1]", lambda v: 0 < v <= 1),
+                               ("dropout", "lie in [0, 1)", lambda v: 0 <= v < 1)):
+            if not ok(getattr(self, name)):
+                raise ValueError(f"TrainConfig.{name} must {rule}, got {getattr(self, name)!r}")
         if self.target_update not in ("copy", "soft"):
             raise ValueError(f"TrainConfig.target_update must be 'copy' or 'soft', got {self.target_update!r}")
-        if not (0 < self.tau <= 1):
-            raise ValueError(f"TrainConfig.tau must lie in (0, 1], got {self.tau!r}")
-        if not (0 <= self.dropout < 1):
-            raise ValueError(f"TrainConfig.dropout must lie in [0, 1), got {self.dropout!r}")
         if not isinstance(self.double_dqn, bool):
             raise ValueError(f"TrainConfig.double_dqn must be true or false, got {self.double_dqn!r}")
         if not (isinstance(self.selection_masses, tuple)
