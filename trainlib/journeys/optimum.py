@@ -105,7 +105,7 @@ class JourneyConfig:
     """Speed-grid spacing, m/s (node caps and speed bounds are added as node speeds)."""
     exact: bool = False
     """Label setting with Pareto (time, energy) labels instead of the Lagrangian DP (small instances)."""
-    lambda_rel_tol: float = 1e-6
+    lambda_rel_tol: float = 1e-5
     """Bisection on a multiplier stops when hi / lo - 1 is below this."""
     time_tol_s: float = 1e-6
     """Slack on every time window, s."""
@@ -817,10 +817,15 @@ def _solve_block(blk: _Block, cfg: JourneyConfig, lam_scale: float):
             mu[j] = lam[j] - nxt
         return mu
 
+    memo = {}
+
     def evaluate():
         mu = point_mult()
+        key = tuple(mu.tolist())
+        if key in memo:                  # the same prices: the same DP solution (no pass)
+            return memo[key]
         a, b = np.maximum(mu, 0.0), np.maximum(-mu, 0.0)
-        r = blk.run(a, b)
+        r = memo[key] = blk.run(a, b)
         if r is None:
             return None
         if all((mu[j] <= 0 or math.isfinite(r["hi"][j])) and (mu[j] >= 0 or math.isfinite(r["lo"][j]))
@@ -853,10 +858,13 @@ def _solve_block(blk: _Block, cfg: JourneyConfig, lam_scale: float):
             x_ok, x_bad, target = lam[j], None, hi_b
         else:
             x_bad, x_ok, target = lam[j], None, lo_b
-        step = max(abs(lam[j]), lam_scale)
-        direction = 1.0 if (late and x_ok is None) else -1.0
+        up = late and x_ok is None       # the price must rise (or fall) to meet the window
         for _ in range(60):
-            x = (x_bad if x_ok is None else x_ok) + direction * step
+            x0 = x_bad if x_ok is None else x_ok
+            if up:                           # geometric steps of 3 from 0.1 x 0.2 P_max (or the price)
+                x = 0.1 * lam_scale if x0 <= 0.0 else 3.0 * x0
+            else:
+                x = x0 - 3.0 * max(abs(x0), 0.1 * lam_scale) if x0 <= 0.0 else x0 / 3.0
             t, _, _ = f(x)
             good = (t <= target + tol) if late else (t >= target - tol)
             if good:
@@ -870,22 +878,29 @@ def _solve_block(blk: _Block, cfg: JourneyConfig, lam_scale: float):
                 x_bad = x
                 if x_ok is not None:
                     break
-            step *= 4.0
         else:
             return False
         if x_ok is None or x_bad is None:
             return False
+        # regula falsi on t(lam) - target, every other step a bisection (the bracket at least halves
+        # every two passes); t(lam) is a fine staircase on real courses, so the secant lands close
+        t_ok, t_bad = f(x_ok)[0], f(x_bad)[0]
         it = 0
         while abs(x_ok - x_bad) > cfg.lambda_rel_tol * max(abs(x_ok), lam_scale * 1e-3) and it < cfg.max_search_passes:
             it += 1
             mid = 0.5 * (x_ok + x_bad)
+            if it % 2 and t_bad != t_ok and x_ok > 0 and x_bad > 0:    # the secant in log(lam)
+                u = (target - t_ok) / (t_bad - t_ok)
+                sec = x_ok * (x_bad / x_ok) ** u
+                lo_x, hi_x = min(x_ok, x_bad), max(x_ok, x_bad)
+                if lo_x + 1e-3 * (hi_x - lo_x) < sec < hi_x - 1e-3 * (hi_x - lo_x):
+                    mid = sec
             t, _, _ = f(mid)
             if (t <= target + tol) if late else (t >= target - tol):
-                x_ok = mid
+                x_ok, t_ok = mid, t
             else:
-                x_bad = mid
+                x_bad, t_bad = mid, t
         lam[j] = x_ok
-        evaluate()
         return True
 
     if evaluate() is None:
@@ -894,7 +909,7 @@ def _solve_block(blk: _Block, cfg: JourneyConfig, lam_scale: float):
         for j in list(ends):
             if not search(j):
                 return best, point_mult(), False
-        r = blk.run(np.maximum(point_mult(), 0), np.maximum(-point_mult(), 0))
+        r = evaluate()
         bad = [j for j in range(m) if j not in ends and
                not (r["lo"][j] - tol <= r["t_pts"][j] <= r["hi"][j] + tol)]
         if not bad:
@@ -1206,7 +1221,8 @@ def solve_journey(course: Course, train: TrainModel, journey=None, *, t_max_s=No
                 if math.isfinite(p.earliest) and math.isfinite(q.latest) and p.earliest + need > q.latest + 1e-6:
                     raise ValueError(f"the windows cannot be met: from {course.position_m[p.k]:.1f} m (earliest "
                                      f"{p.earliest:g} s) to {course.position_m[q.k]:.1f} m (latest {q.latest:g} s) "
-                                     f"the fastest run takes {need:.1f} s")
+                                     f"the fastest run takes {need:.1f} s, the windows leave "
+                                     f"{q.latest - p.earliest:g} s")
     env = v_env if (cfg.interpolate and not cfg.exact and v_env.size == course.position_m.size) else None
     sp, cnt = _speed_table(course, train, cfg.dv_mps, v_start_mps, v_end_mps, stop_nodes, bounds, env)
     c = train_constants(train, use_regen)
