@@ -208,8 +208,9 @@ advice[["start_km", "end_km", "advice", "speed_end_kmh", "time_end_s", "energy_k
 # %% [markdown]
 # ## The thesis model and the real model on the default route
 #
-# The thesis's freight train (1750 t, 1600 kW, no force limit, no regeneration, efficiencies 1; a
-# service brake the thesis does not have) from Kybartai to a station at the thesis's pace (15 000 s
+# The thesis's freight train (1750 t, 1600 kW, the thesis's resistance, no force limit, no
+# regeneration, efficiencies 1; for braking our choice of a 0.3 m/s^2 pneumatic service brake, since
+# the thesis has none) from Kybartai to a station at the thesis's pace (15 000 s
 # for the whole 180.45 km; a part of the route gets its share of it).  Both models see the same
 # track: the thesis model's 50 m grid with its smoothed slopes and per-step limits (in fast mode the
 # part is written as a TTOBench track, `track_part`, and read back).
