@@ -48,7 +48,7 @@ Method (DP over distance and speed with Lagrangian multipliers for time).
    split is the exact optimum over the legs' hull points (a test checks it against brute force over
    the splits).  Approximate: a leg's running time is one of its hull points (times between two
    vertices are not reached, as for any Lagrangian), and the interpolating DP is only nearly convex
-   (points are found by up to ``leg_passes`` passes; within ~0.5 % of brute force in the tests).
+   (points are found by up to ``leg_passes`` passes; 1.7 % above brute force on the tiny test case).
 5. *Time windows.*  Each timing point j with a window gets multipliers a_j >= 0 (latest) and
    b_j >= 0 (earliest); the price of time in a step is lambda_k = sum over later points
    (a_j - b_j): piecewise constant over the sections between timing points, the same DP.  The dual
@@ -120,8 +120,9 @@ class JourneyConfig:
     """Interpolating DP: grid speeds offered on each side of the current speed (-1: every reachable one)."""
     leg_sweep: int = 8
     """Journeys with stops: common prices of time that seed each leg's energy-time trade-off."""
-    leg_passes: int = 80
-    """Journeys with stops: most DP passes filling the legs' trade-offs (each pass serves every leg)."""
+    leg_passes: int = 40
+    """Journeys with stops: most DP passes after the seeds (a quarter finds the common price meeting the
+    deadline, the rest fill each leg's trade-off within a factor 4 of it; each pass serves every leg)."""
     max_labels: int = 2_000_000
     """Exact mode: more labels than this in total raise ValueError (the instance is too large)."""
 
@@ -1104,22 +1105,34 @@ def _solve_legs(blk, pts, groups, min_dwell, cfg, lam_scale):
             raise ValueError("no speed profile on the grid meets the limits and stops of this journey")
     t_fast = [min(v[0] for v in f.values()) for f in found]
     hi = [budget - sum(t_fast) + t_fast[i] for i in range(n_leg)] if math.isfinite(budget) else [math.inf] * n_leg
+    # the common price meeting the budget (bisection in log(lam)): the split lies around it
+    total = {x: sum(f[x][0] for f in found) for x in found[0]}
+    ok = [x for x in total if total[x] <= budget]
+    late = [x for x in total if total[x] > budget and (not ok or x < min(ok))]
+    x_ok, x_bad = (min(ok) if ok else max(total)), (max(late) if late else 0.0)
+    for _ in range(cfg.leg_passes // 4):
+        if x_bad <= 0.0 or x_ok / x_bad < 1.0 + 1e-3:
+            break
+        x = math.sqrt(x_ok * x_bad)
+        run([x] * n_leg)
+        x_ok, x_bad = (x, x_bad) if sum(f[x][0] for f in found) <= budget else (x_ok, x)
+    lo_c, hi_c = x_ok / 4.0, 4.0 * x_ok
     queues = []
-    for i, f in enumerate(found):
+    for f in found:
         lams = sorted(f)
         queues.append([(lams[j], lams[j + 1]) for j in range(len(lams) - 1)])
-    for _ in range(cfg.leg_passes):
+    for _ in range(cfg.leg_passes - cfg.leg_passes // 4):
         prices, asked = [], []
-        for i, f in enumerate(found):
-            q = [(la, lb) for la, lb in queues[i]
-                 if abs(f[la][0] - f[lb][0]) > 1e-6 and min(f[la][0], f[lb][0]) < hi[i] + 1e-6]
+        for i, f in enumerate(found):   # the widest gap in time near the common price, its chord price
+            q = [(la, lb) for la, lb in queues[i] if abs(f[la][0] - f[lb][0]) > 1e-6
+                 and min(f[la][0], f[lb][0]) < hi[i] + 1e-6 and lb >= lo_c and la <= hi_c]
             q.sort(key=lambda ab: abs(f[ab[0]][0] - f[ab[1]][0]))
-            queues[i] = q
+            queues[i] = q[:-1]
             if not q:
-                prices.append(min(f))
+                prices.append(x_ok)
                 asked.append(None)
                 continue
-            la, lb = q.pop()
+            la, lb = q[-1]
             (ta, ea, _), (tb, eb, _) = f[la], f[lb]
             x = (eb - ea) / (ta - tb)
             if not la < x < lb:
