@@ -12,6 +12,7 @@ import argparse
 import csv
 import datetime
 import json
+import os
 import platform
 import sys
 import time
@@ -33,7 +34,7 @@ REF_FREIGHT_KWH = 3155.56
 THESIS_OPTIMUM_KWH = 3156.47
 SCALES = (1.05, 1.2, 1.4)
 CSV_COLS = ["track", "train", "case", "from_m", "to_m", "stops", "t_min_s", "t_max_s", "energy_kwh",
-            "energy_wheel_kwh", "regen_kwh", "braking_kwh", "arrival_s", "lower_bound_kwh", "seconds", "note"]
+            "energy_wheel_kwh", "regen_kwh", "braking_kwh", "arrival_s", "mode", "dp_passes", "seconds", "note"]
 
 
 def virm_case():
@@ -54,14 +55,14 @@ def targets(out: dict) -> None:
     r = solve_journey(course, train, t_max_s=1541.0, v_start_mps=1.0, v_end_mps=1.0)
     out["virm"] = {"energy_kwh": r.energy_kwh, "ref_kwh": REF_VIRM_KWH,
                    "vs_ref_pct": 100 * (r.energy_kwh / REF_VIRM_KWH - 1), "seconds": r.seconds,
-                   "arrival_s": r.arrival_s, "lower_bound_kwh": r.lower_bound_kwh, "dp_passes": r.meta["dp_passes"],
+                   "arrival_s": r.arrival_s, "dp_passes": r.meta["dp_passes"],
                    "balance_residual_rel": r.trajectory.balance_residual_rel}
     print("VIRM:", json.dumps(out["virm"]), flush=True)
     course, train = freight_case()
     r = solve_journey(course, train, t_max_s=15000.0, v_start_mps=1.0, v_end_mps=1.0, regen=False)
     out["freight"] = {"energy_kwh": r.energy_kwh, "ref_kwh": REF_FREIGHT_KWH,
                       "vs_ref_pct": 100 * (r.energy_kwh / REF_FREIGHT_KWH - 1), "seconds": r.seconds,
-                      "arrival_s": r.arrival_s, "lower_bound_kwh": r.lower_bound_kwh,
+                      "arrival_s": r.arrival_s,
                       "thesis_model_optimum_kwh": THESIS_OPTIMUM_KWH, "dp_passes": r.meta["dp_passes"],
                       "balance_residual_rel": r.trajectory.balance_residual_rel}
     print("freight:", json.dumps(out["freight"]), flush=True)
@@ -73,6 +74,23 @@ def targets(out: dict) -> None:
     except ValueError as exc:
         out["below_t_min"] = str(exc)
     out["targets_met"] = all(-0.3 <= out[k]["vs_ref_pct"] <= 0.5 and out[k]["seconds"] <= 2.0 for k in ("virm", "freight"))
+
+
+def result_fields(r) -> dict:
+    """The CSV fields of a JourneyResult (energies kWh, the solve's mode and DP passes, seconds)."""
+    assert r.trajectory.balance_residual_rel < 1e-6 and r.on_time
+    return dict(energy_kwh=r.energy_kwh, energy_wheel_kwh=r.energy_wheel_kwh, regen_kwh=r.regen_kwh,
+                braking_kwh=r.braking_kwh, arrival_s=r.arrival_s, mode=r.meta["mode"],
+                dp_passes=r.meta.get("dp_passes", ""), seconds=r.seconds, note="")
+
+
+def relaxed_journey_01(journey):
+    """St. Gallen-Wil journey 01 without the earliest time at 20000 m: OUR relaxation (not TTOBench's); as
+    published no TTOBench train meets it (>= 1200 s at 20000 m and <= 1450 s at the end leave 250 s for 9.6 km)."""
+    from dataclasses import replace
+    pts = tuple(replace(p, earliest_s=None) if p.position_m == 20000.0 else p for p in journey.points)
+    assert pts != journey.points
+    return replace(journey, name=journey.name + " without the earliest time at 20000 m (our relaxation)", points=pts)
 
 
 def table(force: bool) -> dict:
@@ -100,11 +118,7 @@ def table(force: bool) -> dict:
             row = {"track": raw.name, "train": train.name, "case": f"{scale:g} x t_min", "from_m": stops[0],
                    "to_m": stops[-1], "stops": len(stops), "t_min_s": t_min, "t_max_s": scale * t_min}
             try:
-                r = solve_journey(course, train, jr)
-                row.update(energy_kwh=r.energy_kwh, energy_wheel_kwh=r.energy_wheel_kwh, regen_kwh=r.regen_kwh,
-                           braking_kwh=r.braking_kwh, arrival_s=r.arrival_s, lower_bound_kwh=r.lower_bound_kwh,
-                           seconds=r.seconds, note="")
-                assert r.trajectory.balance_residual_rel < 1e-6
+                row.update(result_fields(solve_journey(course, train, jr)))
             except ValueError as exc:
                 row.update(note=str(exc))
             rows.append(row)
@@ -113,18 +127,16 @@ def table(force: bool) -> dict:
     journey = read_ttobench_journey(jpath)
     raw = read_ttobench_track(DATA / "tracks" / "CH_StGallen_Wil.json")
     jc = course_from_route(raw, extra_nodes_m=[p.position_m for p in journey.points]).sub(journey.start_m, journey.end_m)
-    for trpath in trains:
-        train = load_train(trpath)
-        row = {"track": raw.name, "train": train.name, "case": journey.name, "from_m": journey.start_m,
-               "to_m": journey.end_m, "stops": len(journey.stops_m), "t_max_s": journey.points[-1].latest_s}
-        try:
-            r = solve_journey(jc, train, journey)
-            row.update(energy_kwh=r.energy_kwh, energy_wheel_kwh=r.energy_wheel_kwh, regen_kwh=r.regen_kwh,
-                       braking_kwh=r.braking_kwh, arrival_s=r.arrival_s, lower_bound_kwh=r.lower_bound_kwh,
-                       seconds=r.seconds, note="")
-        except ValueError as exc:
-            row.update(note=str(exc))
-        rows.append(row)
+    for jn in (journey, relaxed_journey_01(journey)):
+        for trpath in trains:
+            train = load_train(trpath)
+            row = {"track": raw.name, "train": train.name, "case": jn.name, "from_m": jn.start_m,
+                   "to_m": jn.end_m, "stops": len(jn.stops_m), "t_max_s": jn.points[-1].latest_s}
+            try:
+                row.update(result_fields(solve_journey(jc, train, jn)))
+            except ValueError as exc:
+                row.update(note=str(exc))
+            rows.append(row)
     with open(csv_path, "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=CSV_COLS)
         w.writeheader()
@@ -136,9 +148,14 @@ def table(force: bool) -> dict:
              "trainlib's least-energy control (`trainlib.journeys.optimum.solve_journey`, default JourneyConfig: 50 m",
              "nodes, 0.1 m/s speed grid) for every TTOBench track x train, from the first stop to the last, stopping",
              "(0 s dwell) at every intermediate stop, arriving by 1.05, 1.2 and 1.4 x the minimum running time",
-             "(the full-power-then-braking envelope), plus the St. Gallen-Wil journey 01. Energies in kWh: from the",
+             "(the full-power-then-braking envelope), plus the St. Gallen-Wil journey 01 as published (no train can",
+             "meet it: the note says why) and OUR relaxation of it (the earliest time at 20000 m dropped; not",
+             "TTOBench's). Energies in kWh: from the",
              "supply (traction / eta_t - eta_r x regeneration), traction at the wheel, regeneration at the wheel,",
-             "pneumatic braking (wasted). Rows with a note could not be solved (the note says why).", "",
+             "pneumatic braking (wasted). Rows with a note could not be solved (the note says why). Mode: 'legs' =",
+             "the exact split of the time across the legs (optimum.py item 4), 'lagrangian' = one price of time",
+             "(one leg) or prices per section (windows at passing points). Solve times are wall seconds on a",
+             "shared 2-core machine (other jobs running).", "",
              f"Reproduce: `.venv/bin/python bench/journeys.py --table --force`. Machine: {platform.platform()}, "
              f"{platform.processor() or platform.machine()}, Python {platform.python_version()}; "
              f"date {datetime.date.today().isoformat()}. The CSV beside this file has every column.", "",
@@ -146,13 +163,13 @@ def table(force: bool) -> dict:
     if cannot:
         lines += ["Track x train pairs that cannot run:", ""]
         lines += [f"- {a} x {b}: {why}" for a, b, why in cannot] + [""]
-    lines += ["| track | train | case | t_max s | supply kWh | wheel kWh | regen kWh | pneumatic kWh | arrival s | solve s | note |",
-              "|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines += ["| track | train | case | t_max s | supply kWh | wheel kWh | regen kWh | pneumatic kWh | arrival s | mode | solve s | note |",
+              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         f = (lambda k: "" if r.get(k) in (None, "") else f"{r[k]:.2f}")
         lines.append(f"| {r['track']} | {r['train']} | {r['case']} | {f('t_max_s')} | {f('energy_kwh')} | "
                      f"{f('energy_wheel_kwh')} | {f('regen_kwh')} | {f('braking_kwh')} | {f('arrival_s')} | "
-                     f"{f('seconds')} | {r.get('note', '')} |")
+                     f"{r.get('mode', '')} | {f('seconds')} | {r.get('note', '')} |")
     md.write_text("\n".join(lines) + "\n")
     return {"table_rows": len(rows), "table_solved": len(solved), "cannot_run": len(cannot)}
 
@@ -168,6 +185,7 @@ def main(argv=None) -> int:
     if args.table:
         out.update(table(args.force))
     out["wall_s"] = time.perf_counter() - t0
+    out["load_average_1_5_15"] = [round(x, 2) for x in os.getloadavg()]   # the machine is shared
     print(json.dumps(out))
     return 0
 

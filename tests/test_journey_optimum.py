@@ -161,11 +161,13 @@ def test_committed_table_rows_resolve():
     path = ROOT / "docs" / "ttobench-results.csv"
     if not path.exists():
         pytest.skip("docs/ttobench-results.csv not written yet (bench/journeys.py --table)")
-    rows = [r for r in csv.DictReader(open(path)) if r["energy_kwh"] and r["track"].startswith("00_")]
+    table = list(csv.DictReader(open(path)))
+    rows = [r for r in table if r["energy_kwh"] and r["track"].startswith("00_")][:40:13]
+    rows += [r for r in table if r["track"] == "CH_StGallen_Wil" and r["case"] == "1.2 x t_min"][:1]   # one leg
     from trainlib.journeys import course_from_route, load_train
     from trainlib.readers import read_ttobench_track
     checked = 0
-    for row in rows[:40:13]:
+    for row in rows:
         raw = read_ttobench_track(ROOT / "data" / "ttobench" / "tracks" / f"{row['track']}.json")
         course = course_from_route(raw)
         stops = course.stops_m
@@ -177,7 +179,9 @@ def test_committed_table_rows_resolve():
         assert r.braking_kwh == pytest.approx(float(row["braking_kwh"]), rel=1e-6, abs=1e-9)
         assert r.regen_kwh == pytest.approx(float(row["regen_kwh"]), rel=1e-6, abs=1e-9)
         checked += 1
-    assert checked >= 2
+    assert checked == 5
+    published = [r for r in table if r["case"] == "CH_StGallen_Wil_Journey_01"]
+    assert len(published) == 4 and all("cannot be met" in r["note"] and not r["energy_kwh"] for r in published)
 
 
 def test_time_split_across_legs_is_exact():

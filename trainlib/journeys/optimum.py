@@ -580,14 +580,6 @@ def _forward_interp(ds, grade, lam, sp, cnt, c, V, near):
     return v, e_cum, t_cum, True
 
 
-def step_costs(v0_mps, v1_mps, ds_m, grade, c):
-    """Vectorised reference of the kernel's step (feasible, energy J, time s) for numpy arrays."""
-    v0, v1, ds, g = np.broadcast_arrays(*(np.asarray(a, float) for a in (v0_mps, v1_mps, ds_m, grade)))
-    out = [_step(a, b, d, q, c) for a, b, d, q in zip(v0.ravel(), v1.ravel(), ds.ravel(), g.ravel())]
-    ok = np.array([o[0] for o in out]).reshape(v0.shape)
-    return ok, np.array([o[1] for o in out]).reshape(v0.shape), np.array([o[2] for o in out]).reshape(v0.shape)
-
-
 # ---------------------------------------------------------------------------------------------
 # Problem set-up: nodes, speed grids, timing points
 
@@ -798,6 +790,58 @@ class _Block:
                     lo=lo, hi=hi)
 
 
+def _search_price(f, x, t, lo_b, hi_b, sole, cfg, lam_scale):
+    """A time price x at which the DP's time t = f(x) (falling in x) lies in [lo_b, hi_b], starting from
+    (x, t); ``sole``: the only price (a deadline: the least price that meets it is wanted).  A geometric
+    bracket (steps of 3 from 0.1 x ``lam_scale``), then regula falsi in log(x) alternating with bisection
+    (the bracket at least halves every two passes; t(x) is a fine staircase on real courses, so the
+    secant lands close) to ``lambda_rel_tol``.  Returns the price meeting the window, or None."""
+    tol = cfg.time_tol_s
+    too_early = sole and t < hi_b - tol and x > 0        # a deadline met with time to spare: a lower price
+    if lo_b - tol <= t <= hi_b + tol and not too_early:
+        return x
+    late = t > hi_b + tol or too_early
+    target = hi_b if late else lo_b
+    x_ok, x_bad = (x, None) if too_early and t <= hi_b + tol else (None, x)
+    up = late and x_ok is None           # the price must rise (or fall) to meet the window
+
+    def good(t):
+        return (t <= target + tol) if late else (t >= target - tol)
+
+    for _ in range(60):
+        x0 = x_bad if x_ok is None else x_ok
+        if up:
+            x = 0.1 * lam_scale if x0 <= 0.0 else 3.0 * x0
+        else:
+            x = x0 - 3.0 * max(abs(x0), 0.1 * lam_scale) if x0 <= 0.0 else x0 / 3.0
+        if good(f(x)):
+            x_ok = x
+            if x_bad is not None:
+                break
+        else:
+            x_bad = x
+            if x_ok is not None:
+                break
+    else:
+        return None
+    t_ok, t_bad = f(x_ok), f(x_bad)
+    it = 0
+    while abs(x_ok - x_bad) > cfg.lambda_rel_tol * max(abs(x_ok), lam_scale * 1e-3) and it < cfg.max_search_passes:
+        it += 1
+        mid = 0.5 * (x_ok + x_bad)
+        if it % 2 and t_bad != t_ok and x_ok > 0 and x_bad > 0:
+            sec = x_ok * (x_bad / x_ok) ** ((target - t_ok) / (t_bad - t_ok))
+            lo_x, hi_x = min(x_ok, x_bad), max(x_ok, x_bad)
+            if lo_x + 1e-3 * (hi_x - lo_x) < sec < hi_x - 1e-3 * (hi_x - lo_x):
+                mid = sec
+        t = f(mid)
+        if good(t):
+            x_ok, t_ok = mid, t
+        else:
+            x_bad, t_bad = mid, t
+    return x_ok
+
+
 def _solve_block(blk: _Block, cfg: JourneyConfig, lam_scale: float):
     """Prices of time per group of sections, each group's price searched so that its last point meets
     its window (Gauss-Seidel sweeps, groups split where an inner point's window is missed).
@@ -810,23 +854,20 @@ def _solve_block(blk: _Block, cfg: JourneyConfig, lam_scale: float):
     best = {"primal": None, "dual": -math.inf}
     ends = [m - 1]                      # the last point of each group
     lam = np.zeros(m)                   # price of time of the group ending at each point (0 elsewhere)
+    memo = {}
 
     def point_mult():
         mu = np.zeros(m)
         for gi, j in enumerate(ends):
-            nxt = lam[ends[gi + 1]] if gi + 1 < len(ends) else 0.0
-            mu[j] = lam[j] - nxt
+            mu[j] = lam[j] - (lam[ends[gi + 1]] if gi + 1 < len(ends) else 0.0)
         return mu
-
-    memo = {}
 
     def evaluate():
         mu = point_mult()
         key = tuple(mu.tolist())
         if key in memo:                  # the same prices: the same DP solution (no pass)
             return memo[key]
-        a, b = np.maximum(mu, 0.0), np.maximum(-mu, 0.0)
-        r = memo[key] = blk.run(a, b)
+        r = memo[key] = blk.run(np.maximum(mu, 0.0), np.maximum(-mu, 0.0))
         if r is None:
             return None
         if all((mu[j] <= 0 or math.isfinite(r["hi"][j])) and (mu[j] >= 0 or math.isfinite(r["lo"][j]))
@@ -838,71 +879,17 @@ def _solve_block(blk: _Block, cfg: JourneyConfig, lam_scale: float):
         return r
 
     def search(j):
-        """Price of the group ending at point j so that t_j lies in its window (t_j falls as it rises)."""
         def f(val):
             lam[j] = val
             r = evaluate()
-            if r is None:
-                return None
-            return r["t_pts"][j], r["lo"][j], r["hi"][j]
+            return math.nan if r is None else r["t_pts"][j]
 
-        t, lo_b, hi_b = f(lam[j])
-        if lo_b - tol <= t <= hi_b + tol:
-            if lam[j] == 0.0 or not (j == m - 1 and len(ends) == 1) or t < hi_b - tol:
-                if not (j == m - 1 and len(ends) == 1 and t < hi_b - tol and lam[j] > 0):
-                    return True
-        late = t > hi_b + tol or (j == m - 1 and len(ends) == 1 and t < hi_b - tol and lam[j] > 0)
-        # bracket: x_ok meets the bound, x_bad does not
-        if late and t > hi_b + tol:
-            x_bad, x_ok, target = lam[j], None, hi_b
-        elif late:
-            x_ok, x_bad, target = lam[j], None, hi_b
-        else:
-            x_bad, x_ok, target = lam[j], None, lo_b
-        up = late and x_ok is None       # the price must rise (or fall) to meet the window
-        for _ in range(60):
-            x0 = x_bad if x_ok is None else x_ok
-            if up:                           # geometric steps of 3 from 0.1 x 0.2 P_max (or the price)
-                x = 0.1 * lam_scale if x0 <= 0.0 else 3.0 * x0
-            else:
-                x = x0 - 3.0 * max(abs(x0), 0.1 * lam_scale) if x0 <= 0.0 else x0 / 3.0
-            t, _, _ = f(x)
-            good = (t <= target + tol) if late else (t >= target - tol)
-            if good:
-                if x_ok is None:
-                    x_ok = x
-                else:
-                    x_ok = x
-                if x_bad is not None:
-                    break
-            else:
-                x_bad = x
-                if x_ok is not None:
-                    break
-        else:
-            return False
-        if x_ok is None or x_bad is None:
-            return False
-        # regula falsi on t(lam) - target, every other step a bisection (the bracket at least halves
-        # every two passes); t(lam) is a fine staircase on real courses, so the secant lands close
-        t_ok, t_bad = f(x_ok)[0], f(x_bad)[0]
-        it = 0
-        while abs(x_ok - x_bad) > cfg.lambda_rel_tol * max(abs(x_ok), lam_scale * 1e-3) and it < cfg.max_search_passes:
-            it += 1
-            mid = 0.5 * (x_ok + x_bad)
-            if it % 2 and t_bad != t_ok and x_ok > 0 and x_bad > 0:    # the secant in log(lam)
-                u = (target - t_ok) / (t_bad - t_ok)
-                sec = x_ok * (x_bad / x_ok) ** u
-                lo_x, hi_x = min(x_ok, x_bad), max(x_ok, x_bad)
-                if lo_x + 1e-3 * (hi_x - lo_x) < sec < hi_x - 1e-3 * (hi_x - lo_x):
-                    mid = sec
-            t, _, _ = f(mid)
-            if (t <= target + tol) if late else (t >= target - tol):
-                x_ok, t_ok = mid, t
-            else:
-                x_bad, t_bad = mid, t
-        lam[j] = x_ok
-        return True
+        r = evaluate()
+        x = _search_price(f, lam[j], r["t_pts"][j], r["lo"][j], r["hi"][j], j == m - 1 and len(ends) == 1,
+                          cfg, lam_scale)
+        if x is not None:
+            lam[j] = x
+        return x is not None
 
     if evaluate() is None:
         raise ValueError("no speed profile on the grid meets the limits and stops of this journey")
@@ -911,8 +898,7 @@ def _solve_block(blk: _Block, cfg: JourneyConfig, lam_scale: float):
             if not search(j):
                 return best, point_mult(), False
         r = evaluate()
-        bad = [j for j in range(m) if j not in ends and
-               not (r["lo"][j] - tol <= r["t_pts"][j] <= r["hi"][j] + tol)]
+        bad = [j for j in range(m) if j not in ends and not (r["lo"][j] - tol <= r["t_pts"][j] <= r["hi"][j] + tol)]
         if not bad:
             if best["primal"] is not None:
                 break
@@ -1065,71 +1051,42 @@ def _allocate(cands, pts, groups, min_dwell, tol):
     return e, ch
 
 
-def _solve_legs(blk, pts, groups, min_dwell, cfg, lam_scale):
-    """Every leg's energy-time trade-off from DP passes with one price of time per leg, then the exact split.
-
-    The course is one DP (v = 0 at the stops), so a pass with price lam_i on the steps of leg i gives
-    every leg's least E_i + lam_i T_i at once (legs are independent given their running times).  A few
-    common prices (0 and ``leg_sweep`` geometric ones, 1e-3 to 1e2 x 0.2 P_max) seed each leg's lower
-    convex hull of (T, E); then, leg by leg in the same passes, the hull between two known vertices A, B
-    is filled by the price of their chord, lam* = (E_B - E_A) / (T_A - T_B): a point C below the chord is
-    a new vertex (both halves queued), none means A-B is an edge (the classic exact construction of a
-    convex trade-off curve).  Only the part a leg can use is filled (its time at most the budget less the
-    other legs' minimum times), widest gaps first, at most ``leg_passes`` passes.  Every point is a real
-    run.  The split over these points is exact (:func:`_allocate`).  Returns (speed, energy J, dual J
-    over the common prices (a bound of the grid problem with ``interpolate=False``), meta) or None."""
-    bounds = [(pts[g0[-1]].k, pts[g1[0]].k) for g0, g1 in zip(groups[:-1], groups[1:])]
-    n_leg = len(bounds)
-    found = [dict() for _ in bounds]          # per leg: price -> (time, energy, speeds)
-    dual = -math.inf
-    t0 = max(pts[0].earliest, 0.0)
-    budget = pts[groups[-1][0]].latest - t0 - min_dwell * sum(len(g) > 1 for g in groups[1:-1])
-
-    def run(prices):
-        nonlocal dual
-        lam = np.zeros(blk.ds.size)
-        for (a, b), x in zip(bounds, prices):
-            lam[a:b] = x
-        r = blk.run_lam(lam)
-        if r is None:
-            return False
-        speed, e_cum, t_cum, v0 = r
-        for i, ((a, b), x) in enumerate(zip(bounds, prices)):
-            found[i].setdefault(x, (t_cum[b] - t_cum[a], e_cum[b] - e_cum[a], speed[a:b + 1].copy()))
-        if len(set(prices)) == 1 and math.isfinite(budget):
-            dual = max(dual, v0 - prices[0] * budget)
-        return True
-
-    for x in np.concatenate([[0.0], lam_scale * np.geomspace(1e-3, 1e2, cfg.leg_sweep)]):
-        if not run([float(x)] * n_leg):
-            raise ValueError("no speed profile on the grid meets the limits and stops of this journey")
-    t_fast = [min(v[0] for v in f.values()) for f in found]
-    hi = [budget - sum(t_fast) + t_fast[i] for i in range(n_leg)] if math.isfinite(budget) else [math.inf] * n_leg
-    # the common price meeting the budget (bisection in log(lam)): the split lies around it
+def _common_price(found, run, budget, n_leg, passes):
+    """The least common price (of those tried, then by bisection in log(lam), ``passes`` at most) whose
+    legs' total running time fits ``budget``."""
     total = {x: sum(f[x][0] for f in found) for x in found[0]}
     ok = [x for x in total if total[x] <= budget]
     late = [x for x in total if total[x] > budget and (not ok or x < min(ok))]
     x_ok, x_bad = (min(ok) if ok else max(total)), (max(late) if late else 0.0)
-    for _ in range(cfg.leg_passes // 4):
+    for _ in range(passes):
         if x_bad <= 0.0 or x_ok / x_bad < 1.0 + 1e-3:
             break
         x = math.sqrt(x_ok * x_bad)
         run([x] * n_leg)
         x_ok, x_bad = (x, x_bad) if sum(f[x][0] for f in found) <= budget else (x_ok, x)
-    lo_c, hi_c = x_ok / 4.0, 4.0 * x_ok
+    return x_ok
+
+
+def _fill_hulls(found, run, centre, hi, passes, convex):
+    """Fill each leg's (T, E) trade-off between known points with prices within a factor 4 of ``centre``:
+    per pass and leg, the widest gap in time (below the leg's usable time ``hi``) and its chord price
+    lam* = (E_B - E_A) / (T_A - T_B); a point below the chord is a new vertex.  ``convex`` (the pure
+    grid DP, an exact minimum of E + lam T): no point below proves an edge; otherwise both halves stay
+    queued while their prices differ (the interpolating DP is only nearly convex)."""
+    lo_c, hi_c = centre / 4.0, 4.0 * centre
     queues = []
     for f in found:
         lams = sorted(f)
         queues.append([(lams[j], lams[j + 1]) for j in range(len(lams) - 1)])
-    for _ in range(cfg.leg_passes - cfg.leg_passes // 4):
+    for _ in range(passes):
         prices, asked = [], []
-        for i, f in enumerate(found):   # the widest gap in time near the common price, its chord price
+        for i, f in enumerate(found):
             q = [(la, lb) for la, lb in queues[i] if abs(f[la][0] - f[lb][0]) > 1e-6
                  and min(f[la][0], f[lb][0]) < hi[i] + 1e-6 and lb >= lo_c and la <= hi_c]
             q.sort(key=lambda ab: abs(f[ab[0]][0] - f[ab[1]][0]))
             queues[i] = q[:-1]
             if not q:
-                prices.append(x_ok)
+                prices.append(centre)
                 asked.append(None)
                 continue
             la, lb = q[-1]
@@ -1146,11 +1103,48 @@ def _solve_legs(blk, pts, groups, min_dwell, cfg, lam_scale):
             if ab is None:
                 continue
             (ta, ea, _), (tc, ec, _) = found[i][ab[0]], found[i][x]
-            below = ec + x * tc < ea + x * ta - 1e-12 * (abs(ea) + abs(x * ta))
-            # the pure grid DP minimises E + lam T exactly: no point below the chord proves an edge; the
-            # interpolating DP is only nearly convex, so there both halves stay queued while prices differ
-            if below or blk.interpolate:
+            if not convex or ec + x * tc < ea + x * ta - 1e-12 * (abs(ea) + abs(x * ta)):
                 queues[i] += [(la, lb) for la, lb in ((ab[0], x), (x, ab[1])) if lb > la * (1 + 1e-9) + 1e-12]
+
+
+def _solve_legs(blk, pts, groups, min_dwell, cfg, lam_scale):
+    """Every leg's energy-time trade-off from DP passes with one price of time per leg, then the exact split.
+
+    The course is one DP (v = 0 at the stops), so a pass with price lam_i on the steps of leg i gives
+    every leg's least E_i + lam_i T_i at once (legs are independent given their running times).  Common
+    prices (0 and ``leg_sweep`` geometric ones, 1e-3 to 1e2 x 0.2 P_max) seed each leg's trade-off; the
+    common price meeting the deadline is found (:func:`_common_price`, a quarter of ``leg_passes``) and
+    each leg's lower convex hull of (T, E) is filled around it (:func:`_fill_hulls`).  Every point is a
+    real run; the split over them is exact (:func:`_allocate`) and never worse than the common price's.
+    Returns (speed, energy J, dual J over the common prices (a bound of the grid problem with
+    ``interpolate=False``), meta) or None."""
+    bounds = [(pts[g0[-1]].k, pts[g1[0]].k) for g0, g1 in zip(groups[:-1], groups[1:])]
+    n_leg = len(bounds)
+    found = [dict() for _ in bounds]          # per leg: price -> (time, energy, speeds)
+    dual = [-math.inf]
+    budget = pts[groups[-1][0]].latest - max(pts[0].earliest, 0.0) - min_dwell * sum(len(g) > 1 for g in groups[1:-1])
+
+    def run(prices):
+        lam = np.zeros(blk.ds.size)
+        for (a, b), x in zip(bounds, prices):
+            lam[a:b] = x
+        r = blk.run_lam(lam)
+        if r is None:
+            return False
+        speed, e_cum, t_cum, v0 = r
+        for i, ((a, b), x) in enumerate(zip(bounds, prices)):
+            found[i].setdefault(x, (t_cum[b] - t_cum[a], e_cum[b] - e_cum[a], speed[a:b + 1].copy()))
+        if len(set(prices)) == 1 and math.isfinite(budget):
+            dual[0] = max(dual[0], v0 - prices[0] * budget)
+        return True
+
+    for x in np.concatenate([[0.0], lam_scale * np.geomspace(1e-3, 1e2, cfg.leg_sweep)]):
+        if not run([float(x)] * n_leg):
+            raise ValueError("no speed profile on the grid meets the limits and stops of this journey")
+    t_fast = [min(v[0] for v in f.values()) for f in found]
+    hi = [budget - sum(t_fast) + t for t in t_fast] if math.isfinite(budget) else [math.inf] * n_leg
+    centre = _common_price(found, run, budget, n_leg, cfg.leg_passes // 4)
+    _fill_hulls(found, run, centre, hi, cfg.leg_passes - cfg.leg_passes // 4, not blk.interpolate)
     cands = [[f[x] for x in sorted(f)] for f in found]
     res = _allocate(cands, pts, groups, min_dwell, cfg.time_tol_s)
     if res is None:
@@ -1159,7 +1153,7 @@ def _solve_legs(blk, pts, groups, min_dwell, cfg, lam_scale):
     for (a, b), f, q in zip(bounds, cands, res[1]):
         speed[a:b + 1] = f[q][2]
     prices = [sorted(f)[q] for f, q in zip(found, res[1])]
-    return speed, res[0], dual, {"leg_prices_w": prices, "leg_points": [len(f) for f in found]}
+    return speed, res[0], dual[0], {"leg_prices_w": prices, "leg_points": [len(f) for f in found]}
 
 
 def _node_times(course, speed, points, min_dwell):
@@ -1186,47 +1180,34 @@ def _node_times(course, speed, points, min_dwell):
     return t_at, stand
 
 
-def solve_journey(course: Course, train: TrainModel, journey=None, *, t_max_s=None, v_start_mps=0.0,
-                  v_end_mps=0.0, regen=True, config: JourneyConfig = JourneyConfig(), progress=False) -> JourneyResult:
-    """The least-energy control of a journey (see the module docstring for the method).
+def _prepare(course, train, journey, t_max_s, v_start_mps, v_end_mps, use_regen, cfg):
+    """Input checks, the refined course, the timing points, and the fastest run (JA's envelope): a
+    deadline below it or windows it cannot meet are refused in one line.  Returns
+    (course, pts, stop_nodes, bounds, min_dwell, t_min, v_env)."""
+    from .physics import minimum_running_time
 
-    ``journey``: a :class:`~trainlib.journeys.journey.Journey` whose first and last points are the
-    course's first and last nodes and whose timing points are nodes; or None: one trip over the
-    whole course arriving by ``t_max_s`` (intermediate stops passed).  ``v_start_mps`` /
-    ``v_end_mps``: the speeds at the first and last node.  ``regen``: regenerative braking on (when
-    the train has it).  Raises ValueError (one line) when t_max is below the minimum running time,
-    when no grid profile meets the windows, or on bad input.
-    """
-    from .physics import minimum_running_time, trajectory_from_speeds
-
-    t_start = time.perf_counter()
-    cfg = config
     if not (cfg.ds_m > 0 and cfg.dv_mps > 0):
         raise ValueError(f"JourneyConfig: ds_m and dv_mps must be positive, got {cfg.ds_m}, {cfg.dv_mps}")
     if journey is None and t_max_s is None:
         raise ValueError("solve_journey: give a journey or t_max_s")
     if t_max_s is not None and not (math.isfinite(t_max_s) and t_max_s > 0):
         raise ValueError(f"t_max_s must be a positive number of seconds, got {t_max_s}")
-    use_regen = bool(regen) and train.has_regen
     course = refine_course(course, cfg.ds_m)
     pts, stop_nodes, bounds = _journey_points(course, journey, t_max_s)
     min_dwell = float(getattr(journey, "min_dwell_s", 0.0) or 0.0) if journey is not None else 0.0
-    # waiting only where a departure window opens later than the arrival; other departures: dwell only
-    for i, p in enumerate(pts):
+    for i, p in enumerate(pts):       # waiting only where a departure window has an earliest time
         if i > 0 and p.label == "depart":
             p.wait = math.isfinite(p.earliest)
             p.dwell = min_dwell
     stops_m = tuple(course.position_m[sorted(stop_nodes)])
-    # the fastest run (JA's envelope): below it no control meets the deadline
     fastest = minimum_running_time(course, train, v_start_mps, v_end_mps, stops_m, regen=use_regen)
     t_min = fastest.arrival_s + min_dwell * sum(1 for p in pts[1:] if p.label == "depart")
     if journey is None or all(not math.isfinite(p.latest) for p in pts[1:-1]):
         t_lim = pts[-1].latest
         if math.isfinite(t_lim) and t_lim < t_min - 1e-9 and all(not p.wait for p in pts[1:]):
             raise ValueError(f"t_max {t_lim:g} s is below the minimum running time {t_min:.3f} s")
-    # windows no run can meet: the envelope is the fastest between any two nodes
     v_env = fastest.table["speed_mps"].to_numpy()
-    if v_env.size == course.position_m.size:
+    if v_env.size == course.position_m.size:      # the envelope is the fastest between any two nodes
         t_env = np.concatenate([[0.0], np.cumsum(2.0 * course.ds_m / (v_env[:-1] + v_env[1:]))])
         for i, p in enumerate(pts):
             for q in pts[i + 1:]:
@@ -1236,93 +1217,61 @@ def solve_journey(course: Course, train: TrainModel, journey=None, *, t_max_s=No
                                      f"{p.earliest:g} s) to {course.position_m[q.k]:.1f} m (latest {q.latest:g} s) "
                                      f"the fastest run takes {need:.1f} s, the windows leave "
                                      f"{q.latest - p.earliest:g} s")
-    env = v_env if (cfg.interpolate and not cfg.exact and v_env.size == course.position_m.size) else None
-    sp, cnt = _speed_table(course, train, cfg.dv_mps, v_start_mps, v_end_mps, stop_nodes, bounds, env)
-    c = train_constants(train, use_regen)
-    lam_scale = 0.2 * train.max_traction_power_w
-    groups = _stop_groups(pts, stop_nodes)
-    in_groups = {i for g in groups for i in g}
-    if cfg.exact:
-        speed = _solve_exact(course.ds_m, course.grade, sp, cnt, c, pts, cfg, min_dwell)
-        dp_energy = None
-        lower = math.nan
-        meta = {"mode": "exact", "multipliers_w": []}
-    elif len(groups) > 2 and not any(math.isfinite(p.earliest) or math.isfinite(p.latest)
-                                     for i, p in enumerate(pts) if i not in in_groups):
-        blk = _Block(course.ds_m, course.grade, sp, cnt, c, [], 0.0, [], interpolate=cfg.interpolate,
-                     near=cfg.grid_candidates)
-        res = _solve_legs(blk, pts, groups, min_dwell, cfg, lam_scale)
-        if res is None:
-            raise ValueError(f"no speed profile on the grid meets every stop window of this journey; the minimum "
-                             f"running time is {t_min:.3f} s")
-        speed, dp_energy, lower, meta = res
-        lower /= J_PER_KWH
-        meta.update(mode="legs", dp_passes=blk.passes, coupled_stations=[])
     else:
-        # blocks: cut at departures that may wait
-        cuts = [0] + [i for i, p in enumerate(pts) if i > 0 and p.wait]
-        speed = np.zeros(course.position_m.size)
-        dp_energy = 0.0
-        lower = 0.0
-        t_dep = max(pts[0].earliest, 0.0)
-        meta = {"mode": "lagrangian", "multipliers_w": [], "dp_passes": 0, "coupled_stations": []}
-        ends = cuts[1:] + [len(pts)]
-        for bi, (ci, ce_) in enumerate(zip(cuts, ends)):
-            k0 = pts[ci].k
-            inner = [p for p in pts[ci + 1:ce_]]
-            k1 = inner[-1].k if inner else k0
-            nxt = pts[ce_] if ce_ < len(pts) else None
-            if nxt is not None and inner:          # the station's latest departure bounds the arrival
-                inner[-1] = _Point(inner[-1].k, inner[-1].earliest,
-                                   min(inner[-1].latest, nxt.latest - min_dwell), label=inner[-1].label)
-            rel = [_Point(p.k - k0, p.earliest, p.latest, label=p.label) for p in inner]
-            offsets, acc = [], 0.0
-            for p in inner:
-                if p.label == "depart":
-                    acc += min_dwell
-                offsets.append(acc)
-            sl = slice(k0, k1)
-            sub_sp = sp[k0:k1 + 1].copy()
-            blk = _Block(course.ds_m[sl].copy(), course.grade[sl].copy(), sub_sp, cnt[k0:k1 + 1].copy(), c,
-                         rel, t_dep, offsets, interpolate=cfg.interpolate, near=cfg.grid_candidates)
+        v_env = None
+    return course, pts, stop_nodes, bounds, min_dwell, t_min, v_env
+
+
+def _solve_blocks(course, sp, cnt, c, pts, min_dwell, cfg, lam_scale, t_min):
+    """The journey cut into blocks at departures that may wait, solved in order (module docstring, item 5).
+    Returns (speed, DP energy J, summed dual J, meta)."""
+    cuts = [0] + [i for i, p in enumerate(pts) if i > 0 and p.wait]
+    speed = np.zeros(course.position_m.size)
+    dp_energy, lower, t_dep = 0.0, 0.0, max(pts[0].earliest, 0.0)
+    meta = {"mode": "lagrangian", "multipliers_w": [], "dp_passes": 0, "coupled_stations": []}
+    ends = cuts[1:] + [len(pts)]
+    for bi, (ci, ce_) in enumerate(zip(cuts, ends)):
+        k0 = pts[ci].k
+        inner = list(pts[ci + 1:ce_])
+        k1 = inner[-1].k if inner else k0
+        nxt = pts[ce_] if ce_ < len(pts) else None
+        if nxt is not None and inner:          # the station's latest departure bounds the arrival
+            inner[-1] = _Point(inner[-1].k, inner[-1].earliest, min(inner[-1].latest, nxt.latest - min_dwell),
+                               label=inner[-1].label)
+        rel = [_Point(p.k - k0, p.earliest, p.latest, label=p.label) for p in inner]
+        offsets = np.cumsum([min_dwell if p.label == "depart" else 0.0 for p in inner]).tolist()
+        args = (course.ds_m[k0:k1].copy(), course.grade[k0:k1].copy(), sp[k0:k1 + 1].copy(), cnt[k0:k1 + 1].copy(),
+                c, rel, t_dep, offsets)
+        blk = _Block(*args, interpolate=cfg.interpolate, near=cfg.grid_candidates)
+        best, mu, ok = _solve_block(blk, cfg, lam_scale)
+        meta["dp_passes"] += blk.passes
+        if best["primal"] is None and cfg.interpolate and cfg.grid_candidates >= 0:
+            # the narrow band of grid next speeds missed every window: again with every reachable one
+            blk = _Block(*args, interpolate=True, near=-1)
             best, mu, ok = _solve_block(blk, cfg, lam_scale)
             meta["dp_passes"] += blk.passes
-            if best["primal"] is None and cfg.interpolate and cfg.grid_candidates >= 0:
-                # the narrow band of grid next speeds missed every window: again with every reachable one
-                blk = _Block(blk.ds, blk.grade, blk.sp, blk.cnt, c, rel, t_dep, offsets, interpolate=True, near=-1)
-                best, mu, ok = _solve_block(blk, cfg, lam_scale)
-                meta["dp_passes"] += blk.passes
-                meta.setdefault("full_band_blocks", []).append(bi)
-            if best["primal"] is None:
-                where = f" (block {bi} from {course.position_m[k0]:.1f} m)" if len(cuts) > 1 else ""
-                raise ValueError(f"no speed profile on the grid meets every time window of this journey{where}; "
-                                 f"the minimum running time is {t_min:.3f} s")
-            r = best["primal"]
-            speed[k0:k1 + 1] = r["speed"]
-            dp_energy += r["energy_j"]
-            lower += best["dual"]
-            meta["multipliers_w"].append(mu.tolist())
-            arr = float(r["t_pts"][-1])
-            if nxt is not None:
-                if math.isfinite(nxt.earliest) and arr + min_dwell > nxt.earliest:
-                    meta["coupled_stations"].append(float(course.position_m[k1]))
-                t_dep = max(arr + min_dwell, nxt.earliest if math.isfinite(nxt.earliest) else -math.inf)
-        lower /= J_PER_KWH
-    t_at, stand = _node_times(course, speed, pts, min_dwell)
-    traj = trajectory_from_speeds(course, train, speed, regen=use_regen,
-                                  dwell_s=np.where(speed == 0, stand, 0.0))
-    if dp_energy is not None:
-        aux_extra = train.aux_power_w * float(stand.sum())
-        e_traj = traj.energy_kwh * J_PER_KWH - aux_extra
-        rel = abs(e_traj - dp_energy) / max(abs(dp_energy), 1.0)
-        if rel > 1e-9:
-            raise AssertionError(f"DP energy {dp_energy} J and re-simulated {e_traj} J disagree ({rel:.2e})")
-        meta["dp_vs_trajectory_rel"] = rel
-    tol = cfg.time_tol_s
-    on_time = all(p.earliest - tol <= t_at[i] <= p.latest + tol for i, p in enumerate(pts) if i > 0)
-    tab = traj.table
-    pos = tab["position_m"].to_numpy()
-    supply = tab["supply_kwh"].to_numpy()
+            meta.setdefault("full_band_blocks", []).append(bi)
+        if best["primal"] is None:
+            where = f" (block {bi} from {course.position_m[k0]:.1f} m)" if len(cuts) > 1 else ""
+            raise ValueError(f"no speed profile on the grid meets every time window of this journey{where}; "
+                             f"the minimum running time is {t_min:.3f} s")
+        r = best["primal"]
+        speed[k0:k1 + 1] = r["speed"]
+        dp_energy += r["energy_j"]
+        lower += best["dual"]
+        meta["multipliers_w"].append(mu.tolist())
+        arr = float(r["t_pts"][-1])
+        if nxt is not None:
+            if math.isfinite(nxt.earliest) and arr + min_dwell > nxt.earliest:
+                meta["coupled_stations"].append(float(course.position_m[k1]))
+            t_dep = max(arr + min_dwell, nxt.earliest if math.isfinite(nxt.earliest) else -math.inf)
+    return speed, dp_energy, lower, meta
+
+
+def _leg_records(course, traj, pts, groups, t_at):
+    """Per leg between stopping points: from/to, departure, arrival, the arrival window, supply energy."""
+    pos = traj.table["position_m"].to_numpy()
+    supply = traj.table["supply_kwh"].to_numpy()
     legs = []
     for g0, g1 in zip(groups[:-1], groups[1:]):
         i0, i1 = g0[-1], g1[0]
@@ -1334,20 +1283,73 @@ def solve_journey(course: Course, train: TrainModel, journey=None, *, t_max_s=No
                      "earliest_s": None if not math.isfinite(pts[i1].earliest) else float(pts[i1].earliest),
                      "latest_s": None if not math.isfinite(pts[i1].latest) else float(pts[i1].latest),
                      "energy_kwh": float(e1 - e0)})
-    seconds = time.perf_counter() - t_start
-    meta.update({"t_min_s": float(t_min), "n_nodes": int(course.position_m.size),
-                 "n_speeds": int(sp.shape[1]), "regen": use_regen, "config": cfg.to_dict(),
-                 "balance_residual_rel": float(traj.balance_residual_rel)})
-    if not cfg.exact:
+    return legs
+
+
+def solve_journey(course: Course, train: TrainModel, journey=None, *, t_max_s=None, v_start_mps=0.0,
+                  v_end_mps=0.0, regen=True, config: JourneyConfig = JourneyConfig(), progress=False) -> JourneyResult:
+    """The least-energy control of a journey (see the module docstring for the method).
+
+    ``journey``: a :class:`~trainlib.journeys.journey.Journey` whose first and last points are the
+    course's first and last nodes and whose timing points are nodes; or None: one trip over the
+    whole course arriving by ``t_max_s`` (intermediate stops passed).  ``v_start_mps`` /
+    ``v_end_mps``: the speeds at the first and last node.  ``regen``: regenerative braking on (when
+    the train has it).  Raises ValueError (one line) when t_max is below the minimum running time,
+    when no grid profile meets the windows, or on bad input.
+    """
+    from .physics import trajectory_from_speeds
+
+    t_start = time.perf_counter()
+    cfg = config
+    use_regen = bool(regen) and train.has_regen
+    course, pts, stop_nodes, bounds, min_dwell, t_min, v_env = _prepare(course, train, journey, t_max_s, v_start_mps,
+                                                                        v_end_mps, use_regen, cfg)
+    env = v_env if (cfg.interpolate and not cfg.exact) else None
+    sp, cnt = _speed_table(course, train, cfg.dv_mps, v_start_mps, v_end_mps, stop_nodes, bounds, env)
+    c = train_constants(train, use_regen)
+    lam_scale = 0.2 * train.max_traction_power_w
+    groups = _stop_groups(pts, stop_nodes)
+    in_groups = {i for g in groups for i in g}
+    dp_energy, lower = None, math.nan
+    if cfg.exact:
+        speed = _solve_exact(course.ds_m, course.grade, sp, cnt, c, pts, cfg, min_dwell)
+        meta = {"mode": "exact", "multipliers_w": []}
+    elif len(groups) > 2 and not any(math.isfinite(p.earliest) or math.isfinite(p.latest)
+                                     for i, p in enumerate(pts) if i not in in_groups):
+        blk = _Block(course.ds_m, course.grade, sp, cnt, c, [], 0.0, [], interpolate=cfg.interpolate,
+                     near=cfg.grid_candidates)
+        res = _solve_legs(blk, pts, groups, min_dwell, cfg, lam_scale)
+        if res is None:
+            raise ValueError(f"no speed profile on the grid meets every stop window of this journey; the minimum "
+                             f"running time is {t_min:.3f} s")
+        speed, dp_energy, lower, meta = res
+        meta.update(mode="legs", dp_passes=blk.passes, coupled_stations=[])
+    else:
+        speed, dp_energy, lower, meta = _solve_blocks(course, sp, cnt, c, pts, min_dwell, cfg, lam_scale, t_min)
+    lower /= J_PER_KWH
+    t_at, stand = _node_times(course, speed, pts, min_dwell)
+    traj = trajectory_from_speeds(course, train, speed, regen=use_regen, dwell_s=np.where(speed == 0, stand, 0.0))
+    aux_stand_j = train.aux_power_w * float(stand.sum())
+    if dp_energy is not None:
+        rel = abs(traj.energy_kwh * J_PER_KWH - aux_stand_j - dp_energy) / max(abs(dp_energy), 1.0)
+        if rel > 1e-9:
+            raise AssertionError(f"DP energy {dp_energy} J and the re-simulated trajectory disagree ({rel:.2e})")
+        meta["dp_vs_trajectory_rel"] = rel
         meta["dual_value_kwh"] = float(lower)
-        meta["gap_kwh"] = traj.energy_kwh - train.aux_power_w * float(stand.sum()) / J_PER_KWH - lower
+        meta["gap_kwh"] = traj.energy_kwh - aux_stand_j / J_PER_KWH - lower
         if cfg.interpolate:       # V interpolated in speed is no minimum over real runs: not a bound
             meta["lower_bound_note"] = ("no bound: the interpolating DP's dual value (dual_value_kwh) is not a "
                                         "minimum over real runs; JourneyConfig(interpolate=False) gives one")
             lower = math.nan
+    tol = cfg.time_tol_s
+    on_time = all(p.earliest - tol <= t_at[i] <= p.latest + tol for i, p in enumerate(pts) if i > 0)
+    meta.update({"t_min_s": float(t_min), "n_nodes": int(course.position_m.size),
+                 "n_speeds": int(sp.shape[1]), "regen": use_regen, "config": cfg.to_dict(),
+                 "balance_residual_rel": float(traj.balance_residual_rel)})
     return JourneyResult(energy_kwh=traj.energy_kwh, energy_wheel_kwh=traj.energy_wheel_kwh, regen_kwh=traj.regen_kwh,
                          braking_kwh=traj.braking_kwh, aux_kwh=traj.aux_kwh, arrival_s=traj.arrival_s,
-                         on_time=bool(on_time), seconds=seconds, legs=legs, trajectory=traj,
+                         on_time=bool(on_time), seconds=time.perf_counter() - t_start,
+                         legs=_leg_records(course, traj, pts, groups, t_at), trajectory=traj,
                          lower_bound_kwh=float(lower), meta=meta)
 
 
