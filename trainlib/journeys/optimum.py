@@ -635,28 +635,27 @@ def _speed_table(course, train, dv, v_start, v_end, stop_nodes, bounds, envelope
     caps = node_caps_mps(course, train)
     if envelope is not None:
         caps = np.minimum(caps, envelope)
-    rows = []
     n_nodes = course.position_m.size
-    for k in range(n_nodes):
-        if k == 0:
-            v = np.array([float(v_start)])
-        elif k == n_nodes - 1:
-            v = np.array([float(v_end)])
-        elif k in stop_nodes:
-            v = np.array([0.0])
-        else:
-            lo, hi = bounds.get(k, (None, None))
-            v = _grid(caps[k], dv, lo, hi)
-        rows.append(v)
+    special = {k: np.array([0.0]) for k in stop_nodes}
+    special.update({k: _grid(caps[k], dv, *bounds[k]) for k in bounds if 0 < k < n_nodes - 1 and k not in stop_nodes})
+    special[0], special[n_nodes - 1] = np.array([float(v_start)]), np.array([float(v_end)])
     for k, name in ((0, "start"), (n_nodes - 1, "end")):
-        if rows[k][0] > caps[k] + 1e-9:
-            raise ValueError(f"the {name} speed {rows[k][0]} m/s is above the limit {caps[k]:.4f} m/s there")
-    w = max(r.size for r in rows)
-    sp = np.full((n_nodes, w), np.inf)
-    cnt = np.zeros(n_nodes, np.int64)
-    for k, r in enumerate(rows):
-        sp[k, :r.size] = r
+        if special[k][0] > caps[k] + 1e-9:
+            raise ValueError(f"the {name} speed {special[k][0]} m/s is above the limit {caps[k]:.4f} m/s there")
+    # every other node: dv, 2 dv, ... up to its cap, and the cap itself when off the grid (as _grid)
+    n = np.floor(caps / dv + 1e-9).astype(np.int64)
+    extra = caps - np.where(n > 0, dv * n, 0.0) > 1e-9
+    cnt = n + extra
+    for k, r in special.items():
         cnt[k] = r.size
+    w = int(cnt.max())
+    j = np.arange(w)
+    sp = np.where(j[None, :] < n[:, None], dv * (j[None, :] + 1), np.inf)
+    rows = np.flatnonzero(extra)
+    sp[rows, n[rows]] = caps[rows]
+    for k, r in special.items():
+        sp[k] = np.inf
+        sp[k, :r.size] = r
     return sp, cnt
 
 
