@@ -28,14 +28,17 @@ Method (DP over distance and speed with Lagrangian multipliers for time).
    then checked exactly), so a pass costs O(N n_v band).
 3. *Lagrangian.*  With a time price lambda_k per step (W = J/s) the backward DP
    ``V_k(v) = min_{v'} [E_k(v, v') + lambda_k dt_k(v, v') + V_{k+1}(v')]`` (numba, no Python in the
-   loop) gives the exact minimum of E + sum_k lambda_k dt_k over every grid speed profile, and a
-   forward pass recovers the profile.  One trip with a deadline: lambda constant, T(lambda) is
-   non-increasing, and a log-scale bisection finds the smallest lambda whose trip arrives in time
-   (``lambda_rel_tol``).  ``max_lambda [V_0(lambda) - lambda t_max]`` over every lambda evaluated
-   is a lower bound of the discretised problem (``lower_bound_kwh``); the primal arrives in time,
-   so the duality gap (``meta['gap_kwh']``) bounds its distance to the grid optimum.  A Lagrangian
-   DP reaches only the convex hull of the energy-time trade-off; on the grids used here T(lambda)
-   has many tiny steps and the gap is ~1e-4 relative (bench/journeys.py reports it).
+   loop) and a forward pass give a profile.  One trip with a deadline: lambda constant, T(lambda)
+   is non-increasing; a geometric bracket and regula falsi in log(lambda) alternating with bisection
+   find the smallest lambda whose trip arrives in time (``lambda_rel_tol``).  A Lagrangian DP reaches
+   only the corners of the convex hull of the energy-time trade-off, so the result may arrive a
+   little early (0.4 s of 1541 s on the VIRM benchmark, 13 s of 15000 s on the freight one).
+   Bounds: with the pure grid DP (``interpolate=False``) V_0 is the exact minimum of E + sum lambda dt
+   over every grid profile, so ``max_lambda [V_0(lambda) - lambda t_max]`` over the prices evaluated
+   is a valid lower bound of the grid problem (``lower_bound_kwh``; a test checks it against brute
+   force).  With the default interpolating DP, V between grid speeds is interpolated, V_0 is no
+   minimum over real runs and that value is no bound: ``lower_bound_kwh`` is nan and the value is
+   reported as ``meta['dual_value_kwh']`` (it was 0.11 kWh above the result on the VIRM benchmark).
 4. *Stops and legs.*  A stop is a node whose only speed is 0, so legs between stops are independent
    given their running times, and one DP pass over the whole course with a price lambda_i on the
    steps of leg i gives every leg's least E_i + lambda_i T_i at once.  When the journey has stops
