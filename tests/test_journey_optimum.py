@@ -65,7 +65,8 @@ def lower_hull(t, e):
 @pytest.mark.parametrize("grades,t_frac", [([0, 0.01, -0.02, 0.0], 0.3), ([0.02, 0, -0.01, 0.01], 0.6)])
 def test_brute_force_agreement(grades, t_frac):
     """Exact mode = the best enumerated profile; the pure-grid Lagrangian DP = the best hull vertex meeting the
-    deadline, with a lower bound that is one (<= the brute-force optimum, = the brute-force dual)."""
+    deadline (or a splice of two vertices between it and the optimum), with a lower bound that is one
+    (<= the brute-force optimum, = the brute-force dual)."""
     course, train = tiny_course(grades=grades), tiny_train()
     dv = 2.0
     times, e = enumerate_all(course, train, dv)
@@ -77,7 +78,11 @@ def test_brute_force_agreement(grades, t_frac):
     assert r.energy_kwh == pytest.approx(best, rel=1e-12) and r.arrival_s <= t_max + 1e-6
     g = solve_journey(course, train, t_max_s=t_max, config=JourneyConfig(dv_mps=dv, ds_m=100.0, interpolate=False))
     hull = lower_hull(t, e)
-    assert g.energy_kwh == pytest.approx(hull[hull[:, 0] <= t_max + 1e-6, 1].min(), rel=1e-12)
+    hull_best = hull[hull[:, 0] <= t_max + 1e-6, 1].min()
+    # the best hull vertex meeting the deadline, or better by splicing it with a late vertex (a grid profile)
+    assert best * (1 - 1e-12) <= g.energy_kwh <= hull_best * (1 + 1e-12) and g.arrival_s <= t_max + 1e-6
+    if "spliced_at_node" not in g.meta:
+        assert g.energy_kwh == pytest.approx(hull_best, rel=1e-12)
     dual = np.interp(t_max, hull[:, 0], hull[:, 1])      # max over lam >= 0 of min E + lam (T - t_max)
     assert g.lower_bound_kwh <= dual * (1 + 1e-12) and g.lower_bound_kwh == pytest.approx(dual, rel=1e-4)
     assert math.isnan(solve_journey(course, train, t_max_s=t_max).lower_bound_kwh)   # interpolated V: no bound

@@ -31,8 +31,12 @@ Method (DP over distance and speed with Lagrangian multipliers for time).
    loop) and a forward pass give a profile.  One trip with a deadline: lambda constant, T(lambda)
    is non-increasing; a geometric bracket and regula falsi in log(lambda) alternating with bisection
    find the smallest lambda whose trip arrives in time (``lambda_rel_tol``).  A Lagrangian DP reaches
-   only the corners of the convex hull of the energy-time trade-off, so the result may arrive a
-   little early (0.4 s of 1541 s on the VIRM benchmark, 13 s of 15000 s on the freight one).
+   only the corners of the convex hull of the energy-time trade-off, so its best run may arrive
+   early (0.4 s of 1541 s on the VIRM benchmark, 13 s of 15000 s on the freight one); it is then
+   spliced with the cheapest late run met by the search (:func:`_splice`: one run up to node k, the
+   other after it, the step between them a step of the model, the best k that arrives in time; a
+   real run by construction): VIRM 370.28 -> 370.09 kWh arriving at 1541.0 s, freight 3156.13 ->
+   3156.02 kWh at 15000.0 s.
    Bounds: with the pure grid DP (``interpolate=False``) V_0 is the exact minimum of E + sum lambda dt
    over every grid profile, so ``max_lambda [V_0(lambda) - lambda t_max]`` over the prices evaluated
    is a valid lower bound of the grid problem (``lower_bound_kwh``; a test checks it against brute
@@ -844,6 +848,45 @@ def _search_price(f, x, t, lo_b, hi_b, sole, cfg, lam_scale):
     return x_ok
 
 
+@numba.njit(cache=True)
+def _splice(ds, grade, c, va, ea, ta, vb, eb, tb, t_lim):
+    """The least-energy switch between two profiles (node speeds v, cumulative energy e and time t):
+    b on nodes 0..k and a from node k+1 (order 0), or a then b (order 1), the step k between them one
+    step of the model (feasible by :func:`_step`); only switches arriving by ``t_lim``.  Both parts are
+    real runs, so the spliced profile is one.  Returns (energy J, time s, k, order); k = -1: none."""
+    n = ds.size
+    best_e, best_t, bk, bo = np.inf, 0.0, -1, -1
+    for order in range(2):
+        for k in range(n):
+            if order == 0:
+                ok, e, dt = _step(vb[k], va[k + 1], ds[k], grade[k], c)
+                te, tt = eb[k] + e + ea[n] - ea[k + 1], tb[k] + dt + ta[n] - ta[k + 1]
+            else:
+                ok, e, dt = _step(va[k], vb[k + 1], ds[k], grade[k], c)
+                te, tt = ea[k] + e + eb[n] - eb[k + 1], ta[k] + dt + tb[n] - tb[k + 1]
+            if ok and tt <= t_lim and te < best_e:
+                best_e, best_t, bk, bo = te, tt, k, order
+    return best_e, best_t, bk, bo
+
+
+def _splice_deadline(blk, best, memo):
+    """A one-point block (a deadline) whose best run arrives early: splice it with the cheapest late run
+    met by the search (the one arriving soonest after the deadline), if that saves energy."""
+    a = best["primal"]
+    late = [r for r in memo.values() if r is not None and r["t_pts"][0] > r["hi"][0] and r["energy_j"] < a["energy_j"]]
+    if not late or blk.pts[0].k != blk.ds.size:
+        return
+    b = min(late, key=lambda r: r["t_pts"][0])
+    base = a["t_pts"][0] - a["t_cum"][-1]
+    e, t, k, order = _splice(blk.ds, blk.grade, blk.c, a["speed"], a["e_cum"], a["t_cum"], b["speed"], b["e_cum"],
+                             b["t_cum"], a["hi"][0] - base)
+    if k >= 0 and e < a["energy_j"]:
+        p, q = (b, a) if order == 0 else (a, b)
+        best["primal"] = dict(a, speed=np.concatenate([p["speed"][:k + 1], q["speed"][k + 1:]]), energy_j=e,
+                              t_pts=np.array([base + t]))
+        best["spliced_at_node"] = int(k)
+
+
 def _solve_block(blk: _Block, cfg: JourneyConfig, lam_scale: float):
     """Prices of time per group of sections, each group's price searched so that its last point meets
     its window (Gauss-Seidel sweeps, groups split where an inner point's window is missed).
@@ -909,6 +952,8 @@ def _solve_block(blk: _Block, cfg: JourneyConfig, lam_scale: float):
         gi = next(i for i, e in enumerate(ends) if e > j)
         lam[j] = lam[ends[gi]]
         ends.insert(gi, j)
+    if m == 1 and best["primal"] is not None and math.isfinite(blk.pts[0].latest):
+        _splice_deadline(blk, best, memo)
     return best, point_mult(), True
 
 
@@ -1258,6 +1303,8 @@ def _solve_blocks(course, sp, cnt, c, pts, min_dwell, cfg, lam_scale, t_min):
             raise ValueError(f"no speed profile on the grid meets every time window of this journey{where}; "
                              f"the minimum running time is {t_min:.3f} s")
         r = best["primal"]
+        if "spliced_at_node" in best:
+            meta.setdefault("spliced_at_node", []).append(k0 + best["spliced_at_node"])
         speed[k0:k1 + 1] = r["speed"]
         dp_energy += r["energy_j"]
         lower += best["dual"]
