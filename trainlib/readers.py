@@ -414,7 +414,7 @@ def read_route_folder(path, dem=None, srtm_dir=None) -> RawRoute:
     spec_path = folder / _ROUTE_JSON
     if file_kind(spec_path) == "no such file or folder":
         raise ValueError(f"{folder}: not a route folder (no {_ROUTE_JSON})")
-    spec = _load_json(spec_path)
+    spec = load_json(spec_path)
     if not isinstance(spec, dict):
         raise ValueError(f"{spec_path}: expected a JSON object")
     if "points" not in spec:
@@ -462,7 +462,8 @@ def read_route_folder(path, dem=None, srtm_dir=None) -> RawRoute:
 # TTOBench track JSON
 
 
-def _load_json(path: Path):
+def load_json(path: Path):
+    """A JSON file's document; every problem (missing, not a regular file, invalid JSON) one line naming the file."""
     require_file(path, missing="file not found")
     try:
         with open(path, encoding="utf-8") as fh:
@@ -543,7 +544,7 @@ def read_ttobench_track(path) -> RawRoute:
     velocities in km/h or m/s.  Curvatures, tunnels and braking data are kept in ``meta``.
     """
     path = Path(path)
-    doc = _load_json(path)
+    doc = load_json(path)
     if not _is_ttobench(doc):
         raise ValueError(f"{path}: not a TTOBench track (none of the fields {', '.join(TTOBENCH_KEYS)})")
     if "timing points" in doc:
@@ -650,7 +651,7 @@ def read_route(path, dem: str | Path | Callable | None = None, *, srtm_dir=None)
     if suffix == ".json":
         if path.name == _ROUTE_JSON:
             return read_route_folder(path.parent, dem=dem, srtm_dir=srtm_dir)
-        doc = _load_json(path)
+        doc = load_json(path)
         if _is_ttobench(doc):
             return read_ttobench_track(path)
         keys = list(doc)[:8] if isinstance(doc, dict) else type(doc).__name__

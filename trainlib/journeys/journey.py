@@ -8,12 +8,12 @@ Times count from the journey's start. Inside, everything is SI (m, s, m/s).
 """
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
 
 from ..physics import KMH
+from ..readers import load_json
 
 
 @dataclass(frozen=True)
@@ -118,12 +118,7 @@ def read_ttobench_journey(path) -> Journey:
     the file and ``'timing points[i]'`` (or the field).
     """
     path = Path(path)
-    try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"{path}: line {exc.lineno}: invalid JSON ({exc.msg})") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ValueError(f"{path}: cannot read the journey file ({exc.__class__.__name__}: {exc})") from None
+    doc = load_json(path)
     sec = doc.get("timing points") if isinstance(doc, dict) else None
     if not isinstance(sec, dict):
         raise ValueError(f"{path}: field 'timing points': missing (not a TTOBench journey)")

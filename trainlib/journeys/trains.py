@@ -16,7 +16,6 @@ r2 in kN/(km/h)^2; :func:`read_ttobench_train` converts them, :func:`train_to_tt
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from ..physics import KMH, TrainParams
+from ..readers import load_json
 from ..route import DATA_DIR
 
 NO_LIMIT_KN = 1.0e6
@@ -205,12 +205,7 @@ def read_ttobench_train(path) -> TrainModel:
     Every problem: ``ValueError("<file>: field '<name>': <what>")``.
     """
     path = Path(path)
-    try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"{path}: line {exc.lineno}: invalid JSON ({exc.msg})") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ValueError(f"{path}: cannot read the train file ({exc.__class__.__name__}: {exc})") from None
+    doc = load_json(path)
     if not isinstance(doc, dict):
         raise ValueError(f"{path}: a TTOBench train is a JSON object, got {type(doc).__name__}")
     if "stops" in doc or "timing points" in doc:
