@@ -554,6 +554,25 @@ def read_ttobench_track(path) -> RawRoute:
     if not isinstance(meta_in, dict):
         raise ValueError(f"{path}: field 'metadata' must be an object")
 
+    stops = _ttobench_stops(path, doc)
+    length = float(stops[-1])
+    gpos, gval, x, h = _ttobench_heights(path, doc, length)
+    spos, limit_kmh, top, zones = _ttobench_limits(path, doc, length)
+
+    meta = {"format": "ttobench", "metadata": meta_in,
+            "speed_limits": {"position_m": spos.tolist(), "limit_kmh": limit_kmh.tolist()},
+            "gradients": {"position_m": gpos.tolist(), "permil": gval.tolist()}}
+    for k in ("curvatures", "tunnels", "ETCS braking data"):
+        if k in doc:
+            meta[k] = doc[k]
+    name = meta_in.get("id") or path.stem
+    return RawRoute(name=str(name), source=str(path), distance_m=x, elevation_m=h, zones=zones,
+                    default_limit_kmh=top, stops_m=tuple(float(s) for s in stops),
+                    needs_smoothing=False, meta=meta)
+
+
+def _ttobench_stops(path: Path, doc: dict) -> np.ndarray:
+    """The track's ``stops`` (m): at least two, the first at 0, strictly increasing, within the accepted length."""
     stops_sec = _field(path, doc, "stops")
     _unit(path, stops_sec, "unit", "stops.unit", ("m",))
     stops = _field(path, stops_sec, "values", "stops.values")
@@ -571,7 +590,11 @@ def read_ttobench_track(path) -> RawRoute:
     if length > MAX_ROUTE_LENGTH_M:
         raise ValueError(f"{path}: field 'stops.values[{len(stops) - 1}]': the last stop at {length:g} m is "
                          f"beyond the accepted route length {MAX_ROUTE_LENGTH_M:g} m")
+    return stops
 
+
+def _ttobench_heights(path: Path, doc: dict, length: float):
+    """``altitude`` and ``gradients`` (permil) as change points and the exact height profile (x, h)."""
     altitude = 0.0
     if "altitude" in doc:
         alt = doc["altitude"]
@@ -596,7 +619,11 @@ def read_ttobench_track(path) -> RawRoute:
         where = "'altitude.value'" if bad[0] == 0 else f"'gradients' up to position {x[bad[0]]:g} m"
         raise ValueError(f"{path}: field {where}: the height reaches {h[bad[0]]:g} m, outside the accepted "
                          f"[{ELEVATION_RANGE_M[0]:g}, {ELEVATION_RANGE_M[1]:g}] m")
+    return gpos, gval, x, h
 
+
+def _ttobench_limits(path: Path, doc: dict, length: float):
+    """``speed limits`` (km/h or m/s) as positions, limits in km/h, the top limit and the zones below it."""
     ssec = _field(path, doc, "speed limits")
     units = _field(path, ssec, "units", "speed limits.units")
     _unit(path, units, "position", "speed limits.units.position", ("m",))
@@ -615,17 +642,7 @@ def read_ttobench_track(path) -> RawRoute:
     ends = np.append(spos[1:], length)
     zones = tuple(SpeedZone(float(a), float(b), float(v))
                   for a, b, v in zip(spos, ends, limit_kmh) if v < top)
-
-    meta = {"format": "ttobench", "metadata": meta_in,
-            "speed_limits": {"position_m": spos.tolist(), "limit_kmh": limit_kmh.tolist()},
-            "gradients": {"position_m": gpos.tolist(), "permil": gval.tolist()}}
-    for k in ("curvatures", "tunnels", "ETCS braking data"):
-        if k in doc:
-            meta[k] = doc[k]
-    name = meta_in.get("id") or path.stem
-    return RawRoute(name=str(name), source=str(path), distance_m=x, elevation_m=h, zones=zones,
-                    default_limit_kmh=top, stops_m=tuple(float(s) for s in stops),
-                    needs_smoothing=False, meta=meta)
+    return spos, limit_kmh, top, zones
 
 
 # ---------------------------------------------------------------------------------------------
