@@ -151,13 +151,11 @@ def flirt_run():
     return course, train, traj, stop
 
 
-def test_advice_covers_the_trip_and_adds_up(flirt_run):
-    course, train, traj, stop = flirt_run
+def _check_advice_is_the_trajectory(adv, traj):
+    """The table covers the trip without gaps, its energies add up to the trip's, and its speeds and
+    times at each row's end are the trajectory's node values."""
     tab = traj.table
-    adv = driver_advice(traj, train.max_traction_power_w)
     assert list(adv.columns) == list(COLUMNS)
-    assert {"traction", "brake", "stand"} <= set(adv["regime"])
-    assert 3 < len(adv) < len(tab) / 4                                # sections, not steps
     # no gaps: each section starts where the last ended, from the first node to the last
     assert adv["start_km"].iloc[0] == tab["position_m"].iloc[0] / 1000
     assert adv["end_km"].iloc[-1] == tab["position_m"].iloc[-1] / 1000
@@ -172,22 +170,43 @@ def test_advice_covers_the_trip_and_adds_up(flirt_run):
     for _, row in adv.iterrows():
         hit = tab[(tab["position_m"] / 1000 == row["end_km"]) & (tab["time_s"] == row["time_end_s"])]
         assert len(hit) == 1 and hit["speed_mps"].iloc[0] * 3.6 == pytest.approx(row["speed_end_kmh"], rel=1e-15)
+
+
+def _node_rows(adv, traj):
+    """Per advice row, the trajectory's node rows (first, last) where it starts and ends."""
+    tab = traj.table
+    x_km, t_s = tab["position_m"].to_numpy() / 1000, tab["time_s"].to_numpy()
+    at = lambda km, s: int(np.flatnonzero((x_km == km) & (t_s == s))[0])   # noqa: E731
+    return [(at(r.start_km, r.time_start_s), at(r.end_km, r.time_end_s)) for r in adv.itertuples()]
+
+
+def _check_neighbours_differ(adv, traj, train, step_fraction=0.1, hold_kmh=2.0):
+    """Consecutive rows differ in regime, or are traction whose mean powers are more than the step
+    (10 % of P_max) apart and which together do not hold one speed (node speeds within 2 km/h)."""
+    v_kmh = traj.table["speed_mps"].to_numpy() * 3.6
+    nodes = _node_rows(adv, traj)
+    for i in range(len(adv) - 1):
+        a, b = adv.iloc[i], adv.iloc[i + 1]
+        if a["regime"] != b["regime"]:
+            continue
+        assert a["regime"] == "traction", (i, a["regime"])
+        assert abs(a["power_kw"] - b["power_kw"]) > step_fraction * train.max_traction_power_w / 1000, i
+        assert np.ptp(v_kmh[nodes[i][0]:nodes[i + 1][1] + 1]) > hold_kmh, i
+
+
+def test_advice_covers_the_trip_and_adds_up(flirt_run):
+    course, train, traj, stop = flirt_run
+    tab = traj.table
+    adv = driver_advice(traj, train.max_traction_power_w)
+    assert {"traction", "brake", "stand"} <= set(adv["regime"])
+    assert 3 < len(adv) < len(tab) / 4                                # sections, not steps
+    _check_advice_is_the_trajectory(adv, traj)
     # the stop: one 'stand' row of the dwell, at the stop, at standstill
     st = adv[adv["regime"] == "stand"]
     assert len(st) == 1 and st["start_km"].iloc[0] == st["end_km"].iloc[0] == stop / 1000
     assert st["time_end_s"].iloc[0] - st["time_start_s"].iloc[0] == pytest.approx(60.0)
     assert st["speed_start_kmh"].iloc[0] == 0.0 and st["energy_kwh"].iloc[0] == pytest.approx(60.0 * train.aux_power_w / 3.6e6)
-    # consecutive rows differ in regime, or are traction levels more than the step (10 % of P_max) apart
-    step_kw = 0.1 * train.max_traction_power_w / 1000
-    t_sec = tab["time_s"].to_numpy()
-    for (_, a), (_, b) in zip(adv.iloc[:-1].iterrows(), adv.iloc[1:].iterrows()):
-        if a["regime"] != b["regime"]:
-            continue
-        assert a["regime"] == "traction"
-        k = int(np.flatnonzero((tab["position_m"].to_numpy() / 1000 == b["start_km"]) & (t_sec == b["time_start_s"]))[0])
-        p_first = tab["traction_force_n"].iloc[k] * (tab["position_m"].iloc[k + 1] - tab["position_m"].iloc[k]) / \
-            (t_sec[k + 1] - t_sec[k]) / 1000
-        assert abs(p_first - a["power_kw"]) > step_kw
+    _check_neighbours_differ(adv, traj, train)
     # braking rows: regen + pneumatic power, each its work over the section's time
     br = adv[adv["regime"] == "brake"]
     assert np.allclose(br["power_kw"], -(br["regen_kw"] + br["pneumatic_kw"]))
@@ -198,11 +217,70 @@ def test_advice_covers_the_trip_and_adds_up(flirt_run):
 
 def test_advice_step_sets_the_number_of_traction_rows(flirt_run):
     _, train, traj, _ = flirt_run
-    n = [int((driver_advice(traj, train.max_traction_power_w, step_fraction=f)["regime"] == "traction").sum())
-         for f in (0.02, 0.1, 0.5)]
+    # (without merging short sections, which may join the pieces of a finer split differently)
+    n = [int((driver_advice(traj, train.max_traction_power_w, step_fraction=f, min_length_m=0)["regime"]
+              == "traction").sum()) for f in (0.02, 0.1, 0.5)]
     assert n[0] >= n[1] >= n[2] >= 2
     with pytest.raises(ValueError, match="step_fraction"):
         driver_advice(traj, step_fraction=0.0)
+
+
+@pytest.fixture(scope="module")
+def kiss_optimum(tmp_path_factory):
+    """The exact optimum of the relaxed St. Gallen-Wil journey 01 with KISS (the notebook's case)."""
+    from trainlib.journeys.journey import read_ttobench_journey
+    from trainlib.journeys.optimum import solve_journey
+
+    journey = read_ttobench_journey(relaxed_journey_01(tmp_path_factory.mktemp("kiss") / "j.json"))
+    course = course_from_route(read_ttobench_track(STGALLEN), extra_nodes_m=[p.position_m for p in journey.points])
+    train = read_ttobench_train(KISS)
+    return train, solve_journey(course, train, journey).trajectory
+
+
+def test_advice_of_the_exact_optimum_is_a_few_dozen_sections(kiss_optimum):
+    # the DP's speed grid leaves slivers of traction and braking (numerically ~0 W) where the continuous
+    # optimum coasts: one row per regime change would be hundreds of rows; the driver's table has a few dozen
+    train, traj = kiss_optimum
+    tab = traj.table
+    p_max_kw = train.max_traction_power_w / 1000
+    raw = driver_advice(traj, train.max_traction_power_w, coast_fraction=1e-300, min_length_m=0, hold_kmh=1e-300)
+    assert len(raw) > 150                                             # the chatter, without the thresholds
+    adv = driver_advice(traj, train.max_traction_power_w)
+    assert 8 <= len(adv) <= 40
+    _check_advice_is_the_trajectory(adv, traj)
+    _check_neighbours_differ(adv, traj, train)
+    # no traction or braking row below the coasting threshold (2 % of P_max); both stops kept as stands
+    assert (adv.loc[adv["regime"] == "traction", "power_kw"] >= 0.02 * p_max_kw).all()
+    assert (adv.loc[adv["regime"] == "brake", "power_kw"] <= -0.02 * p_max_kw).all()
+    assert (adv["regime"] == "stand").sum() == 1 and {"traction", "coast", "brake"} <= set(adv["regime"])
+    # each row shorter than 200 m is a stand or starts or ends at standstill (a departure, a stop's braking);
+    # the braking into each stop is a brake row
+    length_m = (adv["end_km"] - adv["start_km"]) * 1000
+    short = adv[length_m < 200 - 1e-9]
+    assert ((short["regime"] == "stand") | (short["speed_start_kmh"] == 0) | (short["speed_end_kmh"] == 0)).all()
+    assert (adv.loc[(adv["speed_end_kmh"] == 0) & (adv["regime"] != "stand"), "regime"] == "brake").all()
+    # a row's regime is the one covering most of its distance, each step classified from its own forces:
+    # coasting where traction and braking power (F ds / dt) are both below the threshold
+    x, t = tab["position_m"].to_numpy(), tab["time_s"].to_numpy()
+    ds, dt = np.diff(x), np.diff(t)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        p_t = np.where(dt > 0, tab["traction_force_n"].to_numpy()[:-1] * ds / dt, 0) / 1000
+        p_b = np.where(dt > 0, (tab["regen_force_n"] + tab["pneumatic_force_n"]).to_numpy()[:-1] * ds / dt, 0) / 1000
+    step = np.where(p_t >= 0.02 * p_max_kw, "traction", np.where(p_b >= 0.02 * p_max_kw, "brake", "coast"))
+    for (a, b), reg in zip(_node_rows(adv, traj), adv["regime"]):
+        if reg != "stand":
+            share = {r: ds[a:b][step[a:b] == r].sum() for r in ("traction", "coast", "brake")}
+            assert share[reg] == max(share.values()), (a, b, reg, share)
+    # 'hold' rows hold the speed: their node speeds within 2 km/h
+    v_kmh = tab["speed_mps"].to_numpy() * 3.6
+    held = [np.ptp(v_kmh[a:b + 1]) for (a, b), txt in zip(_node_rows(adv, traj), adv["advice"]) if txt.startswith("hold")]
+    assert held and max(held) <= 2.0
+    # the thresholds are parameters: no merging gives more rows, a coarser power step fewer
+    assert len(driver_advice(traj, train.max_traction_power_w, min_length_m=0)) > len(adv)
+    assert len(driver_advice(traj, train.max_traction_power_w, step_fraction=0.5)) <= len(adv)
+    for bad in ({"coast_fraction": 0.0}, {"min_length_m": -1.0}, {"hold_kmh": math.nan}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            driver_advice(traj, train.max_traction_power_w, **bad)
 
 
 def test_energy_breakdown_balances_and_matches_the_efficiencies(flirt_run):

@@ -5,11 +5,11 @@ control per step) into one row per *section*: a run of consecutive steps in one 
 
 * ``regime``: ``traction``, ``coast``, ``brake`` or ``stand`` (at a stop);
 * ``power_kw``: for traction the section's mean power at the wheel (traction work / time); for
-  braking minus the mean braking power (regenerative + pneumatic); 0 when coasting or standing;
+  braking minus the mean braking power (regenerative + pneumatic); 0 for coast and stand rows;
 * ``regen_kw`` / ``pneumatic_kw``: the mean regenerative and pneumatic braking power of a braking
   section (work / time), 0 otherwise;
-* ``advice``: the row as a driver reads it (``power 1200 kW``, ``coast``, ``brake: regen 800 kW +
-  pneumatic 0 kW``, ``stand 60 s``);
+* ``advice``: the row as a driver reads it (``power 1200 kW``, ``hold 87 km/h (400 kW)``, ``coast``,
+  ``brake: regen 800 kW + pneumatic 0 kW``, ``stand 60 s``);
 * ``start_km``, ``end_km``, ``speed_start_kmh``, ``speed_end_kmh``, ``time_start_s``, ``time_end_s``:
   where the section starts and ends, and the trajectory's speed and time there (its node values,
   not re-computed);
@@ -17,12 +17,34 @@ control per step) into one row per *section*: a run of consecutive steps in one 
   ``wheel_kwh``, ``regen_kwh``, ``pneumatic_kwh`` over the section: differences of the trajectory's
   cumulative columns, so the sections' energies sum to the trip's exactly (up to float addition).
 
-Traction is split where its power moves away from the section's mean by more than ``power_step_w``
-(default :data:`POWER_STEP_FRACTION` = 10 % of the train's maximum traction power, or of the highest
-step power in the trajectory when no maximum is given): a driver holds a notch, so a section is a
-power level held within +-10 % of the train's range. On a 50 km trip that gives a few dozen rows
-instead of one per 50 m step. A step's power is its traction work over its time, ``F_t ds / dt`` =
-``F_t (v0 + v1) / 2`` (the contract's step model: constant force over the step).
+How the steps become sections (a presentation of the same trajectory: its speeds, times and energies
+are not changed, only grouped):
+
+1. *Coasting.*  A moving step whose traction power and braking power (regenerative + pneumatic) are both
+   below ``coast_fraction`` (default :data:`COAST_FRACTION` = 2 %) of the train's maximum traction power
+   is coasting, whatever the sign of its tiny force: the exact optimum is a DP over a speed grid, and
+   where the continuous optimum coasts its steps chatter between slivers of traction and braking
+   (~0 W). Otherwise a step is traction or braking, by which power is above the threshold.
+2. *Runs.*  Consecutive steps of one regime are one section; traction is split where a step's power
+   moves away from the section's mean by more than ``step_fraction`` (default
+   :data:`POWER_STEP_FRACTION` = 10 %) of the maximum power (a driver holds a notch within +-10 % of the
+   train's range). Neighbouring sections of one regime are joined again when their mean powers are
+   within the step, or, for traction, when together they hold one speed (node speeds within
+   ``hold_kmh``, :data:`HOLD_KMH`: on a grade the power that holds a speed changes, the driver holds
+   the speed); such a row reads ``hold 87 km/h (400 kW)``.
+3. *Short sections.*  A section shorter than ``min_length_m`` (default :data:`MIN_SECTION_M` = 200 m),
+   shortest first, is merged into the neighbour nearest in regime (brake < coast < traction; ties: the
+   nearer mean power, then the longer neighbour), and equal neighbours are joined again (2). Stand rows
+   are never merged, and a section that starts or ends at standstill (a departure, the braking into a
+   stop) only into a neighbour of its own regime, so every stop keeps its braking row. A merged row's
+   ``regime`` is the one covering most of its distance; its energies are differences of the
+   trajectory's cumulative columns over the whole row (so they still add up exactly), its powers its
+   work over its whole time, so a row may hold a little of another regime (e.g. a coast row with
+   a short burst of traction: its ``energy_kwh`` says so).
+
+On St. Gallen-Wil (journey 01 relaxed, KISS, 29.6 km) that gives 16 rows instead of 289 (one per
+regime change of the raw steps). A step's power is its work over its time, ``F ds / dt`` =
+``F (v0 + v1) / 2`` (the contract's step model: constant force over the step).
 """
 from __future__ import annotations
 
@@ -34,6 +56,16 @@ import pandas as pd
 POWER_STEP_FRACTION = 0.1
 """Traction sections are split where the step power differs from the section's mean power by more than
 this fraction of the train's maximum traction power."""
+COAST_FRACTION = 0.02
+"""A step whose traction power and braking power (regenerative + pneumatic) are both below this fraction of
+the train's maximum traction power is coasting (the exact optimum's speed grid leaves such slivers where the
+continuous optimum coasts)."""
+HOLD_KMH = 2.0
+"""A traction section whose speed stays within a band this wide (km/h, highest - lowest node speed) holds
+the speed: it reads ``hold 87 km/h (400 kW)``, and neighbouring traction sections that hold one speed
+together are one row whatever their power (on a grade the power that holds a speed changes)."""
+MIN_SECTION_M = 200.0
+"""Sections shorter than this (m) are merged into a neighbour (stand rows excepted)."""
 REGIMES = ("traction", "coast", "brake", "stand")
 """The regimes a trajectory's steps are in (its ``regime`` column)."""
 COLUMNS = ("start_km", "end_km", "regime", "advice", "power_kw", "regen_kw", "pneumatic_kw", "speed_start_kmh",
@@ -57,18 +89,26 @@ def _step_power_w(table: pd.DataFrame) -> tuple[np.ndarray, np.ndarray, np.ndarr
 
 
 def driver_advice(trajectory, max_power_w: float | None = None, *,
-                  step_fraction: float = POWER_STEP_FRACTION) -> pd.DataFrame:
+                  step_fraction: float = POWER_STEP_FRACTION, coast_fraction: float = COAST_FRACTION,
+                  min_length_m: float = MIN_SECTION_M, hold_kmh: float = HOLD_KMH) -> pd.DataFrame:
     """The driver's table of a trajectory (see the module docstring): one row per section, columns
     :data:`COLUMNS`, covering the trip from its first node to its last without gaps.
 
     ``max_power_w``: the train's maximum traction power (default: the trajectory's ``train`` if it has
-    one, else its highest step power); traction splits at ``step_fraction`` of it.
+    one, else its highest step power); traction splits at ``step_fraction`` of it, and a step whose
+    traction and braking power are both below ``coast_fraction`` of it is coasting. Traction sections
+    that hold one speed within ``hold_kmh`` are one row; sections shorter than ``min_length_m`` are merged
+    into a neighbour (``min_length_m=0``: none). The steps are in the module docstring.
     """
     table = trajectory.table if hasattr(trajectory, "table") else trajectory
     if len(table) < 2:
         raise ValueError(f"driver_advice: a trajectory needs at least two nodes, got {len(table)}")
-    if not (isinstance(step_fraction, (int, float)) and math.isfinite(step_fraction) and step_fraction > 0):
-        raise ValueError(f"driver_advice: step_fraction must be a positive number, got {step_fraction!r}")
+    for name, value in (("step_fraction", step_fraction), ("coast_fraction", coast_fraction),
+                        ("min_length_m", min_length_m), ("hold_kmh", hold_kmh)):
+        zero_ok = name == "min_length_m"
+        if not (isinstance(value, (int, float)) and math.isfinite(value) and (value > 0 or zero_ok and value == 0)):
+            raise ValueError(f"driver_advice: {name} must be a {'number >= 0' if zero_ok else 'positive number'}, "
+                             f"got {value!r}")
     regime = table["regime"].to_numpy(object)[:-1]
     unknown = sorted(set(regime) - set(REGIMES))
     if unknown:
@@ -77,7 +117,21 @@ def driver_advice(trajectory, max_power_w: float | None = None, *,
     if max_power_w is None:
         train = getattr(trajectory, "train", None)
         max_power_w = getattr(train, "max_traction_power_w", None) or float(p_t.max(initial=0.0))
-    step_w = step_fraction * max(float(max_power_w), 1.0)
+    scale_w = max(float(max_power_w), 1.0)
+    step_w, coast_w = step_fraction * scale_w, coast_fraction * scale_w
+    # each step's regime as the driver sees it: tiny traction or braking is coasting
+    regime = regime.copy()
+    moving = regime != "stand"
+    regime[moving & (p_t < coast_w) & (p_r + p_p < coast_w)] = "coast"
+    regime[moving & (p_t >= coast_w)] = "traction"
+    regime[moving & (p_t < coast_w) & (p_r + p_p >= coast_w)] = "brake"
+
+    x = table["position_m"].to_numpy(float)
+    t = table["time_s"].to_numpy(float)
+    v = table["speed_mps"].to_numpy(float)
+    cum = {c: table[c].to_numpy(float) for c in ("supply_kwh", "wheel_kwh", "regen_kwh", "pneumatic_kwh")}
+    ds = np.diff(x)
+    dist = {r: np.concatenate([[0.0], np.cumsum(np.where(regime == r, ds, 0.0))]) for r in REGIMES}
 
     # sections: a new one where the regime changes, or traction's power leaves the band
     starts = [0]
@@ -91,16 +145,64 @@ def driver_advice(trajectory, max_power_w: float | None = None, *,
             work, time = 0.0, 0.0
         work += p_t[k] * dt[k]
         time += dt[k]
-    starts = np.asarray(starts)
-    ends = np.append(starts[1:], regime.size)           # node index where each section ends
+    bounds = starts + [regime.size]                      # section i runs node bounds[i] -> bounds[i + 1]
 
-    x = table["position_m"].to_numpy(float)
-    t = table["time_s"].to_numpy(float)
-    v = table["speed_mps"].to_numpy(float)
-    cum = {c: table[c].to_numpy(float) for c in ("supply_kwh", "wheel_kwh", "regen_kwh", "pneumatic_kwh")}
+    def label(a, b):
+        if regime[a] == "stand":
+            return "stand"
+        return max(("traction", "coast", "brake"), key=lambda r: dist[r][b] - dist[r][a])
+
+    def power_w(a, b):
+        span = t[b] - t[a]
+        return (cum["wheel_kwh"][b] - cum["wheel_kwh"][a]) * _KWH / span if span > 0 else 0.0
+
+    def held(a, b):                                      # traction holding the speed within hold_kmh
+        return label(a, b) == "traction" and float(np.ptp(v[a:b + 1])) * 3.6 <= hold_kmh
+
+    def same(i):                                         # sections i and i + 1 read as one
+        (a, b), c = bounds[i:i + 2], bounds[i + 2]
+        la, lb = label(a, b), label(b, c)
+        return la == lb != "stand" and (la != "traction" or abs(power_w(a, b) - power_w(b, c)) <= step_w
+                                        or held(a, c))
+
+    def join():                                          # merge every pair of neighbours that read as one
+        i = 0
+        while i < len(bounds) - 2:
+            if same(i):
+                del bounds[i + 1]
+                i = max(i - 1, 0)
+            else:
+                i += 1
+
+    def neighbours(i, n):                                # where a short section i may go
+        a, b = bounds[i], bounds[i + 1]
+        out = [j for j in (i - 1, i + 1) if 0 <= j < n and label(bounds[j], bounds[j + 1]) != "stand"]
+        if v[a] == 0 or v[b] == 0:                       # starting or stopping: only into its own regime
+            out = [j for j in out if label(bounds[j], bounds[j + 1]) == label(a, b)]
+        return out
+
+    level = {"brake": -1, "coast": 0, "traction": 1}
+    join()
+    while min_length_m > 0:
+        n = len(bounds) - 1
+        short = [(x[bounds[i + 1]] - x[bounds[i]], i) for i in range(n)
+                 if x[bounds[i + 1]] - x[bounds[i]] < min_length_m and label(bounds[i], bounds[i + 1]) != "stand"
+                 and neighbours(i, n)]
+        if not short:
+            break
+        _, i = min(short)
+        me = level[label(bounds[i], bounds[i + 1])]
+        # the neighbour nearest in regime (brake < coast < traction), then in power, then the longer one
+        cand = neighbours(i, n)
+        j = min(cand, key=lambda j: (abs(level[label(bounds[j], bounds[j + 1])] - me),
+                                     abs(power_w(bounds[j], bounds[j + 1]) - power_w(bounds[i], bounds[i + 1])),
+                                     -(x[bounds[j + 1]] - x[bounds[j]])))
+        del bounds[max(i, j)]                            # the boundary between i and j goes
+        join()
+
     rows = []
-    for a, b in zip(starts, ends):
-        reg = regime[a]
+    for a, b in zip(bounds[:-1], bounds[1:]):
+        reg = label(a, b)
         span = t[b] - t[a]
         mean = (lambda kwh: kwh * _KWH / span if span > 0 else 0.0)
         wheel, regen, pn = (cum[c][b] - cum[c][a] for c in ("wheel_kwh", "regen_kwh", "pneumatic_kwh"))
@@ -108,7 +210,8 @@ def driver_advice(trajectory, max_power_w: float | None = None, *,
         pn_kw = mean(pn) / 1000.0 if reg == "brake" else 0.0
         if reg == "traction":
             power_kw = mean(wheel) / 1000.0
-            text = f"power {power_kw:.0f} kW"
+            text = (f"hold {(v[a] + v[b]) * 1.8:.0f} km/h ({power_kw:.0f} kW)" if held(a, b)
+                    else f"power {power_kw:.0f} kW")
         elif reg == "brake":
             power_kw = -(regen_kw + pn_kw)
             text = f"brake: regen {regen_kw:.0f} kW + pneumatic {pn_kw:.0f} kW"
@@ -125,8 +228,6 @@ def driver_advice(trajectory, max_power_w: float | None = None, *,
                      "energy_kwh": cum["supply_kwh"][b] - cum["supply_kwh"][a],
                      "wheel_kwh": wheel, "regen_kwh": regen, "pneumatic_kwh": pn})
     return pd.DataFrame(rows, columns=list(COLUMNS))
-
-
 
 
 def energy_breakdown(trajectory) -> dict:
@@ -161,4 +262,5 @@ def energy_breakdown(trajectory) -> dict:
             "potential_kwh": pot, "height_speed_kwh": wheel - res - regen - pn}
 
 
-__all__ = ["driver_advice", "energy_breakdown", "POWER_STEP_FRACTION", "COLUMNS", "REGIMES"]
+__all__ = ["driver_advice", "energy_breakdown", "POWER_STEP_FRACTION", "COAST_FRACTION", "HOLD_KMH", "MIN_SECTION_M",
+           "COLUMNS", "REGIMES"]
