@@ -693,6 +693,22 @@ def _settle_moves(problem: Problem, lv, cand, e_best: float, t_max_s: float, t_m
     return E, T
 
 
+def _incumbent(problem: Problem, fast: Trip, t_max_s, t_min_s, allow_stall: bool, progress: bool):
+    """The Lagrangian step (:func:`_lagrange`) and its incumbent ``(levels, energy J, arrival s)`` or None:
+    with a window and no incumbent, the step aimed at targets inside the window; last, full power
+    (``fast``) if it arrives inside."""
+    lag = _lagrange(problem, t_max_s, t_min_s, allow_stall=allow_stall, progress=progress)
+    inc = lag["incumbent"]
+    if inc is None and t_min_s is not None:          # aim the Lagrangian step inside the window
+        for target in np.linspace(t_min_s, t_max_s, 6)[1:-1][::-1]:
+            inc = _lagrange(problem, float(target), t_min_s, t_max_s, allow_stall)["incumbent"]
+            if inc is not None:
+                break
+    if inc is None and fast.arrival_s <= t_max_s and (t_min_s is None or fast.arrival_s >= t_min_s):
+        inc = (np.full(problem.n, problem.n_levels - 1), float(fast.energy_j[-1]), fast.arrival_s)
+    return lag, inc
+
+
 def solve(route, boundaries_m, params: TrainParams | None = None, t_max_s: float = 15000.0,
           v0_mps: float | None = None, t_min_s: float | None = None, mass_kg: float | None = None,
           config: SolverConfig | None = None, problem: Problem | None = None,
@@ -733,15 +749,7 @@ def solve(route, boundaries_m, params: TrainParams | None = None, t_max_s: float
     if not allow_stall and fast.floor_m > 0:
         raise ValueError(f"optimal.solve: even full power stalls ({fast.floor_m:.0f} m at the "
                          f"{problem.params.v_floor_mps:g} m/s floor): the train cannot run this route")
-    lag = _lagrange(problem, t_max_s, t_min_s, allow_stall=allow_stall, progress=progress)
-    inc = lag["incumbent"]
-    if inc is None and t_min_s is not None:          # aim the Lagrangian step inside the window
-        for target in np.linspace(t_min_s, t_max_s, 6)[1:-1][::-1]:
-            inc = _lagrange(problem, float(target), t_min_s, t_max_s, allow_stall)["incumbent"]
-            if inc is not None:
-                break
-    if inc is None and fast.arrival_s <= t_max_s and (t_min_s is None or fast.arrival_s >= t_min_s):
-        inc = (np.full(problem.n, problem.n_levels - 1), float(fast.energy_j[-1]), fast.arrival_s)
+    lag, inc = _incumbent(problem, fast, t_max_s, t_min_s, allow_stall, progress)
     t_lag = time.perf_counter() - t0
     found = None
     if search:
