@@ -197,12 +197,20 @@ pd.DataFrame(breakdowns).T.round(2)
 # ## The driver's advice
 #
 # One row per section: a power level held (split where the power moves by more than 10 % of the
-# train's maximum), coasting, braking (regenerative and pneumatic power), standing; the speed and
-# time expected at its end, and the energy drawn over it (`python -m trainlib journey ... --csv`
-# writes the same table).
+# train's maximum), a speed held (`hold`), coasting, braking (regenerative and pneumatic power),
+# standing; the speed and time expected at its end, and the energy drawn over it (`python -m
+# trainlib journey ... --csv` writes the same table).  The optimum is a DP over a speed grid: where
+# the continuous optimum coasts, its steps chatter between slivers of traction and braking (~0 W);
+# the table reads a step under 2 % of the maximum power as coasting and merges sections under 200 m
+# into a neighbour (the energies are the trajectory's own, summed over each row; the speeds and
+# times at each row's end are its node values).  Printed first: the number of rows with these
+# rules and without them (one row per regime change of the raw steps).
 
 # %%
 advice = driver_advice(res.trajectory, tr.max_traction_power_w)
+raw_rows = len(driver_advice(res.trajectory, tr.max_traction_power_w, coast_fraction=1e-300, min_length_m=0,
+                             hold_kmh=1e-300))
+print(f"{len(advice)} rows; {raw_rows} without the coasting threshold, the hold band and the merging")
 advice[["start_km", "end_km", "advice", "speed_end_kmh", "time_end_s", "energy_kwh"]].round(2)
 
 # %% [markdown]
@@ -285,7 +293,7 @@ numbers = {
                              "energy_wheel_kwh": res_nr.energy_wheel_kwh, "aux_kwh": res_nr.aux_kwh,
                              "braking_kwh": res_nr.braking_kwh, "regen_kwh": res_nr.regen_kwh,
                              "breakdown": breakdowns["no regeneration"]}},
-    "advice": {"rows": len(advice), "energy_kwh": float(advice["energy_kwh"].sum()),
+    "advice": {"rows": len(advice), "raw_rows": raw_rows, "energy_kwh": float(advice["energy_kwh"].sum()),
                "end_km": float(advice["end_km"].iloc[-1]), "time_end_s": float(advice["time_end_s"].iloc[-1])},
     "default_route": {"end_m": end_m, "t_max_s": t_max, "stations": n_st, "dwell_s": dwell_s,
                       "thesis": {"energy_kwh": thesis.energy_kwh, "arrival_s": thesis.arrival_s,
