@@ -283,6 +283,28 @@ def test_advice_of_the_exact_optimum_is_a_few_dozen_sections(kiss_optimum):
             driver_advice(traj, train.max_traction_power_w, **bad)
 
 
+def test_advice_brakes_into_a_stop_however_gently():
+    # the freight train's optimum to its first station coasts nearly to the stop and brakes only its last
+    # step, gently: with a coasting threshold above that step's braking power the table still says brake
+    from trainlib.journeys.journey import journey_between_stops
+    from trainlib.journeys.optimum import solve_journey
+
+    full = course_from_route(default_route())
+    course, train = full.sub(0.0, full.stops_m[1]), freight_train()
+    traj = solve_journey(course, train, journey_between_stops(course.stops_m, 0, 1, 1500.0)).trajectory
+    tab = traj.table
+    last = len(tab) - 2                                                  # the step into the stop
+    brake_kw = (tab["regen_force_n"] + tab["pneumatic_force_n"]).iloc[last] * course.ds_m[-1] / \
+        (tab["time_s"].iloc[-1] - tab["time_s"].iloc[last]) / 1000
+    assert 0 < brake_kw < 0.1 * train.max_traction_power_w / 1000
+    coast = 2 * brake_kw * 1000 / train.max_traction_power_w
+    adv = driver_advice(traj, train.max_traction_power_w, coast_fraction=coast)
+    _check_advice_is_the_trajectory(adv, traj)
+    assert adv["regime"].iloc[-1] == "brake" and adv["speed_end_kmh"].iloc[-1] == 0
+    assert adv["pneumatic_kwh"].iloc[-1] == pytest.approx(tab["pneumatic_kwh"].iloc[-1] - tab["pneumatic_kwh"].iloc[last])
+    assert len(adv) < 25
+
+
 def test_energy_breakdown_balances_and_matches_the_efficiencies(flirt_run):
     _, train, traj, _ = flirt_run
     e = energy_breakdown(traj)

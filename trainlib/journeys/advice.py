@@ -24,7 +24,9 @@ are not changed, only grouped):
    below ``coast_fraction`` (default :data:`COAST_FRACTION` = 2 %) of the train's maximum traction power
    is coasting, whatever the sign of its tiny force: the exact optimum is a DP over a speed grid, and
    where the continuous optimum coasts its steps chatter between slivers of traction and braking
-   (~0 W). Otherwise a step is traction or braking, by which power is above the threshold.
+   (~0 W). Otherwise a step is traction or braking, by which power is above the threshold. A step
+   that brakes to a standstill is braking however low its power (at low speed a firm force is little
+   power: a heavy train may coast nearly to the stop and brake only its last metres).
 2. *Runs.*  Consecutive steps of one regime are one section; traction is split where a step's power
    moves away from the section's mean by more than ``step_fraction`` (default
    :data:`POWER_STEP_FRACTION` = 10 %) of the maximum power (a driver holds a notch within +-10 % of the
@@ -125,6 +127,8 @@ def driver_advice(trajectory, max_power_w: float | None = None, *,
     regime[moving & (p_t < coast_w) & (p_r + p_p < coast_w)] = "coast"
     regime[moving & (p_t >= coast_w)] = "traction"
     regime[moving & (p_t < coast_w) & (p_r + p_p >= coast_w)] = "brake"
+    v_end = table["speed_mps"].to_numpy(float)[1:]
+    regime[moving & (v_end == 0) & (p_r + p_p > 0)] = "brake"  # stopping takes the brake, however gently
 
     x = table["position_m"].to_numpy(float)
     t = table["time_s"].to_numpy(float)
