@@ -51,6 +51,7 @@ regime change of the raw steps). A step's power is its work over its time, ``F d
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 import pandas as pd
@@ -90,6 +91,167 @@ def _step_power_w(table: pd.DataFrame) -> tuple[np.ndarray, np.ndarray, np.ndarr
         return dt, power("traction_force_n"), power("regen_force_n"), power("pneumatic_force_n")
 
 
+@dataclass(frozen=True)
+class _Steps:
+    """A trajectory's node arrays and its steps' regimes as the driver sees them (the steps below share it)."""
+    regime: np.ndarray          # (N,) per step: traction, coast, brake or stand
+    x: np.ndarray               # (N + 1,) node position (m)
+    t: np.ndarray               # (N + 1,) node time (s)
+    v: np.ndarray               # (N + 1,) node speed (m/s)
+    cum: dict                   # cumulative supply_kwh, wheel_kwh, regen_kwh, pneumatic_kwh per node
+    dist: dict                  # per regime, the cumulative distance (m) of its steps per node
+    hold_kmh: float
+
+
+def _check_inputs(table: pd.DataFrame, **params: float) -> np.ndarray:
+    """Refuse a trajectory of fewer than two nodes, bad thresholds or unknown regimes; the steps' regimes (N,)."""
+    if len(table) < 2:
+        raise ValueError(f"driver_advice: a trajectory needs at least two nodes, got {len(table)}")
+    for name, value in params.items():
+        zero_ok = name == "min_length_m"
+        if not (isinstance(value, (int, float)) and math.isfinite(value) and (value > 0 or zero_ok and value == 0)):
+            raise ValueError(f"driver_advice: {name} must be a {'number >= 0' if zero_ok else 'positive number'}, "
+                             f"got {value!r}")
+    regime = table["regime"].to_numpy(object)[:-1]
+    unknown = sorted(set(regime) - set(REGIMES))
+    if unknown:
+        raise ValueError(f"driver_advice: unknown regime(s) {unknown}; expected one of {REGIMES}")
+    return regime
+
+
+def _classify_steps(regime: np.ndarray, p_t: np.ndarray, p_b: np.ndarray, v_end: np.ndarray,
+                    coast_w: float) -> np.ndarray:
+    """Step 1: each moving step's regime as the driver sees it (tiny traction or braking is coasting;
+    a step braking to a standstill is braking however gently). ``p_b``: regenerative + pneumatic power."""
+    regime = regime.copy()
+    moving = regime != "stand"
+    regime[moving & (p_t < coast_w) & (p_b < coast_w)] = "coast"
+    regime[moving & (p_t >= coast_w)] = "traction"
+    regime[moving & (p_t < coast_w) & (p_b >= coast_w)] = "brake"
+    regime[moving & (v_end == 0) & (p_b > 0)] = "brake"  # stopping takes the brake, however gently
+    return regime
+
+
+def _group_runs(regime: np.ndarray, p_t: np.ndarray, dt: np.ndarray, step_w: float) -> list[int]:
+    """Step 2: the sections' node bounds (section i runs node bounds[i] -> bounds[i + 1]): a new section
+    where the regime changes, or where traction's step power leaves the section's mean by more than step_w."""
+    starts = [0]
+    work, time = 0.0, 0.0
+    for k in range(regime.size):
+        new = k > 0 and regime[k] != regime[k - 1]
+        if not new and k > 0 and regime[k] == "traction" and time > 0 and abs(p_t[k] - work / time) > step_w:
+            new = True
+        if new:
+            starts.append(k)
+            work, time = 0.0, 0.0
+        work += p_t[k] * dt[k]
+        time += dt[k]
+    return starts + [regime.size]
+
+
+def _label(s: _Steps, a: int, b: int) -> str:
+    """The regime of the section from node a to node b: stand, else the one covering most of its distance."""
+    if s.regime[a] == "stand":
+        return "stand"
+    return max(("traction", "coast", "brake"), key=lambda r: s.dist[r][b] - s.dist[r][a])
+
+
+def _power_w(s: _Steps, a: int, b: int) -> float:
+    """The mean traction power at the wheel (W) from node a to node b (wheel work / time)."""
+    span = s.t[b] - s.t[a]
+    return (s.cum["wheel_kwh"][b] - s.cum["wheel_kwh"][a]) * _KWH / span if span > 0 else 0.0
+
+
+def _held(s: _Steps, a: int, b: int) -> bool:
+    """Whether the section from node a to node b is traction holding the speed within ``hold_kmh``."""
+    return _label(s, a, b) == "traction" and float(np.ptp(s.v[a:b + 1])) * 3.6 <= s.hold_kmh
+
+
+def _same(s: _Steps, bounds: list[int], i: int, step_w: float) -> bool:
+    """Whether sections i and i + 1 read as one: one regime (not stand) and, for traction, mean powers
+    within step_w or one held speed together."""
+    (a, b), c = bounds[i:i + 2], bounds[i + 2]
+    la, lb = _label(s, a, b), _label(s, b, c)
+    return la == lb != "stand" and (la != "traction" or abs(_power_w(s, a, b) - _power_w(s, b, c)) <= step_w
+                                    or _held(s, a, c))
+
+
+def _join(s: _Steps, bounds: list[int], step_w: float) -> None:
+    """Step 2 (join / hold): merge, in place, every pair of neighbouring sections that read as one."""
+    i = 0
+    while i < len(bounds) - 2:
+        if _same(s, bounds, i, step_w):
+            del bounds[i + 1]
+            i = max(i - 1, 0)
+        else:
+            i += 1
+
+
+def _neighbours(s: _Steps, bounds: list[int], i: int) -> list[int]:
+    """The sections a short section i may merge into: its non-stand neighbours, only those of its own
+    regime if it starts or ends at standstill."""
+    n = len(bounds) - 1
+    a, b = bounds[i], bounds[i + 1]
+    out = [j for j in (i - 1, i + 1) if 0 <= j < n and _label(s, bounds[j], bounds[j + 1]) != "stand"]
+    if s.v[a] == 0 or s.v[b] == 0:                       # starting or stopping: only into its own regime
+        out = [j for j in out if _label(s, bounds[j], bounds[j + 1]) == _label(s, a, b)]
+    return out
+
+
+_LEVEL = {"brake": -1, "coast": 0, "traction": 1}
+
+
+def _merge_short(s: _Steps, bounds: list[int], min_length_m: float, step_w: float) -> None:
+    """Step 3: merge, in place, sections shorter than min_length_m (shortest first) into the neighbour
+    nearest in regime (brake < coast < traction), then in power, then the longer one; join again after each."""
+    x = s.x
+    while min_length_m > 0:
+        n = len(bounds) - 1
+        short = [(x[bounds[i + 1]] - x[bounds[i]], i) for i in range(n)
+                 if x[bounds[i + 1]] - x[bounds[i]] < min_length_m and _label(s, bounds[i], bounds[i + 1]) != "stand"
+                 and _neighbours(s, bounds, i)]
+        if not short:
+            break
+        _, i = min(short)
+        me = _LEVEL[_label(s, bounds[i], bounds[i + 1])]
+        cand = _neighbours(s, bounds, i)
+        j = min(cand, key=lambda j: (abs(_LEVEL[_label(s, bounds[j], bounds[j + 1])] - me),
+                                     abs(_power_w(s, bounds[j], bounds[j + 1]) - _power_w(s, bounds[i], bounds[i + 1])),
+                                     -(x[bounds[j + 1]] - x[bounds[j]])))
+        del bounds[max(i, j)]                            # the boundary between i and j goes
+        _join(s, bounds, step_w)
+
+
+def _advice_row(s: _Steps, a: int, b: int) -> dict:
+    """Step 4: the table row of the section from node a to node b (energies: cumulative differences)."""
+    x, t, v, cum = s.x, s.t, s.v, s.cum
+    reg = _label(s, a, b)
+    span = t[b] - t[a]
+    mean = (lambda kwh: kwh * _KWH / span if span > 0 else 0.0)
+    wheel, regen, pn = (cum[c][b] - cum[c][a] for c in ("wheel_kwh", "regen_kwh", "pneumatic_kwh"))
+    regen_kw = mean(regen) / 1000.0 if reg == "brake" else 0.0
+    pn_kw = mean(pn) / 1000.0 if reg == "brake" else 0.0
+    if reg == "traction":
+        power_kw = mean(wheel) / 1000.0
+        text = (f"hold {(v[a] + v[b]) * 1.8:.0f} km/h ({power_kw:.0f} kW)" if _held(s, a, b)
+                else f"power {power_kw:.0f} kW")
+    elif reg == "brake":
+        power_kw = -(regen_kw + pn_kw)
+        text = f"brake: regen {regen_kw:.0f} kW + pneumatic {pn_kw:.0f} kW"
+    elif reg == "stand":
+        power_kw = 0.0
+        text = f"stand {span:.0f} s"
+    else:
+        power_kw = 0.0
+        text = "coast"
+    return {"start_km": x[a] / 1000.0, "end_km": x[b] / 1000.0, "regime": reg, "advice": text,
+            "power_kw": power_kw, "regen_kw": regen_kw, "pneumatic_kw": pn_kw,
+            "speed_start_kmh": v[a] * 3.6, "speed_end_kmh": v[b] * 3.6,
+            "time_start_s": t[a], "time_end_s": t[b],
+            "energy_kwh": cum["supply_kwh"][b] - cum["supply_kwh"][a],
+            "wheel_kwh": wheel, "regen_kwh": regen, "pneumatic_kwh": pn}
+
+
 def driver_advice(trajectory, max_power_w: float | None = None, *,
                   step_fraction: float = POWER_STEP_FRACTION, coast_fraction: float = COAST_FRACTION,
                   min_length_m: float = MIN_SECTION_M, hold_kmh: float = HOLD_KMH) -> pd.DataFrame:
@@ -103,134 +265,26 @@ def driver_advice(trajectory, max_power_w: float | None = None, *,
     into a neighbour (``min_length_m=0``: none). The steps are in the module docstring.
     """
     table = trajectory.table if hasattr(trajectory, "table") else trajectory
-    if len(table) < 2:
-        raise ValueError(f"driver_advice: a trajectory needs at least two nodes, got {len(table)}")
-    for name, value in (("step_fraction", step_fraction), ("coast_fraction", coast_fraction),
-                        ("min_length_m", min_length_m), ("hold_kmh", hold_kmh)):
-        zero_ok = name == "min_length_m"
-        if not (isinstance(value, (int, float)) and math.isfinite(value) and (value > 0 or zero_ok and value == 0)):
-            raise ValueError(f"driver_advice: {name} must be a {'number >= 0' if zero_ok else 'positive number'}, "
-                             f"got {value!r}")
-    regime = table["regime"].to_numpy(object)[:-1]
-    unknown = sorted(set(regime) - set(REGIMES))
-    if unknown:
-        raise ValueError(f"driver_advice: unknown regime(s) {unknown}; expected one of {REGIMES}")
+    regime = _check_inputs(table, step_fraction=step_fraction, coast_fraction=coast_fraction,
+                           min_length_m=min_length_m, hold_kmh=hold_kmh)
     dt, p_t, p_r, p_p = _step_power_w(table)
     if max_power_w is None:
         train = getattr(trajectory, "train", None)
         max_power_w = getattr(train, "max_traction_power_w", None) or float(p_t.max(initial=0.0))
     scale_w = max(float(max_power_w), 1.0)
     step_w, coast_w = step_fraction * scale_w, coast_fraction * scale_w
-    # each step's regime as the driver sees it: tiny traction or braking is coasting
-    regime = regime.copy()
-    moving = regime != "stand"
-    regime[moving & (p_t < coast_w) & (p_r + p_p < coast_w)] = "coast"
-    regime[moving & (p_t >= coast_w)] = "traction"
-    regime[moving & (p_t < coast_w) & (p_r + p_p >= coast_w)] = "brake"
-    v_end = table["speed_mps"].to_numpy(float)[1:]
-    regime[moving & (v_end == 0) & (p_r + p_p > 0)] = "brake"  # stopping takes the brake, however gently
-
-    x = table["position_m"].to_numpy(float)
-    t = table["time_s"].to_numpy(float)
     v = table["speed_mps"].to_numpy(float)
-    cum = {c: table[c].to_numpy(float) for c in ("supply_kwh", "wheel_kwh", "regen_kwh", "pneumatic_kwh")}
+    regime = _classify_steps(regime, p_t, p_r + p_p, v[1:], coast_w)
+    x = table["position_m"].to_numpy(float)
     ds = np.diff(x)
-    dist = {r: np.concatenate([[0.0], np.cumsum(np.where(regime == r, ds, 0.0))]) for r in REGIMES}
-
-    # sections: a new one where the regime changes, or traction's power leaves the band
-    starts = [0]
-    work, time = 0.0, 0.0
-    for k in range(regime.size):
-        new = k > 0 and regime[k] != regime[k - 1]
-        if not new and k > 0 and regime[k] == "traction" and time > 0 and abs(p_t[k] - work / time) > step_w:
-            new = True
-        if new:
-            starts.append(k)
-            work, time = 0.0, 0.0
-        work += p_t[k] * dt[k]
-        time += dt[k]
-    bounds = starts + [regime.size]                      # section i runs node bounds[i] -> bounds[i + 1]
-
-    def label(a, b):
-        if regime[a] == "stand":
-            return "stand"
-        return max(("traction", "coast", "brake"), key=lambda r: dist[r][b] - dist[r][a])
-
-    def power_w(a, b):
-        span = t[b] - t[a]
-        return (cum["wheel_kwh"][b] - cum["wheel_kwh"][a]) * _KWH / span if span > 0 else 0.0
-
-    def held(a, b):                                      # traction holding the speed within hold_kmh
-        return label(a, b) == "traction" and float(np.ptp(v[a:b + 1])) * 3.6 <= hold_kmh
-
-    def same(i):                                         # sections i and i + 1 read as one
-        (a, b), c = bounds[i:i + 2], bounds[i + 2]
-        la, lb = label(a, b), label(b, c)
-        return la == lb != "stand" and (la != "traction" or abs(power_w(a, b) - power_w(b, c)) <= step_w
-                                        or held(a, c))
-
-    def join():                                          # merge every pair of neighbours that read as one
-        i = 0
-        while i < len(bounds) - 2:
-            if same(i):
-                del bounds[i + 1]
-                i = max(i - 1, 0)
-            else:
-                i += 1
-
-    def neighbours(i, n):                                # where a short section i may go
-        a, b = bounds[i], bounds[i + 1]
-        out = [j for j in (i - 1, i + 1) if 0 <= j < n and label(bounds[j], bounds[j + 1]) != "stand"]
-        if v[a] == 0 or v[b] == 0:                       # starting or stopping: only into its own regime
-            out = [j for j in out if label(bounds[j], bounds[j + 1]) == label(a, b)]
-        return out
-
-    level = {"brake": -1, "coast": 0, "traction": 1}
-    join()
-    while min_length_m > 0:
-        n = len(bounds) - 1
-        short = [(x[bounds[i + 1]] - x[bounds[i]], i) for i in range(n)
-                 if x[bounds[i + 1]] - x[bounds[i]] < min_length_m and label(bounds[i], bounds[i + 1]) != "stand"
-                 and neighbours(i, n)]
-        if not short:
-            break
-        _, i = min(short)
-        me = level[label(bounds[i], bounds[i + 1])]
-        # the neighbour nearest in regime (brake < coast < traction), then in power, then the longer one
-        cand = neighbours(i, n)
-        j = min(cand, key=lambda j: (abs(level[label(bounds[j], bounds[j + 1])] - me),
-                                     abs(power_w(bounds[j], bounds[j + 1]) - power_w(bounds[i], bounds[i + 1])),
-                                     -(x[bounds[j + 1]] - x[bounds[j]])))
-        del bounds[max(i, j)]                            # the boundary between i and j goes
-        join()
-
-    rows = []
-    for a, b in zip(bounds[:-1], bounds[1:]):
-        reg = label(a, b)
-        span = t[b] - t[a]
-        mean = (lambda kwh: kwh * _KWH / span if span > 0 else 0.0)
-        wheel, regen, pn = (cum[c][b] - cum[c][a] for c in ("wheel_kwh", "regen_kwh", "pneumatic_kwh"))
-        regen_kw = mean(regen) / 1000.0 if reg == "brake" else 0.0
-        pn_kw = mean(pn) / 1000.0 if reg == "brake" else 0.0
-        if reg == "traction":
-            power_kw = mean(wheel) / 1000.0
-            text = (f"hold {(v[a] + v[b]) * 1.8:.0f} km/h ({power_kw:.0f} kW)" if held(a, b)
-                    else f"power {power_kw:.0f} kW")
-        elif reg == "brake":
-            power_kw = -(regen_kw + pn_kw)
-            text = f"brake: regen {regen_kw:.0f} kW + pneumatic {pn_kw:.0f} kW"
-        elif reg == "stand":
-            power_kw = 0.0
-            text = f"stand {span:.0f} s"
-        else:
-            power_kw = 0.0
-            text = "coast"
-        rows.append({"start_km": x[a] / 1000.0, "end_km": x[b] / 1000.0, "regime": reg, "advice": text,
-                     "power_kw": power_kw, "regen_kw": regen_kw, "pneumatic_kw": pn_kw,
-                     "speed_start_kmh": v[a] * 3.6, "speed_end_kmh": v[b] * 3.6,
-                     "time_start_s": t[a], "time_end_s": t[b],
-                     "energy_kwh": cum["supply_kwh"][b] - cum["supply_kwh"][a],
-                     "wheel_kwh": wheel, "regen_kwh": regen, "pneumatic_kwh": pn})
+    s = _Steps(regime=regime, x=x, t=table["time_s"].to_numpy(float), v=v,
+               cum={c: table[c].to_numpy(float) for c in ("supply_kwh", "wheel_kwh", "regen_kwh", "pneumatic_kwh")},
+               dist={r: np.concatenate([[0.0], np.cumsum(np.where(regime == r, ds, 0.0))]) for r in REGIMES},
+               hold_kmh=hold_kmh)
+    bounds = _group_runs(regime, p_t, dt, step_w)
+    _join(s, bounds, step_w)
+    _merge_short(s, bounds, min_length_m, step_w)
+    rows = [_advice_row(s, a, b) for a, b in zip(bounds[:-1], bounds[1:])]
     return pd.DataFrame(rows, columns=list(COLUMNS))
 
 
