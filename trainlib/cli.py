@@ -984,7 +984,8 @@ def _cmd_journey(args) -> int:
     if args.plot:
         from .plots.journey import plot_journey
 
-        fig = plot_journey(res, journey=prob["journey"], min_time=prob["min_time"])
+        fig = plot_journey(res, journey=prob["journey"], min_time=prob["min_time"],
+                           max_power_w=prob["train"].max_traction_power_w)
         out["plot"] = str(_write_figure(fig, args.plot))
     if args.json:
         print_json(out)

@@ -252,6 +252,28 @@ def _advice_row(s: _Steps, a: int, b: int) -> dict:
             "wheel_kwh": wheel, "regen_kwh": regen, "pneumatic_kwh": pn}
 
 
+def _scale_w(trajectory, max_power_w: float | None, p_t: np.ndarray) -> float:
+    """The power the thresholds are fractions of (W): ``max_power_w``, else the trajectory's ``train``'s
+    maximum traction power, else its highest step traction power (at least 1 W)."""
+    if max_power_w is None:
+        train = getattr(trajectory, "train", None)
+        max_power_w = getattr(train, "max_traction_power_w", None) or float(p_t.max(initial=0.0))
+    return max(float(max_power_w), 1.0)
+
+
+def step_regimes(trajectory, max_power_w: float | None = None, *,
+                 coast_fraction: float = COAST_FRACTION) -> np.ndarray:
+    """Per step (N,), its regime as the driver's table sees it (step 1 of the module docstring): a moving
+    step is coasting where its traction and braking power are both below ``coast_fraction`` of
+    ``max_power_w`` (default as in :func:`driver_advice`), braking where its braking power reaches it or
+    it brakes to a standstill, else traction; stand steps stay stand."""
+    table = trajectory.table if hasattr(trajectory, "table") else trajectory
+    regime = _check_inputs(table, coast_fraction=coast_fraction)
+    _, p_t, p_r, p_p = _step_power_w(table)
+    coast_w = coast_fraction * _scale_w(trajectory, max_power_w, p_t)
+    return _classify_steps(regime, p_t, p_r + p_p, table["speed_mps"].to_numpy(float)[1:], coast_w)
+
+
 def driver_advice(trajectory, max_power_w: float | None = None, *,
                   step_fraction: float = POWER_STEP_FRACTION, coast_fraction: float = COAST_FRACTION,
                   min_length_m: float = MIN_SECTION_M, hold_kmh: float = HOLD_KMH) -> pd.DataFrame:
@@ -268,10 +290,7 @@ def driver_advice(trajectory, max_power_w: float | None = None, *,
     regime = _check_inputs(table, step_fraction=step_fraction, coast_fraction=coast_fraction,
                            min_length_m=min_length_m, hold_kmh=hold_kmh)
     dt, p_t, p_r, p_p = _step_power_w(table)
-    if max_power_w is None:
-        train = getattr(trajectory, "train", None)
-        max_power_w = getattr(train, "max_traction_power_w", None) or float(p_t.max(initial=0.0))
-    scale_w = max(float(max_power_w), 1.0)
+    scale_w = _scale_w(trajectory, max_power_w, p_t)
     step_w, coast_w = step_fraction * scale_w, coast_fraction * scale_w
     v = table["speed_mps"].to_numpy(float)
     regime = _classify_steps(regime, p_t, p_r + p_p, v[1:], coast_w)
@@ -320,5 +339,6 @@ def energy_breakdown(trajectory) -> dict:
             "potential_kwh": pot, "height_speed_kwh": wheel - res - regen - pn}
 
 
-__all__ = ["driver_advice", "energy_breakdown", "POWER_STEP_FRACTION", "COAST_FRACTION", "HOLD_KMH", "MIN_SECTION_M",
+__all__ = ["driver_advice", "energy_breakdown", "step_regimes",
+           "POWER_STEP_FRACTION", "COAST_FRACTION", "HOLD_KMH", "MIN_SECTION_M",
            "COLUMNS", "REGIMES"]

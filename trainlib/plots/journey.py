@@ -5,7 +5,10 @@
 
 1. speed in km/h (orange) under the speed limit (orange region, the train's maximum included);
    braking phases shaded under the speed curve, regenerative (green) and pneumatic (red: steps
-   where the pneumatic brake works, with or without regeneration); the braking curve of the
+   where the pneumatic brake works, with or without regeneration), braking as the advice table sees it
+   (:func:`trainlib.journeys.advice.step_regimes`: braking power at least
+   :data:`~trainlib.journeys.advice.COAST_FRACTION` = 2 % of the train's maximum traction power, or
+   braking into a stop; the exact optimum's ~0 W slivers are coasting); the braking curve of the
    minimum running time (:func:`trainlib.journeys.physics.minimum_running_time`, its full-power-then-
    maximum-braking envelope) dashed when ``min_time`` is given; stops as grey lines;
 2. time in s (blue) with each timing point's window [earliest, latest] as a vertical bar and the
@@ -24,6 +27,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..journeys.advice import COAST_FRACTION, step_regimes
 from . import pyplot
 
 BLUE, GREEN, RED, ORANGE, GREY = "tab:blue", "tab:green", "tab:red", "tab:orange", "0.55"
@@ -48,7 +52,8 @@ def _windows(journey, table):
     return [(float(s), None, None, True) for s in np.unique(x[v == 0])]
 
 
-def plot_journey(result, ax=None, *, journey=None, min_time=None, title: str | None = None):
+def plot_journey(result, ax=None, *, journey=None, min_time=None, title: str | None = None,
+                 max_power_w: float | None = None):
     """The speed profile of a journey's optimum with its braking phases, the braking curve and the
     timing windows (see the module docstring); returns the Figure.
 
@@ -57,6 +62,8 @@ def plot_journey(result, ax=None, *, journey=None, min_time=None, title: str | N
     Trajectory of the same trip (its speed drawn dashed: the envelope the train cannot pass, its
     braking parts the braking curves). ``ax``: one axes to draw the speed panel into (the windows
     are then written as text); default a new figure with the speed and the time panel.
+    ``max_power_w``: the train's maximum traction power, which braking's 2 % threshold is a fraction of
+    (default as in :func:`trainlib.journeys.advice.driver_advice`: the trajectory's highest step power).
     """
     tab = _trajectory(result).table
     x_km = tab["position_m"].to_numpy(float) / 1000.0
@@ -72,12 +79,14 @@ def plot_journey(result, ax=None, *, journey=None, min_time=None, title: str | N
     ok = np.isfinite(lim)
     ax_v.fill_between(x_km[:-1][ok], 0.0, lim[ok], step="post", color=ORANGE, alpha=0.15, lw=0, label="speed limit")
     ax_v.step(x_km[:-1][ok], lim[ok], where="post", color=ORANGE, lw=0.6, alpha=0.6)
-    regime = tab["regime"].to_numpy(object)[:-1]
+    # braking as the advice table sees it: braking power at least COAST_FRACTION of the maximum traction
+    # power (or braking into a stop), not the optimum's ~0 W slivers
+    braking = step_regimes(tab, max_power_w, coast_fraction=COAST_FRACTION) == "brake"
     pn = tab["pneumatic_force_n"].to_numpy(float)[:-1] > 0
     rg = tab["regen_force_n"].to_numpy(float)[:-1] > 0
     moving = np.diff(x_km) > 0
-    for mask, color, label in ((moving & (regime == "brake") & rg & ~pn, GREEN, "regenerative braking"),
-                               (moving & (regime == "brake") & pn, RED, "pneumatic braking")):
+    for mask, color, label in ((moving & braking & rg & ~pn, GREEN, "regenerative braking"),
+                               (moving & braking & pn, RED, "pneumatic braking")):
         first = True
         for a, b in _runs(mask):
             ax_v.fill_between(x_km[a:b + 1], 0.0, v_kmh[a:b + 1], color=color, alpha=0.35, lw=0,
