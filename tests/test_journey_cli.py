@@ -18,24 +18,14 @@ from trainlib.journeys.export import exact_permil, route_to_ttobench, ttobench_j
 from trainlib.journeys.physics import trajectory_from_speeds
 from trainlib.readers import default_route, read_ttobench_track
 
+from test_inputs import one_line_error  # tests/ is on sys.path (pytest rootdir-prepend import mode)
+
 REPO = Path(__file__).resolve().parents[1]
 TRACKS = sorted(glob.glob(str(REPO / "data" / "ttobench" / "tracks" / "*.json")))
 STGALLEN = REPO / "data" / "ttobench" / "tracks" / "CH_StGallen_Wil.json"
 JOURNEY_01 = REPO / "data" / "ttobench" / "journeys" / "CH_StGallen_Wil_Journey_01.json"
 FLIRT = REPO / "data" / "ttobench" / "trains" / "CH_Stadler_FLIRT_TPF.json"
 KISS = REPO / "data" / "ttobench" / "trains" / "CH_Stadler_KISS_SBB.json"
-
-
-def one_line_error(capsys, argv, *parts) -> str:
-    """Run the command in-process: exit 2, one stderr line starting with 'error:' that holds every part."""
-    rc = cli(argv)
-    err = capsys.readouterr().err.strip()
-    assert rc == 2, err
-    assert "Traceback" not in err and len(err.splitlines()) == 1, err
-    assert err.startswith("error:"), err
-    for p in parts:
-        assert str(p) in err, (p, err)
-    return err
 
 
 def write_doc(doc: dict, path: Path) -> Path:
