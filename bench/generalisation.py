@@ -118,6 +118,7 @@ def main(argv=None) -> int:
     out = {"n_instances": int(len(df)), "on_time_share": float(df["on_time"].mean()),
            "median_gap_pct": float(df["gap_pct"].median()), "p95_gap_pct": float(df["gap_pct"].quantile(0.95)),
            "max_gap_pct": float(df["gap_pct"].max()),
+           "plans_stalling": int((df["floor_m"] > 0).sum()),   # plans that crawl at the speed floor (issue 29)
            "median_gap_vs_best_constant_pct": float(df["gap_vs_best_constant_pct"].median()),
            "share_below_best_constant": float((df["gap_vs_best_constant_pct"] < 0).mean()),
            "decision_ms": float(df["decision_ms"].median()), "network_ms": float(df["network_ms"].median()),

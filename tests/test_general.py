@@ -844,3 +844,18 @@ def test_polish_leaves_no_cheaper_on_time_move_and_replans_as_the_solver_does(go
         assert mine["energy_kwh"] == pytest.approx((e_j + mid.energy_j) / 3.6e6, rel=1e-9)
         assert mine["arrival_s"] == pytest.approx(t_s + mid.t_s, abs=1e-6)
     assert moves > 0                                                     # the polish did improve somewhere
+
+
+def test_plan_floor_m_counts_the_distance_at_the_speed_floor():
+    """On a level track a plan at 0 kW from a standing start never leaves the 0.1 m/s floor (resistance
+    only slows it): its floor distance is the whole route; at full power it never stalls."""
+    from trainlib.general import Course, DriveState
+    from trainlib.general_training import plan_floor_m
+    from trainlib.physics import TrainParams
+    from trainlib.readers import load_route
+
+    route, params = load_route(REPO / "data" / "ttobench" / "tracks" / "00_reference.json"), TrainParams()
+    course = Course(route, 15000.0, params.mass_kg, params)
+    start = DriveState(0, params.v_floor_mps, 0.0, 0.0)
+    assert plan_floor_m(course, start, np.zeros(course.n, dtype=np.int64)) == pytest.approx(route.length_m)
+    assert plan_floor_m(course, start, np.full(course.n, params.n_levels - 1)) == 0.0

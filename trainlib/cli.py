@@ -655,7 +655,7 @@ def _cmd_drive(args) -> int:
     line = None
     if args.json:
         line = json.dumps({k: out[k] for k in ("energy_kwh", "arrival_s", "on_time", "optimum_energy_kwh", "gap_pct",
-                                               "gap_kwh", "gap_reason",
+                                               "gap_kwh", "gap_reason", "floor_m",
                                                "levels_kw", "boundaries_m", "decision_ms", "feasible",
                                                "slack_scale", "mass_scale", "grade_scale", "search_ms",
                                                "views_energy_kwh", "rollout_steps", "rollout_energy_kwh",

@@ -47,7 +47,7 @@ from . import baselines, generator, optimal
 from .fileio import atomic_write_bytes, atomic_write_text, load_torch, sha256_file
 from .general import (SEARCH_VIEWS, Course, DriveState, ObsConfig, Policy, PolicyConfig, drive, drive_searched,
                       obs_dim, observe)
-from .physics import TrainParams
+from .physics import TrainParams, simulate_trip
 from .readers import default_route, load_route
 
 REPO_DIR = Path(__file__).resolve().parents[1]
@@ -519,6 +519,16 @@ def build_instance(spec, params: TrainParams):
     return generator.make_instance(load_route(ref), s, m, params, label=Path(ref).stem)
 
 
+def plan_floor_m(course: Course, state: DriveState, levels) -> float:
+    """Distance the planned trip spends at the 0.1 m/s speed floor (a stall, issue 29 fault 2): its level
+    indices ``levels`` (segments state.i ..) simulated exactly from ``state``.  The plan is the policy's
+    and is reported as it is; the exact optimum beside it refuses stalls (``optimal.solve``)."""
+    route, b = course.rest(state.i)
+    trip = simulate_trip(route, course.levels_w[np.asarray(levels, dtype=np.int64)], course.params, state.v_mps,
+                         boundaries_m=b, mass_kg=course.mass_kg)
+    return trip.floor_m
+
+
 _POLICIES: dict[str, Policy] = {}
 
 
@@ -567,7 +577,8 @@ def evaluate_instance(task) -> dict:
             "views_kwh": res["views_energy_kwh"], "views_gap_pct": _gap(res["views_energy_kwh"], opt.energy_kwh),
             "rollout_steps": res["rollout_steps"], "rollout_kwh": res["rollout_energy_kwh"],
             "rollout_gap_pct": _gap(res["rollout_energy_kwh"], opt.energy_kwh),
-            "polish_moves": res["polish_moves"], "drive_s": t_drive, "optimum_s": t_opt}
+            "polish_moves": res["polish_moves"], "drive_s": t_drive, "optimum_s": t_opt,
+            "floor_m": plan_floor_m(course, DriveState(0, params.v_floor_mps, 0.0, 0.0), res["levels"])}
 
 
 
@@ -669,7 +680,7 @@ def plan_drive(policy=None, route=None, *, t_max_s: float | None, mass_t: float 
     out = {"route": route.name, "t_max_s": t_max, "mass_t": mass_t, "from_km": from_m / 1000.0,
            "start_speed_kmh": state.v_mps * 3.6, "elapsed_s": state.t_s, "feasible": bool(feasible),
            "fastest_arrival_s": fastest, "energy_kwh": res["energy_kwh"], "arrival_s": res["arrival_s"],
-           "on_time": bool(res["on_time"]),
+           "on_time": bool(res["on_time"]), "floor_m": plan_floor_m(course, state, res["levels"]),
            "optimum_energy_kwh": None if opt is None else opt.energy_kwh,
            "optimum_arrival_s": None if opt is None else opt.arrival_s + state.t_s,
            **({"gap_pct": None, "gap_kwh": None, "gap_reason": "no optimum: not even full power is on time"}
@@ -703,6 +714,9 @@ def format_drive(out: dict) -> str:
                  f"{out['mass_scale']:g} x the mass and {out['grade_scale']:g} x the grades"
                  + (f" (searched in {out['search_ms']:.0f} ms; as trained: {out['policy_energy_kwh']:.1f} kWh)"
                     if out["search_ms"] > 0 else ""))
+    if out["floor_m"] > 0:
+        lines.append(f"stall: the plan crawls {out['floor_m']:.0f} m at the speed floor (the thesis's "
+                     f"numerical device, not a way to drive); the exact optimum beside it never stalls")
     if out["optimum_energy_kwh"] is not None:
         gap = (f"gap {out['gap_pct']:+.2f} %" if out["gap_pct"] is not None else
                f"gap {out['gap_kwh']:+.1f} kWh (the optimum needs 0 kWh: no percentage)")
