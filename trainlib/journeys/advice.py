@@ -44,7 +44,7 @@ are not changed, only grouped):
    work over its whole time, so a row may hold a little of another regime (e.g. a coast row with
    a short burst of traction: its ``energy_kwh`` says so).
 
-On St. Gallen-Wil (journey 01 relaxed, KISS, 29.6 km) that gives 16 rows instead of 289 (one per
+On St. Gallen-Wil (journey 01 relaxed, KISS, 29.6 km) that gives 16 rows instead of 287 (one per
 regime change of the raw steps). A step's power is its work over its time, ``F ds / dt`` =
 ``F (v0 + v1) / 2`` (the contract's step model: constant force over the step).
 """
