@@ -423,7 +423,7 @@ def test_f_gap_where_the_optimum_needs_no_energy():
     assert g["gap_kwh"] == 5.0 and g["gap_pct"] is None and "0 kWh" in g["gap_reason"]
     out = {"segments": [{"start_km": 0.0, "end_km": 1.0, "power_kw": 200.0}], "optimum_levels_kw": [0.0],
            "route": "r", "t_max_s": 100.0, "mass_t": 1750.0, "from_km": 0.0, "start_speed_kmh": 40.0,
-           "elapsed_s": 0.0, "feasible": True, "energy_kwh": 5.0, "arrival_s": 90.0, "on_time": True,
+           "elapsed_s": 0.0, "feasible": True, "energy_kwh": 5.0, "arrival_s": 90.0, "on_time": True, "floor_m": 0.0,
            "slack_scale": 1.0, "mass_scale": 1.0, "grade_scale": 1.0, "search_ms": 0.0, "policy_energy_kwh": 5.0,
            "optimum_energy_kwh": 0.0, "optimum_arrival_s": 95.0, "decision_ms": 1.0, "network_ms": 1.0, **g}
     assert "gap +5.0 kWh (the optimum needs 0 kWh: no percentage)" in format_drive(out)
