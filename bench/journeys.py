@@ -26,12 +26,13 @@ sys.path.insert(0, str(ROOT))
 from trainlib.journeys import (course_from_route, freight_train, journey_between_stops, load_train,  # noqa: E402
                                minimum_running_time, read_ttobench_journey)
 from trainlib.journeys.optimum import JourneyConfig, solve_journey  # noqa: E402
+from trainlib import optimal, segmentation  # noqa: E402
+from trainlib.physics import TrainParams  # noqa: E402
 from trainlib.readers import default_route, read_ttobench_track  # noqa: E402
 
 DATA = ROOT / "data" / "ttobench"
 REF_VIRM_KWH = 369.86
 REF_FREIGHT_KWH = 3155.56
-THESIS_OPTIMUM_KWH = 3156.47
 SCALES = (1.05, 1.2, 1.4)
 CSV_COLS = ["track", "train", "case", "from_m", "to_m", "stops", "t_min_s", "t_max_s", "energy_kwh",
             "energy_wheel_kwh", "regen_kwh", "braking_kwh", "arrival_s", "mode", "dp_passes", "seconds", "note"]
@@ -49,6 +50,14 @@ def freight_case():
     return course, freight_train()
 
 
+def thesis_model_optimum_kwh() -> float:
+    """The thesis's decision structure on the same route and time (9 levels held per segment, the combined
+    segmentation's 52 segments, the thesis physics: ``python -m trainlib optimum``), beside the journey optimum."""
+    route = default_route()
+    return optimal.solve(route, segmentation.segment(route, "combined").boundaries_m, TrainParams(), 15000.0,
+                         progress=False).energy_kwh
+
+
 def targets(out: dict) -> None:
     course, train = virm_case()
     solve_journey(course, train, t_max_s=1541.0, v_start_mps=1.0, v_end_mps=1.0)      # warm-up (compile)
@@ -63,7 +72,7 @@ def targets(out: dict) -> None:
     out["freight"] = {"energy_kwh": r.energy_kwh, "ref_kwh": REF_FREIGHT_KWH,
                       "vs_ref_pct": 100 * (r.energy_kwh / REF_FREIGHT_KWH - 1), "seconds": r.seconds,
                       "arrival_s": r.arrival_s,
-                      "thesis_model_optimum_kwh": THESIS_OPTIMUM_KWH, "dp_passes": r.meta["dp_passes"],
+                      "thesis_model_optimum_kwh": thesis_model_optimum_kwh(), "dp_passes": r.meta["dp_passes"],
                       "balance_residual_rel": r.trajectory.balance_residual_rel}
     print("freight:", json.dumps(out["freight"]), flush=True)
     # c) below the minimum running time: infeasible
