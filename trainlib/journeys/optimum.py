@@ -475,6 +475,12 @@ def _candidates(v0, k, ds, grade, c, sp, cnt, ce, cdt, cj, cw, cv, pos, write, n
 
 
 @numba.njit(cache=True)
+def _candidate_arrays(n):
+    """Room for n candidate steps: energy and time (float32), next speed index (int32), weight (float32)."""
+    return np.empty(n, np.float32), np.empty(n, np.float32), np.empty(n, np.int32), np.empty(n, np.float32)
+
+
+@numba.njit(cache=True)
 def _build(ds, grade, sp, cnt, c, near):
     """Every grid state's candidates in one flat table (CSR: state s = off[k] + i, rows ptr[s]..ptr[s+1]).
     Energies, times and weights in float32 (the pass is memory-bound; the profile is re-simulated)."""
@@ -485,11 +491,7 @@ def _build(ds, grade, sp, cnt, c, near):
     ptr = np.zeros(off[n_nodes - 1] + 1, np.int64)
     dummy_v = np.empty(0)
     if near >= 0:                      # at most 2 near + 1 grid speeds and 6 exact ones per state
-        cap = off[n_nodes - 1] * (2 * near + 7)
-        ce = np.empty(cap, np.float32)
-        cdt = np.empty(cap, np.float32)
-        cj = np.empty(cap, np.int32)
-        cw = np.empty(cap, np.float32)
+        ce, cdt, cj, cw = _candidate_arrays(off[n_nodes - 1] * (2 * near + 7))
         for k in range(n_nodes - 1):
             for i in range(cnt[k]):
                 s = off[k] + i
@@ -505,10 +507,7 @@ def _build(ds, grade, sp, cnt, c, near):
             ptr[s + 1] = ptr[s] + _candidates(sp[k, i], k, ds[k], grade[k], c, sp, cnt, dummy_f, dummy_f,
                                               dummy_i, dummy_f, dummy_v, 0, False, near)
     n = ptr[off[n_nodes - 1]]
-    ce = np.empty(n, np.float32)
-    cdt = np.empty(n, np.float32)
-    cj = np.empty(n, np.int32)
-    cw = np.empty(n, np.float32)
+    ce, cdt, cj, cw = _candidate_arrays(n)
     for k in range(n_nodes - 1):
         for i in range(cnt[k]):
             s = off[k] + i
