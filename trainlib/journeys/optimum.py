@@ -766,25 +766,12 @@ class _Block:
         return (speed, e_cum, t_cum, float(self.V[0, 0])) if ok else None
 
     def run(self, a, b):
-        lam = self.lam_steps(a, b)
-        if self.interpolate:
-            if self.table is None:
-                self.table = _build(self.ds, self.grade, self.sp, self.cnt, self.c, self.near)
-            _pass(*self.table, self.cnt, lam, self.V)
-        else:
-            _backward(self.ds, self.grade, lam, self.sp, self.cnt, self.c, self.V, self.choice)
-        self.passes += 1
-        v0 = self.V[0, 0]
-        if not math.isfinite(v0):
+        """:meth:`run_lam` at the step prices of window multipliers ``a`` (latest) and ``b`` (earliest), with
+        the times at the timing points and the dual value: a dict, or None when no profile is feasible."""
+        r = self.run_lam(self.lam_steps(a, b))
+        if r is None:
             return None
-        if self.interpolate:
-            speed, e_cum, t_cum, ok = _forward_interp(self.ds, self.grade, lam, self.sp, self.cnt, self.c,
-                                                      self.V, self.near)
-        else:
-            idx, e_cum, t_cum, ok = _forward(self.ds, self.grade, self.sp, self.choice, self.c)
-            speed = self.sp[np.arange(idx.size), idx]
-        if not ok:
-            return None
+        speed, e_cum, t_cum, v0 = r
         base = self.t0 + self.off
         t_pts = base + t_cum[[p.k for p in self.pts]]
         lo = np.array([p.earliest for p in self.pts])
