@@ -25,6 +25,7 @@ import numpy as np
 # the commands that need torch (train, evaluate, recommend, main, drive, train-general, study) import
 # their modules when they run, so the others (route, simulate, segment, ...) start without it
 from . import baselines, calibration, optimal, segmentation
+from .fileio import atomic_write_text
 from .physics import TrainParams, check_t_max, simulate_trip
 from .plots import FIGURES_DIR, save
 from .readers import default_route, load_route
@@ -812,28 +813,6 @@ TTOBENCH_TRACKS_DIR = Path(__file__).resolve().parent.parent / "data" / "ttobenc
 """Where ``journey --journey FILE`` without ``--track`` looks for the track the journey names."""
 
 
-def _write_output_text(path, text: str) -> Path:
-    """An output file, written atomically (trainlib.fileio)."""
-    from .fileio import atomic_write_text
-
-    return atomic_write_text(path, text)
-
-
-def _write_figure(fig, path) -> Path:
-    """A figure written atomically in the format its suffix names (PNG without one), then closed."""
-    import io
-
-    import matplotlib.pyplot as plt
-
-    from .fileio import atomic_write_bytes
-
-    path = Path(path)
-    buf = io.BytesIO()
-    fig.savefig(buf, format=path.suffix[1:].lower() or "png", dpi=120, bbox_inches="tight")
-    plt.close(fig)
-    return atomic_write_bytes(path, buf.getvalue())
-
-
 def _add_route_ttobench_args(p) -> None:
     """``route``'s ``--ttobench FILE`` / ``--train SPEC`` / ``--force``."""
     p.add_argument("--ttobench", metavar="FILE", default=None,
@@ -865,7 +844,7 @@ def _route_ttobench(args) -> int:
         doc = route_to_ttobench(r)
         what = (f"track {doc['metadata']['id']}: {len(doc['stops']['values'])} stops, "
                 f"{len(doc['speed limits']['values'])} speed limits, {len(doc['gradients']['values'])} gradients")
-    _write_output_text(out, ttobench_json_text(doc))
+    atomic_write_text(out, ttobench_json_text(doc))
     print(f"wrote {what} to {out}")
     return 0
 
@@ -980,13 +959,13 @@ def _cmd_journey(args) -> int:
     out.update({"min_running_time_s": prob["min_time"].arrival_s, "train": prob["train"].name,
                 "track": prob["track"], "regen": bool(args.regen), "advice_rows": int(len(advice))})
     if args.csv:
-        out["csv"] = str(_write_output_text(args.csv, advice.to_csv(index=False)))
+        out["csv"] = str(atomic_write_text(args.csv, advice.to_csv(index=False)))
     if args.plot:
         from .plots.journey import plot_journey
 
         fig = plot_journey(res, journey=prob["journey"], min_time=prob["min_time"],
                            max_power_w=prob["train"].max_traction_power_w)
-        out["plot"] = str(_write_figure(fig, args.plot))
+        out["plot"] = str(save(fig, args.plot, bbox_inches="tight"))
     if args.json:
         print_json(out)
         return 0
